@@ -1,0 +1,304 @@
+"""`ControlSystem`: everything a learner may know about a plant, in one place.
+
+A system's bounds, regions, Lyapunov weights ``Q`` and decay rate ``alpha`` live here and
+nowhere else: environments, learners, baselines and the ROA estimator all read them from the
+system description.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ControlSystem", "as_batch", "wrap_angles", "rk4_step"]
+
+VectorField = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _as_array(value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)
+    if arr.ndim == 0 and len(shape) == 1:
+        arr = np.full(shape, float(arr))
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
+
+
+def _as_box(value: Any, name: str, dim: int) -> np.ndarray:
+    """A box as a (2, dim) array of [low, high] rows, low <= high."""
+    box = np.array(value, dtype=np.float64)
+    if box.shape != (2, dim):
+        raise ValueError(f"{name} must be a (2, {dim}) array of [low, high], got shape {box.shape}")
+    if np.isnan(box).any() or np.any(box[0] > box[1]):
+        raise ValueError(f"{name} must satisfy low <= high in every coordinate, got {box.tolist()}")
+    return box
+
+
+def as_batch(x: Any, dim: int, name: str = "x") -> tuple[np.ndarray, bool]:
+    """Validate ``x`` as a (B, dim) float64 batch; return it and whether it was a single vector.
+
+    Raises
+    ------
+    ValueError
+        If the last axis is not ``dim``, the array has more than two axes, or it holds NaN/inf.
+    """
+    arr = np.asarray(x, dtype=np.float64)
+    single = arr.ndim == 1
+    if single:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"{name} must have shape ({dim},) or (B, {dim}), got {np.shape(x)}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr, single
+
+
+def wrap_angles(x: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
+    """Wrap the given columns of a (B, nx) array to [-pi, pi), in place; returns ``x``."""
+    if len(angle_indices):
+        idx = list(angle_indices)
+        x[:, idx] = (x[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+    return x
+
+
+def rk4_step(f: VectorField, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """One classical Runge-Kutta step of ``dx/dt = f(x, u)`` with ``u`` held (zero-order hold)."""
+    k1 = f(x, u)
+    k2 = f(x + (0.5 * dt) * k1, u)
+    k3 = f(x + (0.5 * dt) * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+@dataclass
+class ControlSystem:
+    """Description of a controlled plant ``dx/dt = f(x, u)``: all a learner may know.
+
+    Parameters
+    ----------
+    name : str
+        Human-readable name (also used in file names).
+    state_dim, action_dim : int
+        ``nx`` and ``nu``.
+    dt : float
+        Control period in seconds (the action is held over it; one env step).
+    f : callable
+        Batched vector field ``f(x, u) -> dx/dt`` with shapes ``(B, nx), (B, nu) -> (B, nx)``.
+        It receives validated float64 2-D arrays; `ControlSystem.dynamics` adds validation and
+        single-vector support on top.
+    x_eq, u_eq : array_like
+        The equilibrium to stabilise, ``f(x_eq, u_eq) = 0``. Default zeros.
+    u_low, u_high : array_like
+        The actuator bound (physical units). One bound everywhere: data, policy, plant.
+    state_bounds : array_like, shape (2, nx)
+        The admissible set X as ``[low, high]`` rows. A state outside it is a failure; angle
+        coordinates are exempt (after wrapping they are always inside [-pi, pi)).
+    angle_indices : sequence of int
+        Coordinates wrapped to [-pi, pi) after every step.
+    train_region : array_like, shape (2, nx)
+        Box that training data are sampled from (the paper's sampling box).
+    roa_region : array_like, shape (2, nx), optional
+        Box that ROA starts are drawn from. Default: X (``state_bounds``).
+    Q : array_like
+        Positive-definite Lyapunov weight of ``V = e^T Q e`` over the error coordinates
+        ``e = (x - x_eq)[error_indices]``.
+    alpha : float
+        Exponential decay rate of V in the stable hypothesis (Theorem 1), > 0.
+    error_indices : sequence of int, optional
+        Coordinates V and Q weigh. Default: all. The remaining coordinates are exogenous (for
+        example a reference phase in a tracking task): policies see them, V ignores them.
+    R : array_like, optional
+        Input weight of the RL reward ``-(e^T Q e + du^T R du) dt`` (``du = u - u_eq``). Default:
+        ``diag(1e-3 / ubar_i^2)`` with ``ubar = (u_high - u_low) / 2``, so a full-scale input
+        costs 1e-3 per second: small next to the state cost. NI4C ignores it.
+    state_names, action_names : sequence of str, optional
+        Labels for tables and plots.
+    params : dict
+        Physical constants, for documentation and tests only. Learners must not read them.
+    """
+
+    name: str
+    state_dim: int
+    action_dim: int
+    dt: float
+    f: VectorField
+    state_bounds: Any
+    train_region: Any
+    Q: Any
+    alpha: float
+    u_low: Any
+    u_high: Any
+    x_eq: Any = None
+    u_eq: Any = None
+    angle_indices: Sequence[int] = ()
+    roa_region: Any = None
+    error_indices: Sequence[int] | None = None
+    R: Any = None
+    state_names: Sequence[str] | None = None
+    action_names: Sequence[str] | None = None
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        nx, nu = int(self.state_dim), int(self.action_dim)
+        if nx < 1 or nu < 1:
+            raise ValueError(f"state_dim and action_dim must be >= 1, got {nx} and {nu}")
+        self.state_dim, self.action_dim = nx, nu
+        if not callable(self.f):
+            raise ValueError("f must be callable as f(x, u) -> dx/dt")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive finite number, got {self.dt}")
+        self.dt = float(self.dt)
+        self.x_eq = _as_array(np.zeros(nx) if self.x_eq is None else self.x_eq, "x_eq", (nx,))
+        self.u_eq = _as_array(np.zeros(nu) if self.u_eq is None else self.u_eq, "u_eq", (nu,))
+        self.u_low = _as_array(self.u_low, "u_low", (nu,))
+        self.u_high = _as_array(self.u_high, "u_high", (nu,))
+        if not (np.isfinite(self.u_low).all() and np.isfinite(self.u_high).all()):
+            raise ValueError("u_low and u_high must be finite (a bounded actuator)")
+        if np.any(self.u_low >= self.u_high):
+            raise ValueError(f"u_low < u_high required, got {self.u_low} and {self.u_high}")
+        if np.any(self.u_eq < self.u_low) or np.any(self.u_eq > self.u_high):
+            raise ValueError(f"u_eq={self.u_eq} must lie inside [u_low, u_high]")
+
+        self.angle_indices = tuple(int(i) for i in self.angle_indices)
+        if any(not 0 <= i < nx for i in self.angle_indices):
+            raise ValueError(f"angle_indices must lie in [0, {nx}), got {self.angle_indices}")
+        self.state_bounds = _as_box(self.state_bounds, "state_bounds", nx)
+        self.train_region = _as_box(self.train_region, "train_region", nx)
+        self.roa_region = _as_box(
+            self.state_bounds if self.roa_region is None else self.roa_region, "roa_region", nx
+        )
+        for name in ("state_bounds", "train_region", "roa_region"):
+            box = getattr(self, name)
+            for i in self.angle_indices:
+                box[0, i] = max(box[0, i], -np.pi)
+                box[1, i] = min(box[1, i], np.pi)
+            if name != "state_bounds" and not np.isfinite(box).all():
+                raise ValueError(f"{name} must be finite (it is sampled from)")
+
+        err = tuple(range(nx)) if self.error_indices is None else self.error_indices
+        self.error_indices = tuple(int(i) for i in err)
+        if not self.error_indices or any(not 0 <= i < nx for i in self.error_indices):
+            raise ValueError(f"error_indices must be non-empty and lie in [0, {nx})")
+        ne = len(self.error_indices)
+        self.Q = self._check_pd(self.Q, "Q", ne)
+        if not (np.isfinite(self.alpha) and self.alpha > 0):
+            raise ValueError(f"alpha must be > 0, got {self.alpha}")
+        self.alpha = float(self.alpha)
+        if self.R is None:
+            ubar = 0.5 * (self.u_high - self.u_low)
+            self.R = np.diag(1e-3 / ubar**2)
+        self.R = self._check_pd(self.R, "R", nu)
+
+        self.state_names = tuple(self.state_names or (f"x{i}" for i in range(nx)))
+        self.action_names = tuple(self.action_names or (f"u{i}" for i in range(nu)))
+        if len(self.state_names) != nx or len(self.action_names) != nu:
+            raise ValueError("state_names/action_names must have state_dim/action_dim entries")
+
+    @staticmethod
+    def _check_pd(value: Any, name: str, dim: int) -> np.ndarray:
+        mat = np.array(value, dtype=np.float64)
+        if mat.ndim == 1:
+            mat = np.diag(mat)
+        if mat.shape != (dim, dim):
+            raise ValueError(f"{name} must be ({dim}, {dim}) (or its diagonal), got {mat.shape}")
+        if not np.isfinite(mat).all() or not np.allclose(mat, mat.T):
+            raise ValueError(f"{name} must be a finite symmetric matrix")
+        if np.linalg.eigvalsh(mat).min() <= 0:
+            raise ValueError(f"{name} must be positive definite, eigenvalues {np.linalg.eigvalsh(mat)}")
+        return mat
+
+    # ------------------------------------------------------------------ black-box helpers
+    def dynamics(self, x: Any, u: Any) -> np.ndarray:
+        """Validated ``f(x, u)``: accepts (nx,)/(nu,) or (B, nx)/(B, nu); NaN/inf raise."""
+        xb, single = as_batch(x, self.state_dim, "x")
+        ub, single_u = as_batch(u, self.action_dim, "u")
+        if ub.shape[0] != xb.shape[0]:
+            if ub.shape[0] == 1:
+                ub = np.broadcast_to(ub, (xb.shape[0], self.action_dim))
+            else:
+                raise ValueError(
+                    f"x and u batch sizes differ: x {xb.shape}, u {ub.shape} "
+                    f"(expected u of shape ({xb.shape[0]}, {self.action_dim}) or ({self.action_dim},))"
+                )
+        out = self.f(xb, ub)
+        return out[0] if (single and single_u) else out
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
+        """One RK4 step over ``dt`` (default ``self.dt``) of a (B, nx) batch, angles wrapped.
+
+        ``u`` is held over the step. No validation: callers pass clean 2-D float64 arrays.
+        """
+        x_next = rk4_step(self.f, x, u, self.dt if dt is None else dt)
+        return wrap_angles(x_next, self.angle_indices)
+
+    def error(self, x: np.ndarray) -> np.ndarray:
+        """Error coordinates ``(x - x_eq)[..., error_indices]`` (angles wrapped)."""
+        e = np.asarray(x, dtype=np.float64) - self.x_eq
+        idx = list(self.error_indices)
+        e = e[..., idx]
+        ang = [k for k, i in enumerate(self.error_indices) if i in self.angle_indices]
+        if ang:
+            e[..., ang] = (e[..., ang] + np.pi) % (2.0 * np.pi) - np.pi
+        return e
+
+    def lyapunov(self, x: np.ndarray) -> np.ndarray:
+        """``V(x) = e^T Q e`` for a (B, nx) batch (or one state)."""
+        e = self.error(x)
+        return np.einsum("...i,ij,...j->...", e, self.Q, e)
+
+    def in_bounds(self, x: np.ndarray) -> np.ndarray:
+        """Boolean (B,): state finite and inside X (angle coordinates exempt)."""
+        x = np.atleast_2d(x)
+        low, high = self.state_bounds
+        inside = (x >= low) & (x <= high)
+        if self.angle_indices:
+            inside[:, list(self.angle_indices)] = True
+        return inside.all(axis=1) & np.isfinite(x).all(axis=1)
+
+    def sample(self, rng: np.random.Generator, n: int, region: str = "train") -> np.ndarray:
+        """``n`` states uniform in ``train_region`` ("train") or ``roa_region`` ("roa")."""
+        box = self.region(region)
+        return rng.uniform(box[0], box[1], size=(n, self.state_dim))
+
+    def region(self, region: str) -> np.ndarray:
+        """The (2, nx) box named ``"train"``, ``"roa"`` or ``"X"``."""
+        boxes = {"train": self.train_region, "roa": self.roa_region, "X": self.state_bounds}
+        if region not in boxes:
+            raise ValueError(f"region must be one of {sorted(boxes)}, got {region!r}")
+        return boxes[region]
+
+    def clip_action(self, u: np.ndarray) -> np.ndarray:
+        """Clip actions to ``[u_low, u_high]``."""
+        return np.clip(u, self.u_low, self.u_high)
+
+    def worst_step_cost(self) -> float:
+        """Largest per-second running cost ``e^T Q e + du^T R du`` over X x U (box vertices).
+
+        A quadratic form with PSD weight is convex, so its maximum over a box is at a vertex.
+        For coordinates with no finite bound the worst is taken at the train region's edge x 10.
+        """
+        low, high = self.state_bounds.copy()
+        for i in range(self.state_dim):
+            if i in self.angle_indices:
+                low[i], high[i] = self.x_eq[i] - np.pi, self.x_eq[i] + np.pi
+            elif not (np.isfinite(low[i]) and np.isfinite(high[i])):
+                span = 10.0 * np.abs(self.train_region[:, i] - self.x_eq[i]).max()
+                low[i], high[i] = self.x_eq[i] - span, self.x_eq[i] + span
+        ext_e = np.maximum(np.abs(low - self.x_eq), np.abs(high - self.x_eq))[list(self.error_indices)]
+        ext_u = np.maximum(np.abs(self.u_low - self.u_eq), np.abs(self.u_high - self.u_eq))
+        return _max_quadratic_on_box(self.Q, ext_e) + _max_quadratic_on_box(self.R, ext_u)
+
+
+def _max_quadratic_on_box(M: np.ndarray, half_width: np.ndarray) -> float:
+    """max of v^T M v over |v_i| <= half_width_i (PSD M): at a vertex; exact for dim <= 12."""
+    dim = len(half_width)
+    if np.allclose(M, np.diag(np.diag(M))):
+        return float(np.sum(np.diag(M) * half_width**2))
+    if dim > 12:  # bound by the spectral norm: still an upper bound, never below the max
+        return float(np.linalg.eigvalsh(M).max() * np.sum(half_width**2))
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * dim)).reshape(dim, -1).T
+    v = signs * half_width
+    return float(np.einsum("ki,ij,kj->k", v, M, v).max())
