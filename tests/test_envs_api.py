@@ -44,7 +44,9 @@ def test_gymnasium_check_env_without_warnings(env_id, kwargs):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
-    messages = [str(w.message) for w in caught if "render modes" not in str(w.message)]
+    # the one expected advice: normalise the action space (actions are physical units by design;
+    # PPO gets a RescaleAction wrapper)
+    messages = [str(w.message) for w in caught if "symmetric and normalized" not in str(w.message)]
     assert messages == []
     # rgb_array rendering is checked by check_env through the spec; also look at one frame
     frame = gym.make(env_id, render_mode="rgb_array", **kwargs)
@@ -96,8 +98,8 @@ def test_pendulum_state_dimension_follows_n():
 def test_seeded_reset_is_reproducible_and_inside_regions(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     system = env.unwrapped.system
-    a = [env.reset(seed=7)[1]["state"] for _ in range(1)] + [env.reset()[1]["state"]]
-    b = [env.reset(seed=7)[1]["state"] for _ in range(1)] + [env.reset()[1]["state"]]
+    a = [env.reset(seed=7)[1]["state"], env.reset()[1]["state"]]
+    b = [env.reset(seed=7)[1]["state"], env.reset()[1]["state"]]
     np.testing.assert_array_equal(np.array(a), np.array(b))
     assert not np.array_equal(a[0], a[1])
     starts = np.array([env.reset()[1]["state"] for _ in range(200)])
