@@ -50,17 +50,17 @@ def derive_cartpole_equations() -> dict[str, Any]:
 
     x, theta = me.dynamicsymbols("x theta")
     v, omega = me.dynamicsymbols("v omega")
-    M, m, l, g, F = sp.symbols("M m l g F", real=True)
+    M, m, ell, g, F = sp.symbols("M m l g F", real=True)
     t = me.dynamicsymbols._t
 
     N = me.ReferenceFrame("N")  # N.x: along the track, N.y: up
-    O = me.Point("O")
-    O.set_vel(N, 0)
-    C = O.locatenew("C", x * N.x)
+    origin = me.Point("O")
+    origin.set_vel(N, 0)
+    C = origin.locatenew("C", x * N.x)
     C.set_vel(N, v * N.x)
     A = N.orientnew("A", "Axis", (-theta, N.z))  # A.y along the pole, theta > 0 leans to +x
     A.set_ang_vel(N, -omega * N.z)
-    P = C.locatenew("P", l * A.y)
+    P = C.locatenew("P", ell * A.y)
     P.v2pt_theory(C, N, A)
 
     cart = me.Particle("cart", C, M)
@@ -77,7 +77,7 @@ def derive_cartpole_equations() -> dict[str, Any]:
     forcing = me.msubs(kane.forcing, subs)
     acc = mass.LUsolve(forcing)
     acc = [sp.simplify(sp.trigsimp(a)) for a in acc]
-    args = (th, om, F, M, m, l, g)
+    args = (th, om, F, M, m, ell, g)
     numeric = sp.lambdify(args, acc, modules="numpy", cse=True)
     return {
         "symbols": args,
@@ -270,7 +270,7 @@ class CartPoleEnv(ControlEnv):
         length = self.system.params["pole_length"]
         xmax = self.system.state_bounds[1, 0]
         x, th = float(state[0]), float(state[1])
-        cart_w, cart_h = 0.5, 0.25
+        cart_w, cart_h = 0.6, 0.3
         ax.plot([-xmax - cart_w, xmax + cart_w], [-cart_h / 2, -cart_h / 2], color="0.3", lw=2)
         for edge in (-xmax, xmax):
             ax.plot([edge, edge], [-cart_h / 2, cart_h / 2], color="tab:red", lw=1.5)
