@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ni4c_envs  # noqa: F401  (registers the ids)
-from ni4c_envs.cartpole import CartPoleEnv, make_cartpole_system
+from ni4c_envs.cartpole import CartPoleEnv, cartpole_energy, make_cartpole_system
 from ni4c_envs.system import rk4_step
 
 ENV_ID = "CartPole-NI4C-v0"
@@ -89,6 +89,8 @@ def test_energy_conserved_without_input(kwargs):
     )
     u = np.zeros((len(x), 1))
     e0 = bob_energy(x, *params)
+    M, m, ell, g = params  # the module's helper: same energy, potential zero at hinge height
+    np.testing.assert_allclose(cartpole_energy(system, x) + m * g * ell, e0, rtol=1e-13)
     dt, worst = 1e-3, 0.0
     for _ in range(10_000):  # 10 s; no wrapping, so positions stay continuous
         x = rk4_step(system.f, x, u, dt)
