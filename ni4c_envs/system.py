@@ -60,7 +60,10 @@ def wrap_angles(x: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
     """Wrap the given columns of a (B, nx) array to [-pi, pi), in place; returns ``x``."""
     if len(angle_indices):
         idx = list(angle_indices)
-        x[:, idx] = (x[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+        ang = x[:, idx]
+        outside = (ang < -np.pi) | (ang >= np.pi)
+        if outside.any():  # leave in-range values bit-exact
+            x[:, idx] = np.where(outside, (ang + np.pi) % (2.0 * np.pi) - np.pi, ang)
     return x
 
 

@@ -123,7 +123,7 @@ def test_step_is_rk4_of_the_black_box_and_info_state_is_float64(env_id, kwargs):
     obs, info = env.reset(options={"state": x0})
     np.testing.assert_array_equal(info["state"], x0)
     assert info["state"].dtype == np.float64
-    u = 0.3 * system.u_high
+    u = (0.3 * system.u_high).astype(np.float32).astype(np.float64)  # what the env receives
     # an independent RK4 of f with the action held, angles wrapped
     h = system.dt
     f = lambda x: base.f(x, u)  # noqa: E731
@@ -133,7 +133,8 @@ def test_step_is_rk4_of_the_black_box_and_info_state_is_float64(env_id, kwargs):
     k4 = f(x0 + h * k3)
     expected = x0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     idx = list(system.angle_indices)
-    expected[idx] = np.mod(expected[idx] + np.pi, 2 * np.pi) - np.pi
+    expected[idx] = np.where(np.abs(expected[idx]) < np.pi, expected[idx],
+                             np.mod(expected[idx] + np.pi, 2 * np.pi) - np.pi)
     obs, reward, terminated, truncated, info = env.step(u.astype(np.float32))
     np.testing.assert_allclose(info["state"], expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(obs, expected.astype(np.float32))
