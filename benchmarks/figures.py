@@ -1,0 +1,248 @@
+"""Figures of `ni4c-bench` (matplotlib, Agg, PNG), drawn from the cell files of one env.
+
+- ``roa_maps.png``: the ROA of every method side by side on the paper's 2-D slice (the other
+  coordinates at x_eq), training region outlined.
+- ``responses.png``: closed-loop responses of every method from one common start (the slice's
+  coordinates against time, and the actions).
+- ``phase_portrait.png``: NI4C's ROA on the slice with streamlines of the *true* closed loop
+  ``f(x, π(x))`` (the first method with a map if NI4C is not in the run).
+- ``learning_curves.png``: every method's ``learning_curves``, one panel per method, all seeds.
+
+Each method is shown with its first successfully finished seed (maps, responses, portrait).
+No pyplot: figures are `matplotlib.figure.Figure` objects rendered by the Agg canvas, so importing
+this module changes no global matplotlib state.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+
+__all__ = [
+    "make_figures",
+    "plot_roa_maps",
+    "plot_responses",
+    "plot_phase_portrait",
+    "plot_learning_curves",
+]
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    from benchmarks.bench import _atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    _atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def _load(task: dict[str, Any]) -> tuple[dict[str, Any] | None, dict[str, np.ndarray] | None]:
+    try:
+        rec = json.loads(Path(task["cell_json"]).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None, None
+    if rec.get("status") != "ok":
+        return rec, None
+    try:
+        with np.load(task["cell_npz"]) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError):
+        return rec, None
+    return rec, arrays
+
+
+def _representatives(tasks: Sequence[dict[str, Any]]) -> dict[str, tuple[dict, dict, int]]:
+    """First finished seed of every method: ``{method: (record, arrays, seed)}``."""
+    out: dict[str, tuple[dict, dict, int]] = {}
+    for task in tasks:
+        if task["method"] in out:
+            continue
+        rec, arrays = _load(task)
+        if rec is not None and arrays is not None:
+            out[task["method"]] = (rec, arrays, task["seed"])
+    return out
+
+
+def _grid_cols(n: int, max_cols: int = 4) -> tuple[int, int]:
+    cols = min(n, max_cols)
+    return int(math.ceil(n / cols)), cols
+
+
+def _train_rect(system: Any, sl: tuple[int, int]) -> Rectangle:
+    box = system.train_region
+    i, j = sl
+    return Rectangle((box[0, i], box[0, j]), box[1, i] - box[0, i], box[1, j] - box[0, j],
+                     fill=False, edgecolor="white", linestyle="--", linewidth=1.5,
+                     label="training region")
+
+
+def _extent(arrays: dict[str, np.ndarray]) -> list[float]:
+    xi, xj = arrays["map_xi"], arrays["map_xj"]
+    di = (xi[1] - xi[0]) / 2 if xi.size > 1 else 0.5
+    dj = (xj[1] - xj[0]) / 2 if xj.size > 1 else 0.5
+    return [xi[0] - di, xi[-1] + di, xj[0] - dj, xj[-1] + dj]
+
+
+def _names(system: Any, sl: tuple[int, int]) -> tuple[str, str]:
+    return system.state_names[sl[0]], system.state_names[sl[1]]
+
+
+def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tuple[int, int],
+                  title: str, path: Path) -> Path | None:
+    """ROA maps of every method on the slice, side by side (green = stabilised)."""
+    items = [(m, r) for m, r in reps.items() if "map_success" in r[1]]
+    if not items:
+        return None
+    rows, cols = _grid_cols(len(items))
+    fig = Figure(figsize=(3.6 * cols, 3.3 * rows + 0.4))
+    axes = fig.subplots(rows, cols, squeeze=False)
+    ni, nj = _names(system, sl)
+    for ax in axes.ravel()[len(items):]:
+        ax.set_visible(False)
+    for ax, (method, (rec, arrays, seed)) in zip(axes.ravel(), items, strict=False):
+        ax.imshow(arrays["map_success"], origin="lower", extent=_extent(arrays), aspect="auto",
+                  cmap="RdYlGn", vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax.add_patch(_train_rect(system, sl))
+        frac = (rec.get("roa_slice") or {}).get("fraction")
+        full = (rec.get("roa") or {}).get("fraction")
+        sub = f"slice {frac:.2f}" if frac is not None else ""
+        if full is not None:
+            sub += f", full box {full:.2f}"
+        ax.set_title(f"{method} (seed {seed})\n{sub}", fontsize=9)
+        ax.set_xlabel(ni)
+        ax.set_ylabel(nj)
+    fig.suptitle(f"{title}: ROA on the ({ni}, {nj}) slice", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_responses(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tuple[int, int] | None,
+                   title: str, path: Path) -> Path | None:
+    """Closed-loop responses of every method from the common start."""
+    items = [(m, r) for m, r in reps.items() if "resp_x" in r[1]]
+    if not items:
+        return None
+    coords = list(sl) if sl is not None else [int(system.error_indices[0])]
+    nrow = len(coords) + 1
+    fig = Figure(figsize=(7.0, 2.2 * nrow + 0.4))
+    axes = fig.subplots(nrow, 1, sharex=True, squeeze=False)[:, 0]
+    for method, (_rec, arrays, seed) in items:
+        t, xs, us = arrays["resp_t"], arrays["resp_x"], arrays["resp_u"]
+        for ax, c in zip(axes[:-1], coords, strict=True):
+            ax.plot(t, xs[:, c], label=f"{method} (seed {seed})")
+        for k in range(us.shape[1]):
+            axes[-1].plot(t[:-1], us[:, k], label=f"{method} {system.action_names[k]}"
+                          if us.shape[1] > 1 else method)
+    for ax, c in zip(axes[:-1], coords, strict=True):
+        ax.axhline(system.x_eq[c], color="k", linewidth=0.6, linestyle=":")
+        ax.set_ylabel(system.state_names[c])
+    axes[0].legend(fontsize=8, loc="best")
+    axes[-1].set_ylabel("action")
+    axes[-1].set_xlabel("time [s]")
+    if items[0][1][1]["resp_u"].shape[1] > 1:
+        axes[-1].legend(fontsize=7, loc="best", ncol=2)
+    x0 = items[0][1][1]["resp_x"][0]
+    start = ", ".join(f"{system.state_names[k]}={x0[k]:.2f}" for k in range(len(x0)))
+    fig.suptitle(f"{title}: closed loop from {start}\n(curves end where a run leaves X)",
+                 fontsize=9)
+    return _save(fig, path)
+
+
+def plot_phase_portrait(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tuple[int, int],
+                        title: str, path: Path, method: str = "ni4c") -> Path | None:
+    """ROA of ``method`` with streamlines of the true closed loop f(x, π(x)) on the slice."""
+    if method not in reps or "field_ui" not in reps[method][1]:
+        method = next((m for m, r in reps.items() if "field_ui" in r[1]), "")
+        if not method:
+            return None
+    rec, arrays, seed = reps[method]
+    fig = Figure(figsize=(5.6, 4.8))
+    ax = fig.subplots()
+    if "map_success" in arrays:
+        ax.imshow(arrays["map_success"], origin="lower", extent=_extent(arrays), aspect="auto",
+                  cmap="RdYlGn", vmin=0.0, vmax=1.0, alpha=0.45, interpolation="nearest")
+    gi, gj = arrays["field_xi"], arrays["field_xj"]
+    ui = np.nan_to_num(arrays["field_ui"], nan=0.0, posinf=0.0, neginf=0.0)
+    uj = np.nan_to_num(arrays["field_uj"], nan=0.0, posinf=0.0, neginf=0.0)
+    speed = np.hypot(ui, uj)
+    if np.any(speed > 0):
+        ax.streamplot(gi, gj, ui, uj, color=np.log10(speed + 1e-12), cmap="viridis",
+                      density=1.2, linewidth=0.8, arrowsize=0.8)
+    rect = _train_rect(system, sl)
+    rect.set_edgecolor("k")
+    ax.add_patch(rect)
+    ax.plot([system.x_eq[sl[0]]], [system.x_eq[sl[1]]], "k*", markersize=9)
+    ni, nj = _names(system, sl)
+    ax.set_xlim(gi[0], gi[-1])
+    ax.set_ylim(gj[0], gj[-1])
+    ax.set_xlabel(ni)
+    ax.set_ylabel(nj)
+    ax.set_title(f"{title}: {method} (seed {seed}), true closed loop f(x, π(x))\n"
+                 "green: stabilised starts; dashed: training region", fontsize=9)
+    return _save(fig, path)
+
+
+def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]]]]], title: str,
+                         path: Path) -> Path | None:
+    """One panel per method with every curve it reported, one line style per seed."""
+    items = [(m, c) for m, c in curves.items() if any(cc for _, cc in c)]
+    if not items:
+        return None
+    rows, cols = _grid_cols(len(items), 3)
+    fig = Figure(figsize=(4.4 * cols, 3.2 * rows + 0.4))
+    axes = fig.subplots(rows, cols, squeeze=False)
+    for ax in axes.ravel()[len(items):]:
+        ax.set_visible(False)
+    styles = ["-", "--", ":", "-."]
+    for ax, (method, per_seed) in zip(axes.ravel(), items, strict=False):
+        keys = sorted({k for _, c in per_seed for k in c})
+        colors = {k: f"C{i % 10}" for i, k in enumerate(keys)}
+        positive = True
+        for s_idx, (seed, c) in enumerate(per_seed):
+            for k in keys:
+                vals = np.asarray([np.nan if v is None else v for v in c.get(k, [])], dtype=float)
+                if vals.size == 0:
+                    continue
+                positive &= bool(np.all(vals[np.isfinite(vals)] > 0))
+                ax.plot(np.arange(vals.size), vals, styles[s_idx % len(styles)],
+                        color=colors[k], label=f"{k} (seed {seed})" if len(per_seed) > 1 else k)
+        if positive and any("loss" in k for k in keys):
+            ax.set_yscale("log")
+        ax.set_title(method, fontsize=9)
+        ax.set_xlabel("epoch / update")
+        ax.legend(fontsize=6, loc="best")
+    fig.suptitle(f"{title}: learning curves", fontsize=10)
+    return _save(fig, path)
+
+
+def make_figures(
+    env_dir: Path, spec: dict[str, Any], tasks: Sequence[dict[str, Any]]
+) -> list[Path]:
+    """Draw every figure of one env from its cell files; returns the PNGs written."""
+    env_dir = Path(env_dir)
+    system = spec["system"]
+    sl = tasks[0]["eval"].get("slice") if tasks else None
+    sl = None if sl is None else (int(sl[0]), int(sl[1]))
+    kw = ", ".join(f"{k}={v!r}" for k, v in sorted(spec["kwargs"].items()))
+    title = spec["id"] + (f" ({kw})" if kw else "")
+    reps = _representatives(tasks)
+    written: list[Path | None] = []
+    if sl is not None:
+        written.append(plot_roa_maps(reps, system, sl, title, env_dir / "roa_maps.png"))
+        written.append(plot_phase_portrait(reps, system, sl, title, env_dir / "phase_portrait.png"))
+    written.append(plot_responses(reps, system, sl, title, env_dir / "responses.png"))
+    curves: dict[str, list[tuple[int, dict[str, list[float]]]]] = {}
+    for task in tasks:
+        rec, _ = _load(task)
+        if rec is not None and rec.get("status") == "ok":
+            curves.setdefault(task["method"], []).append(
+                (task["seed"], rec.get("learning_curves") or {}))
+    written.append(plot_learning_curves(curves, title, env_dir / "learning_curves.png"))
+    return [p for p in written if p is not None]

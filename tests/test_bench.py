@@ -1,0 +1,246 @@
+"""End-to-end tests of `ni4c-bench` (benchmarks/bench.py).
+
+Fake methods (a zero policy, a fixed stabilising gain, one that raises in ``fit``) on a user plant
+``ControlEnv(ControlSystem(...))`` exercise the bench's bookkeeping without training cost; one test
+runs the real ``ni4c,ppo,lqr`` on the 2-link pendulum with the hidden ``--budget tiny`` (the
+``--quick`` budget is what the README runs; it takes minutes, too long for the suite).
+
+Workers are spawned processes: the fakes live at module level here so that they pickle by
+reference, and the plant is registered with a ``"test_bench:..."`` entry point a worker can import.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from baselines.registry import get_method, register_method
+from benchmarks import bench
+from ni4c_envs import ControlEnv, ControlSystem
+
+ENV_ID = "BenchLinear-v0"
+
+
+# ------------------------------------------------------------------------------------ the plant
+def _saddle(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x1' = x2, x2' = x1 + u: unstable with u = 0, stabilised by u = -3 x1 - 3 x2 (|u| <= 8)."""
+    return np.stack([x[:, 1], x[:, 0] + u[:, 0]], axis=1)
+
+
+def make_system() -> ControlSystem:
+    return ControlSystem(
+        name="bench-saddle", state_dim=2, action_dim=1, dt=0.05, f=_saddle,
+        u_low=[-8.0], u_high=[8.0], state_bounds=[[-3.0, -3.0], [3.0, 3.0]],
+        train_region=[[-1.0, -1.0], [1.0, 1.0]], roa_region=[[-2.0, -2.0], [2.0, 2.0]],
+        Q=[1.0, 1.0], alpha=0.5, state_names=("theta", "omega"),
+    )
+
+
+class SaddleEnv(ControlEnv):
+    def __init__(self, render_mode=None):
+        super().__init__(make_system(), render_mode=render_mode)
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point=f"{__name__}:SaddleEnv", max_episode_steps=200)
+
+
+# ----------------------------------------------------------------------------------- the fakes
+class _FakeBase:
+    gain = np.zeros((1, 2))
+
+    def __init__(self, env, seed=0, scale=1.0):
+        self.env, self.seed, self.scale = env, seed, float(scale)
+        self.samples_used, self.learning_curves, self.fit_seconds = 0, {}, 0.0
+
+    def fit(self, steps=3):
+        self.samples_used = 10 * int(steps) + self.seed
+        self.learning_curves = {"train/loss": [1.0 / (k + 1) for k in range(int(steps))]}
+        self.fit_seconds = 0.01
+        return self
+
+    def policy(self, x):
+        return -(np.asarray(x) @ (self.scale * self.gain).T)
+
+    def save(self, path):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(str(path) + ".json").write_text(json.dumps({"seed": self.seed, "scale": self.scale}))
+
+    @classmethod
+    def load(cls, path, env):
+        meta = json.loads(Path(str(path) + ".json").read_text())
+        return cls(env, seed=meta["seed"], scale=meta["scale"])
+
+
+class ZeroMethod(_FakeBase):
+    """u = 0: the saddle is unstable, so no start succeeds except x_eq itself."""
+
+
+class GainMethod(_FakeBase):
+    """u = -scale * [3, 3] x: stabilises the saddle."""
+
+    gain = np.array([[3.0, 3.0]])
+
+
+class FailMethod(_FakeBase):
+    def fit(self, steps=3):
+        raise RuntimeError("deliberate failure in fit")
+
+
+for _name, _cls in (("bzero", ZeroMethod), ("bgain", GainMethod), ("bfail", FailMethod)):
+    register_method(_name, _cls, overwrite=True)
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _run(tmp_path: Path, *extra: str, methods: str = "bzero,bgain,bfail", jobs: str = "2"):
+    argv = ["--env", ENV_ID, "--method", methods, "--seeds", "0,1", "--budget", "tiny",
+            "--jobs", jobs, "--out", str(tmp_path), *extra]
+    assert bench.main(argv) == 0
+    return tmp_path / ENV_ID
+
+
+# ------------------------------------------------------------------------------------ the tests
+def test_fake_methods_tables_failures_and_resume(tmp_path, capsys):
+    env_dir = _run(tmp_path)
+    printed = capsys.readouterr().out
+    for name in ("table.md", "table.csv", "summary.csv", "results.json", "config.json",
+                 "roa_maps.png", "responses.png", "phase_portrait.png", "learning_curves.png"):
+        assert (env_dir / name).is_file(), name
+    assert (tmp_path / "config.json").is_file()
+    assert any((tmp_path / "tb" / ENV_ID).rglob("events.out.tfevents*"))
+
+    rows = {(r["method"], int(r["seed"])): r for r in _read_csv(env_dir / "table.csv")}
+    assert set(rows) == {(m, s) for m in ("bzero", "bgain", "bfail") for s in (0, 1)}
+    # the failing method is reported, the others went on
+    for s in (0, 1):
+        assert rows[("bfail", s)]["status"] == "error"
+        assert "RuntimeError: deliberate failure in fit" in rows[("bfail", s)]["error"]
+        assert rows[("bgain", s)]["status"] == "ok" and rows[("bzero", s)]["status"] == "ok"
+        assert rows[("bgain", s)]["samples_used"] == str(30 + s)
+    cell = json.loads((env_dir / "cells" / "bfail_seed0.json").read_text())
+    assert cell["error"]["phase"] == "fit" and "Traceback" in cell["error"]["traceback"]
+    assert "deliberate failure in fit" in (env_dir / "table.md").read_text()
+    assert "deliberate failure in fit" in printed
+
+    # the stabilising gain wins everywhere, u = 0 loses (known answers on this plant)
+    assert float(rows[("bgain", 0)]["roa_fraction"]) > 0.9
+    assert float(rows[("bzero", 0)]["roa_fraction"]) < 0.05
+    # same starts for every cell: same inside/outside split
+    assert len({r["n_inside_train"] for r in rows.values() if r["status"] == "ok"}) == 1
+
+    results = json.loads((env_dir / "results.json").read_text())
+    summ = results["summary"]["bgain"]["roa_fraction"]
+    fr = [float(rows[("bgain", s)]["roa_fraction"]) for s in (0, 1)]
+    assert summ["mean"] == pytest.approx(np.mean(fr)) and summ["n"] == 2
+    assert results["summary"]["bfail"]["seeds_ok"] == []
+    assert results["versions"]["numpy"] == np.__version__
+    assert results["config"]["seeds"] == [0, 1] and results["config"]["budget_level"] == "tiny"
+
+    # resume: finished cells are not rewritten, failed ones are retried, tables regenerated
+    done = {p.name: p.stat().st_mtime_ns for p in (env_dir / "cells").glob("b[gz]*_seed*.json")}
+    failed = (env_dir / "cells" / "bfail_seed0.json").stat().st_mtime_ns
+    table_before = (env_dir / "table.md").stat().st_mtime_ns
+    os.utime(env_dir / "cells" / "bfail_seed0.json", ns=(failed - 10**9, failed - 10**9))
+    _run(tmp_path)
+    assert "resuming: 4 finished cell(s) skipped" in capsys.readouterr().err
+    after = {p.name: p.stat().st_mtime_ns for p in (env_dir / "cells").glob("b[gz]*_seed*.json")}
+    assert after == done
+    assert (env_dir / "cells" / "bfail_seed0.json").stat().st_mtime_ns > failed - 10**9
+    assert (env_dir / "table.md").stat().st_mtime_ns >= table_before
+
+    # changed evaluation settings invalidate the finished cells
+    _run(tmp_path, "--n-eval", "50", methods="bgain", jobs="1")
+    after2 = json.loads((env_dir / "cells" / "bgain_seed0.json").read_text())
+    assert after2["roa"]["n"] == 50
+
+
+def test_table_equals_estimate_roa_of_saved_policy(tmp_path):
+    from ni4c_learn.roa import estimate_roa
+
+    env_dir = _run(tmp_path, "--n-eval", "120", methods="bgain", jobs="1")
+    rows = _read_csv(env_dir / "table.csv")
+    cfg = json.loads((env_dir / "config.json").read_text())
+    env = gym.make(ENV_ID)
+    for row in rows:
+        cell = json.loads((env_dir / "cells" / f"bgain_seed{row['seed']}.json").read_text())
+        model = get_method("bgain").load(cell["model_path"], env)
+        res = estimate_roa(env, model.policy, n=cfg["n_eval"], seed=cfg["eval_seed"],
+                           horizon=cfg["horizon"])
+        assert float(row["roa_fraction"]) == res.fraction
+        assert float(row["roa_ci_lo"]) == pytest.approx(res.ci95[0])
+        assert float(row["roa_inside_train"]) == pytest.approx(res.fraction_inside_train)
+        assert int(row["n_eval"]) == res.n == 120
+
+
+def test_usage_errors_exit_2(tmp_path):
+    for argv in (
+        ["--env", "NoSuchEnv-v0", "--method", "bzero", "--out", str(tmp_path)],
+        ["--env", ENV_ID, "--method", "nosuchmethod", "--out", str(tmp_path)],
+        ["--env-kwargs", "n=2", "--env", ENV_ID, "--method", "bzero", "--out", str(tmp_path)],
+        ["--env", ENV_ID, "--method", "bzero", "--seeds", "a,b", "--out", str(tmp_path)],
+        ["--env", "NLinkPendulum-v0", "--env-kwargs", "n", "--method", "bzero"],
+    ):
+        with pytest.raises(SystemExit) as exc:
+            bench.main(argv)
+        assert exc.value.code == 2, argv
+    assert not (tmp_path / ENV_ID).exists()
+
+
+def test_env_kwargs_follow_their_env():
+    args = bench.parse_args([
+        "--env", "NLinkPendulum-v0", "--env-kwargs", "n=3", "--env", "NLinkPendulum-v0",
+        "--method", "bzero,bgain", "--method", "bzero", "--quick", "--out", "unused",
+    ])
+    assert [e["kwargs"] for e in args.envs] == [{"n": 3}, {}]
+    assert [e["tag"] for e in args.envs] == ["NLinkPendulum-v0_n=3", "NLinkPendulum-v0"]
+    assert args.methods == ["bzero", "bgain"] and args.seeds == [0] and args.budget == "quick"
+    assert args.envs[0]["system"].state_dim == 6
+    # the paper's slice: the last link's (theta, omega)
+    assert bench.paper_slice("NLinkPendulum-v0", args.envs[0]["system"]) == (2, 5)
+    paper = bench.parse_args(["--env", ENV_ID, "--method", "bzero"])
+    assert paper.seeds == [0, 1, 2] and paper.n_eval == 10_000 and paper.grid == 101
+
+
+def test_wilson_interval():
+    lo, hi = bench.wilson(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    assert bench.wilson(0, 10)[0] == 0.0 and bench.wilson(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_real_methods_end_to_end(tmp_path):
+    """The real ni4c, ppo and lqr through the whole bench on the 2-link (tiny budget)."""
+    for name in ("ni4c", "ppo", "lqr"):
+        try:
+            get_method(name)
+        except ImportError as exc:  # pragma: no cover - a method not landed yet
+            pytest.skip(f"method {name} not importable: {exc}")
+    out = tmp_path / "res"
+    argv = ["--env", "NLinkPendulum-v0", "--env-kwargs", "n=2", "--method", "ni4c,ppo,lqr",
+            "--budget", "tiny", "--jobs", "2", "--out", str(out)]
+    assert bench.main(argv) == 0
+    env_dir = out / "NLinkPendulum-v0_n=2"
+    rows = _read_csv(env_dir / "table.csv")
+    assert sorted(r["method"] for r in rows) == ["lqr", "ni4c", "ppo"]
+    bad = {r["method"]: r["error"] for r in rows if r["status"] != "ok"}
+    assert not bad, bad
+    for r in rows:
+        assert 0.0 <= float(r["roa_fraction"]) <= 1.0
+        assert int(r["samples_used"]) > 0
+        assert int(r["n_eval"]) == 100
+    for name in ("table.md", "results.json", "roa_maps.png", "responses.png",
+                 "phase_portrait.png", "learning_curves.png"):
+        assert (env_dir / name).is_file(), name
+    assert any((out / "tb").rglob("events.out.tfevents*"))
+    # LQR on the 2-link is a known stabiliser near upright: it must hold the training region
+    lqr = next(r for r in rows if r["method"] == "lqr")
+    assert float(lqr["roa_inside_train"]) > 0.5
