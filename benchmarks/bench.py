@@ -876,7 +876,8 @@ def _log_tensorboard(rec: dict[str, Any], tb_dir: str) -> None:
 
 def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: Any) -> None:
     in_proc = [t for t in tasks if t["in_process"] or jobs == 1]
-    pooled = [t for t in tasks if t not in in_proc]
+    pooled = sorted((t for t in tasks if t not in in_proc),
+                    key=lambda t: -_budgets.cost_hint(t["method"]))
     for attempt in range(2):
         if not pooled:
             break

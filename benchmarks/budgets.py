@@ -24,7 +24,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-__all__ = ["LEVELS", "get_budget", "eval_budget", "tensorboard_arg", "quiet_args"]
+__all__ = ["LEVELS", "get_budget", "eval_budget", "tensorboard_arg", "quiet_args", "cost_hint"]
 
 LEVELS = ("paper", "quick", "tiny")
 
@@ -127,3 +127,12 @@ def tensorboard_arg(method: str) -> tuple[str, str] | None:
 def quiet_args(method: str) -> dict[str, dict[str, Any]]:
     """Keyword arguments (by part) that silence ``method``'s own progress output, if known."""
     return copy.deepcopy(_QUIET_ARGS.get(method.lower(), {}))
+
+
+# Rough relative cost of a cell, only to start the longest cells first (shorter makespan).
+_COST = {"ppo": 3.0, "ni4c": 2.0, "lqr": 1.0}
+
+
+def cost_hint(method: str) -> float:
+    """Relative expected wall time of a ``method`` cell (unknown methods: 1.5)."""
+    return _COST.get(method.lower(), 1.5)

@@ -102,7 +102,7 @@ def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tupl
     if not items:
         return None
     rows, cols = _grid_cols(len(items))
-    fig = Figure(figsize=(3.6 * cols, 3.3 * rows + 0.4))
+    fig = Figure(figsize=(3.6 * cols, 3.3 * rows + 0.4), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     ni, nj = _names(system, sl)
     for ax in axes.ravel()[len(items):]:
@@ -131,7 +131,7 @@ def plot_responses(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tup
         return None
     coords = list(sl) if sl is not None else [int(system.error_indices[0])]
     nrow = len(coords) + 1
-    fig = Figure(figsize=(7.0, 2.2 * nrow + 0.4))
+    fig = Figure(figsize=(7.0, 2.2 * nrow + 0.4), layout="constrained")
     axes = fig.subplots(nrow, 1, sharex=True, squeeze=False)[:, 0]
     for method, (_rec, arrays, seed) in items:
         t, xs, us = arrays["resp_t"], arrays["resp_x"], arrays["resp_u"]
@@ -163,7 +163,7 @@ def plot_phase_portrait(reps: dict[str, tuple[dict, dict, int]], system: Any, sl
         if not method:
             return None
     rec, arrays, seed = reps[method]
-    fig = Figure(figsize=(5.6, 4.8))
+    fig = Figure(figsize=(5.6, 4.8), layout="constrained")
     ax = fig.subplots()
     if "map_success" in arrays:
         ax.imshow(arrays["map_success"], origin="lower", extent=_extent(arrays), aspect="auto",
@@ -173,8 +173,7 @@ def plot_phase_portrait(reps: dict[str, tuple[dict, dict, int]], system: Any, sl
     uj = np.nan_to_num(arrays["field_uj"], nan=0.0, posinf=0.0, neginf=0.0)
     speed = np.hypot(ui, uj)
     if np.any(speed > 0):
-        ax.streamplot(gi, gj, ui, uj, color=np.log10(speed + 1e-12), cmap="viridis",
-                      density=1.2, linewidth=0.8, arrowsize=0.8)
+        ax.streamplot(gi, gj, ui, uj, color="0.15", density=1.2, linewidth=0.7, arrowsize=0.8)
     rect = _train_rect(system, sl)
     rect.set_edgecolor("k")
     ax.add_patch(rect)
@@ -196,7 +195,7 @@ def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]
     if not items:
         return None
     rows, cols = _grid_cols(len(items), 3)
-    fig = Figure(figsize=(4.4 * cols, 3.2 * rows + 0.4))
+    fig = Figure(figsize=(4.4 * cols, 3.2 * rows + 0.4), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.ravel()[len(items):]:
         ax.set_visible(False)
