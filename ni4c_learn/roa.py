@@ -1,0 +1,490 @@
+"""Batched region-of-attraction (ROA) estimator: one rule for every method, on the true plant.
+
+``estimate_roa(env, policy)`` simulates the closed loop ``dx/dt = f(x, policy(x))`` from many
+starts at once (one ``(B, nx)`` array, no per-trajectory loop, no per-trajectory ODE solver) and
+classifies each start as inside or outside the ROA of ``policy``.
+
+The rule (paper sec. IV-A, "Verification of the learned controller"; the original code's check):
+
+1. Every step the policy is queried on the current states; its action is clipped to the actuator
+   bound ``[u_low, u_high]`` and held over the step (zero-order hold).
+2. The state is advanced by one classical RK4 step of length ``system.dt`` (`ControlSystem.step`,
+   which also wraps the angle coordinates to [-pi, pi)).
+3. A start **fails** on the step its state leaves X (``system.in_bounds``; angle coordinates are
+   exempt) -- reason ``"left_X"`` -- or becomes NaN/inf -- ``"non_finite"`` -- or the policy returns
+   a NaN/inf action for it -- ``"non_finite_action"``. A failed start is frozen (its row is dropped
+   from the integrated batch, so the cost shrinks as starts fail).
+4. For the others a running average of the Lyapunov energy ``V(x) = e^T Q e``
+   (`ControlSystem.lyapunov`, error coordinates) is kept: ``Vbar <- s * Vbar + (1 - s) * V(x_k)``
+   after every step ``k``, with ``Vbar`` started at ``v_init`` (100) and ``s = smoothing`` (0.9).
+   A start **succeeds** if after ``round(horizon / dt)`` steps ``Vbar <= v_threshold`` (1e-3);
+   otherwise it fails with reason ``"not_converged"``.
+
+The fraction of successes is reported with its Wilson 95% interval, and split into starts
+inside / outside the system's ``train_region``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ni4c_envs.system import ControlSystem
+
+__all__ = ["ROAResult", "estimate_roa", "wilson_interval", "slice_grid", "get_system"]
+
+Policy = Callable[[np.ndarray], Any]
+
+FAIL_REASONS = ("", "left_X", "non_finite", "non_finite_action", "not_converged")
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for ``k`` successes out of ``n`` trials (default 95%).
+
+    Returns ``(nan, nan)`` when ``n == 0``.
+    """
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    center = (p + z2 / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n))
+    return (max(0.0, center - half), min(1.0, center + half))
+
+
+def get_system(env: Any) -> ControlSystem:
+    """The `ControlSystem` of a gym env (``env.unwrapped.system``) or the system itself."""
+    if isinstance(env, ControlSystem):
+        return env
+    system = getattr(getattr(env, "unwrapped", env), "system", None)
+    if not isinstance(system, ControlSystem):
+        raise ValueError(
+            "env must be a ControlSystem or a gym env whose env.unwrapped.system is one, "
+            f"got {type(env).__name__}"
+        )
+    return system
+
+
+def slice_grid(
+    system: ControlSystem,
+    slice: Sequence[int],
+    grid: int | Sequence[int] = 101,
+    region: str = "roa",
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Starts on a 2-D grid over coordinates ``slice = (i, j)`` of ``system.region(region)``.
+
+    The other coordinates sit at ``x_eq``. Points are ordered as ``np.meshgrid(..., indexing="ij")``
+    so ``success.reshape(shape)[a, b]`` is the point (``grid_i[a]``, ``grid_j[b]``).
+
+    Returns
+    -------
+    x0 : numpy.ndarray, shape (gi * gj, nx)
+    shape : tuple of int
+        ``(gi, gj)``.
+    """
+    if len(slice) != 2:
+        raise ValueError(f"slice must be a pair of coordinate indices (i, j), got {slice!r}")
+    i, j = (int(s) for s in slice)
+    nx = system.state_dim
+    if not (0 <= i < nx and 0 <= j < nx) or i == j:
+        raise ValueError(f"slice must be two different indices in [0, {nx}), got {slice!r}")
+    gi, gj = (int(grid), int(grid)) if np.ndim(grid) == 0 else (int(grid[0]), int(grid[1]))
+    if gi < 1 or gj < 1:
+        raise ValueError(f"grid must be >= 1 points per axis, got {grid!r}")
+    box = system.region(region)
+    ai = np.linspace(box[0, i], box[1, i], gi)
+    aj = np.linspace(box[0, j], box[1, j], gj)
+    mi, mj = np.meshgrid(ai, aj, indexing="ij")
+    x0 = np.repeat(system.x_eq[None, :], gi * gj, axis=0)
+    x0[:, i] = mi.ravel()
+    x0[:, j] = mj.ravel()
+    return x0, (gi, gj)
+
+
+@dataclass
+class ROAResult:
+    """Outcome of `estimate_roa`.
+
+    Attributes
+    ----------
+    fraction : float
+        Fraction of starts that succeed.
+    ci95 : tuple of float
+        Wilson 95% interval of ``fraction``.
+    success : numpy.ndarray of bool, shape (N,)
+    x0 : numpy.ndarray, shape (N, nx)
+        The starts.
+    fail_reason : numpy.ndarray of str, shape (N,)
+        ``""`` (success), ``"left_X"``, ``"non_finite"``, ``"non_finite_action"`` or
+        ``"not_converged"``.
+    steps_to_fail : numpy.ndarray of int, shape (N,)
+        Step on which a start failed mid-run (1-based: the state after step k left X; 0 means the
+        start itself was outside X or its first action was NaN); -1 if it never failed mid-run
+        (successes and ``"not_converged"``).
+    v_bar : numpy.ndarray, shape (N,)
+        Final running-average energy (``nan`` for starts that failed mid-run).
+    inside_train : numpy.ndarray of bool, shape (N,)
+        Start lies in ``train_region``.
+    fraction_inside_train, fraction_outside_train : float
+        Success fraction among starts inside / outside ``train_region`` (``nan`` if none).
+    ci95_inside_train, ci95_outside_train : tuple of float
+    n_inside_train, n_outside_train : int
+    n : int
+        Number of starts.
+    n_success : int
+    horizon : float
+        Simulated seconds (``n_steps * dt``).
+    n_steps : int
+    settings : dict
+        The arguments that define the rule (thresholds, seed, region, slice, dt, ...).
+    seconds : float
+        Wall time of the estimate.
+    grid_shape : tuple of int or None
+        ``(gi, gj)`` for a slice grid, else None.
+    """
+
+    fraction: float
+    ci95: tuple[float, float]
+    success: np.ndarray
+    x0: np.ndarray
+    fail_reason: np.ndarray
+    steps_to_fail: np.ndarray
+    v_bar: np.ndarray
+    inside_train: np.ndarray
+    fraction_inside_train: float
+    ci95_inside_train: tuple[float, float]
+    n_inside_train: int
+    fraction_outside_train: float
+    ci95_outside_train: tuple[float, float]
+    n_outside_train: int
+    n: int
+    n_success: int
+    horizon: float
+    n_steps: int
+    settings: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    grid_shape: tuple[int, int] | None = None
+
+    def fail_counts(self) -> dict[str, int]:
+        """Number of starts per outcome (``"success"`` for ``""``)."""
+        out = {}
+        for reason in FAIL_REASONS:
+            c = int(np.sum(self.fail_reason == reason))
+            if c:
+                out[reason or "success"] = c
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able summary (no per-start arrays; NaN becomes None)."""
+
+        def num(v: float) -> float | None:
+            return None if v is None or not math.isfinite(v) else float(v)
+
+        def ci(c: tuple[float, float]) -> list[float | None]:
+            return [num(c[0]), num(c[1])]
+
+        return {
+            "fraction": num(self.fraction),
+            "ci95": ci(self.ci95),
+            "n": int(self.n),
+            "n_success": int(self.n_success),
+            "fraction_inside_train": num(self.fraction_inside_train),
+            "ci95_inside_train": ci(self.ci95_inside_train),
+            "n_inside_train": int(self.n_inside_train),
+            "fraction_outside_train": num(self.fraction_outside_train),
+            "ci95_outside_train": ci(self.ci95_outside_train),
+            "n_outside_train": int(self.n_outside_train),
+            "fail_counts": self.fail_counts(),
+            "horizon": float(self.horizon),
+            "n_steps": int(self.n_steps),
+            "grid_shape": None if self.grid_shape is None else list(self.grid_shape),
+            "seconds": float(self.seconds),
+            "settings": _jsonable(self.settings),
+        }
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        return None if not math.isfinite(float(obj)) else float(obj)
+    return obj
+
+
+def _actions(policy: Policy, x: np.ndarray, nu: int) -> np.ndarray:
+    """Query the policy on a (B, nx) batch and validate its output as (B, nu) float64."""
+    u = policy(x)
+    if hasattr(u, "detach"):  # a torch tensor
+        u = u.detach().cpu().numpy()
+    u = np.asarray(u, dtype=np.float64)
+    b = x.shape[0]
+    if u.shape != (b, nu):
+        if nu == 1 and u.shape == (b,):
+            u = u[:, None]
+        else:
+            raise ValueError(
+                f"policy must return actions of shape ({b}, {nu}) for states of shape {x.shape}, "
+                f"got {u.shape}"
+            )
+    return u
+
+
+def estimate_roa(
+    env: Any,
+    policy: Policy,
+    n: int = 10_000,
+    seed: int = 0,
+    horizon: float = 20.0,
+    slice: Sequence[int] | None = None,
+    grid: int | Sequence[int] = 101,
+    v_threshold: float = 1e-3,
+    v_init: float = 100.0,
+    smoothing: float = 0.9,
+    region: str = "roa",
+    x0: Any = None,
+) -> ROAResult:
+    """Estimate the region of attraction of ``policy`` on the true plant, all starts at once.
+
+    Rule: batched RK4 with step ``system.dt`` (`ControlSystem.step`), the policy's action clipped
+    to ``[u_low, u_high]`` and held over each step, angles wrapped after each step. A start fails
+    the step its state leaves X (``"left_X"``) or becomes non-finite (``"non_finite"``), or when
+    the policy returns NaN/inf for it (``"non_finite_action"``); failed starts stop being
+    integrated. For the rest, ``Vbar <- smoothing * Vbar + (1 - smoothing) * V(x)`` after every
+    step (``Vbar`` starts at ``v_init``, ``V = system.lyapunov``, i.e. ``e^T Q e`` over the error
+    coordinates, so tracking tasks are judged on their error). A start succeeds if
+    ``Vbar <= v_threshold`` after ``round(horizon / dt)`` steps, else ``"not_converged"``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env or ControlSystem
+        The plant; a gym env is used only through ``env.unwrapped.system`` (the simulation calls
+        the true vector field directly and does not count black-box queries).
+    policy : callable
+        ``policy(x) -> u`` with ``x`` a float64 ``(B, nx)`` array (do not modify it) and ``u`` a
+        ``(B, nu)`` array (or ``(B,)`` when ``nu == 1``; torch tensors are accepted) in physical
+        units.
+    n : int
+        Number of uniform starts in ``system.region(region)`` (ignored with ``slice`` or ``x0``).
+    seed : int
+        Seed of the start sample (``numpy.random.default_rng(seed)``).
+    horizon : float
+        Simulated time in seconds.
+    slice : pair of int, optional
+        Use a 2-D grid over these two coordinates of the region instead (others at ``x_eq``).
+    grid : int or pair of int
+        Points per axis of the slice grid.
+    v_threshold, v_init, smoothing : float
+        The energy test (see above).
+    region : {"roa", "train", "X"}
+        Box the uniform sample or the slice grid covers.
+    x0 : array_like, shape (N, nx), optional
+        Explicit starts (angle coordinates are wrapped).
+
+    Returns
+    -------
+    ROAResult
+
+    Raises
+    ------
+    ValueError
+        Bad arguments, non-finite ``x0``, or a policy output of the wrong shape.
+    """
+    t_start = time.perf_counter()
+    system = get_system(env)
+    nx, nu = system.state_dim, system.action_dim
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon must be a positive number of seconds, got {horizon}")
+    if not 0.0 <= smoothing < 1.0:
+        raise ValueError(f"smoothing must lie in [0, 1), got {smoothing}")
+    if not (math.isfinite(v_threshold) and v_threshold > 0):
+        raise ValueError(f"v_threshold must be > 0, got {v_threshold}")
+    if not callable(policy):
+        raise ValueError("policy must be callable as policy(x: (B, nx)) -> (B, nu)")
+    system.region(region)  # validates the name
+
+    grid_shape = None
+    if x0 is not None:
+        if slice is not None:
+            raise ValueError("pass either x0 or slice, not both")
+        starts = np.array(x0, dtype=np.float64)
+        if starts.ndim == 1 and nx == 1:
+            starts = starts[:, None]
+        if starts.ndim != 2 or starts.shape[1] != nx or starts.shape[0] < 1:
+            raise ValueError(f"x0 must have shape (N, {nx}) with N >= 1, got {np.shape(x0)}")
+        if not np.isfinite(starts).all():
+            raise ValueError("x0 contains NaN or inf")
+        if system.angle_indices:
+            idx = list(system.angle_indices)
+            starts[:, idx] = (starts[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+        source = "x0"
+    elif slice is not None:
+        starts, grid_shape = slice_grid(system, slice, grid, region)
+        source = "slice"
+    else:
+        if int(n) < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        starts = system.sample(np.random.default_rng(seed), int(n), region)
+        source = "uniform"
+
+    N = starts.shape[0]
+    n_steps = max(1, int(round(horizon / system.dt)))
+    reason = np.zeros(N, dtype=np.int8)  # index into FAIL_REASONS
+    steps_to_fail = np.full(N, -1, dtype=np.int64)
+    v_bar_out = np.full(N, np.nan)
+
+    # Active set: rows still integrated, with their original indices.
+    inside0 = system.in_bounds(starts)
+    reason[~inside0] = 1
+    steps_to_fail[~inside0] = 0
+    idx = np.flatnonzero(inside0)
+    x = starts[idx].copy()
+    v_bar = np.full(idx.size, float(v_init))
+    s, one_minus_s = float(smoothing), 1.0 - float(smoothing)
+    u_low, u_high = system.u_low, system.u_high
+
+    in_x = _bounds_checker(system)
+    energy = _energy(system)
+    ones = np.ones(nx)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for k in range(1, n_steps + 1):
+            if idx.size == 0:
+                break
+            u = _actions(policy, x, nu)
+            if not np.isfinite(u @ np.ones(nu)).all():
+                bad_u = ~np.isfinite(u).all(axis=1)
+                reason[idx[bad_u]] = 3
+                steps_to_fail[idx[bad_u]] = k - 1
+                keep = ~bad_u
+                idx, x, v_bar, u = idx[keep], x[keep], v_bar[keep], u[keep]
+                if idx.size == 0:
+                    break
+            np.clip(u, u_low, u_high, out=u)
+            x = system.step(x, u)
+            ok = in_x(x)
+            maybe_inf = ~np.isfinite(x @ ones)  # cheap filter; exact test on flagged rows only
+            if maybe_inf.any():
+                rows = np.flatnonzero(maybe_inf)
+                nonfinite = rows[~np.isfinite(x[rows]).all(axis=1)]
+                ok[nonfinite] = False
+            else:
+                nonfinite = np.empty(0, dtype=np.int64)
+            if not ok.all():
+                failed = ~ok
+                reason[idx[failed]] = 1
+                reason[idx[nonfinite]] = 2
+                steps_to_fail[idx[failed]] = k
+                idx, x, v_bar = idx[ok], x[ok], v_bar[ok]
+            v_bar *= s
+            v_bar += one_minus_s * energy(x)
+
+    v_bar_out[idx] = v_bar
+    converged = v_bar <= v_threshold
+    reason[idx[~converged]] = 4
+    success = reason == 0
+
+    inside_train = _in_box(starts, system.train_region, system.angle_indices)
+    k_all = int(success.sum())
+    k_in, n_in = int(success[inside_train].sum()), int(inside_train.sum())
+    k_out, n_out = k_all - k_in, N - n_in
+    settings = {
+        "source": source,
+        "seed": int(seed) if source == "uniform" else None,
+        "region": region,
+        "slice": None if slice is None else [int(v) for v in slice],
+        "dt": system.dt,
+        "v_threshold": float(v_threshold),
+        "v_init": float(v_init),
+        "smoothing": float(smoothing),
+        "integrator": "rk4",
+        "system": system.name,
+    }
+    return ROAResult(
+        fraction=k_all / N,
+        ci95=wilson_interval(k_all, N),
+        success=success,
+        x0=starts,
+        fail_reason=np.array(FAIL_REASONS, dtype=object)[reason].astype(str),
+        steps_to_fail=steps_to_fail,
+        v_bar=v_bar_out,
+        inside_train=inside_train,
+        fraction_inside_train=k_in / n_in if n_in else math.nan,
+        ci95_inside_train=wilson_interval(k_in, n_in),
+        n_inside_train=n_in,
+        fraction_outside_train=k_out / n_out if n_out else math.nan,
+        ci95_outside_train=wilson_interval(k_out, n_out),
+        n_outside_train=n_out,
+        n=N,
+        n_success=k_all,
+        horizon=n_steps * system.dt,
+        n_steps=n_steps,
+        settings=settings,
+        seconds=time.perf_counter() - t_start,
+        grid_shape=grid_shape,
+    )
+
+
+def _bounds_checker(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
+    """A fast ``x in X`` test on finite values: per bounded column, angle columns exempt.
+
+    Same verdict as ``system.in_bounds`` for finite rows (NaN rows also fail; infinities are
+    caught separately by the caller).
+    """
+    low, high = system.state_bounds
+    cols = [
+        (j, low[j], high[j])
+        for j in range(system.state_dim)
+        if j not in system.angle_indices and (np.isfinite(low[j]) or np.isfinite(high[j]))
+    ]
+
+    def check(x: np.ndarray) -> np.ndarray:
+        ok = np.ones(x.shape[0], dtype=bool)
+        for j, lo, hi in cols:
+            col = x[:, j]
+            ok &= col >= lo
+            ok &= col <= hi
+        return ok
+
+    return check
+
+
+def _energy(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
+    """``system.lyapunov`` for wrapped states, with the copies skipped where they are no-ops."""
+    err = list(system.error_indices)
+    ang = set(system.angle_indices) & set(err)
+    if any(system.x_eq[i] != 0.0 for i in ang):
+        return system.lyapunov  # angle errors need re-wrapping
+    full = err == list(range(system.state_dim))
+    x_eq = system.x_eq[err]
+    Q = system.Q
+    shift = bool(np.any(x_eq != 0.0))
+    diag = np.diag(Q).copy() if np.allclose(Q, np.diag(np.diag(Q))) else None
+
+    def energy(x: np.ndarray) -> np.ndarray:
+        e = x if full else x[:, err]
+        if shift:
+            e = e - x_eq
+        if diag is not None:
+            return (e * e) @ diag
+        return np.einsum("ij,ij->i", e @ Q, e)
+
+    return energy
+
+
+def _in_box(x: np.ndarray, box: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
+    """Boolean (N,): ``x`` inside ``box`` (closed)."""
+    del angle_indices  # boxes are already clipped to [-pi, pi] in angle coordinates
+    return ((x >= box[0]) & (x <= box[1])).all(axis=1)
