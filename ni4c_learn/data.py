@@ -1,0 +1,242 @@
+"""NI4C datasets from the black-box API (paper sec. III-A, IV-A), with npz + JSON storage.
+
+Two sources:
+
+* ``"derivatives"`` (the paper): states x uniform in the sampling box and inputs u uniform in the
+  action box; the black box is queried for ``f(x, u)`` (``env.unwrapped.f``) and ``f(x, 0)``
+  (`ZeroInputQuery.f0`). Two queries per sample.
+* ``"transitions"``: derivatives are never queried. From each x the plant is reset to x and
+  stepped twice with u held (and twice with u = 0); the derivative is estimated by the one-sided
+  second-order difference ``f̂ = (−3x₀ + 4x₁ − x₂) / (2 dt)`` (angle differences wrapped). For an
+  RK4-integrated (or real, smooth) plant its error is ``O(dt²)``: ``f̂ − f = −(dt²/3) d³x/dt³ + …``.
+  With observation noise σ on the next states the noise in ``f̂`` has std ``σ·√17/(2 dt)``.
+  Steps go through a `ControlVectorEnv` of the same system (``env.reset(options={"state": X})``
+  and ``env.step(U)`` for all samples at once); samples whose trajectory leaves X are dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Dataset", "collect", "sample_states", "atomic_write_bytes", "atomic_write_json"]
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """JSON-dump ``obj`` to ``path`` atomically."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+@dataclass
+class Dataset:
+    """Samples ``x`` (N, nx), ``u`` (N, nu), ``fu = f(x, u)`` and ``f0 = f(x, 0)`` (N, nx).
+
+    ``meta`` holds JSON-able metadata (env id, kwargs, seed, region, counts, source).
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    fu: np.ndarray
+    f0: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.x)
+        for name in ("u", "fu", "f0"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"dataset arrays differ in length: x {n}, {name} {len(getattr(self, name))}")
+        if self.fu.shape != self.x.shape or self.f0.shape != self.x.shape:
+            raise ValueError("fu and f0 must have the shape of x")
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def subset(self, idx: np.ndarray) -> Dataset:
+        return Dataset(self.x[idx], self.u[idx], self.fu[idx], self.f0[idx], dict(self.meta))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save as ``path`` (``.npz``, arrays) + ``path`` with ``.json`` suffix (metadata); atomic."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, x=self.x, u=self.u, fu=self.fu, f0=self.f0)
+        atomic_write_bytes(path, buf.getvalue())
+        atomic_write_json(path.with_suffix(".json"), {**self.meta, "n": len(self)})
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Dataset:
+        """Load a dataset written by `save`; a corrupt or incomplete file raises ValueError."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: np.asarray(z[k], dtype=np.float64) for k in ("x", "u", "fu", "f0")}
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # zipfile / KeyError / ValueError
+            raise ValueError(f"{path}: not a valid NI4C dataset ({exc})") from exc
+        meta_path = path.with_suffix(".json")
+        meta = {}
+        if meta_path.exists():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{meta_path}: corrupt dataset metadata ({exc})") from exc
+        return cls(meta=meta, **arrays)
+
+
+def _shrunk_box(system, region: str, scale: float) -> np.ndarray:
+    box = system.region(region).copy()
+    lo = system.x_eq + scale * (box[0] - system.x_eq)
+    hi = system.x_eq + scale * (box[1] - system.x_eq)
+    return np.stack([np.minimum(lo, hi), np.maximum(lo, hi)])
+
+
+def sample_states(
+    system, rng: np.random.Generator, n: int, region: str = "train",
+    near_eq_fraction: float = 0.0, near_eq_scale: float = 0.1,
+) -> np.ndarray:
+    """``n`` states uniform in the region, a fraction of them from the box shrunk around x_eq.
+
+    Coordinates outside ``error_indices`` (exogenous, e.g. a reference phase) keep the full range.
+    """
+    n_near = int(round(near_eq_fraction * n))
+    x = system.sample(rng, n - n_near, region)
+    if n_near:
+        box = _shrunk_box(system, region, near_eq_scale)
+        full = system.region(region)
+        exo = [i for i in range(system.state_dim) if i not in set(system.error_indices)]
+        box[:, exo] = full[:, exo]
+        x = np.concatenate([x, rng.uniform(box[0], box[1], size=(n_near, system.state_dim))])
+        x = x[rng.permutation(n)]
+    return x
+
+
+def _wrap_diff(d: np.ndarray, angle_indices) -> np.ndarray:
+    if angle_indices:
+        idx = list(angle_indices)
+        d[:, idx] = (d[:, idx] + np.pi) % (2 * np.pi) - np.pi
+    return d
+
+
+def _transition_derivatives(env, x: np.ndarray, u: np.ndarray, rng, obs_noise: float):
+    """Estimate f(x, u) from two held-input steps; returns (f_hat, ok mask, env steps used)."""
+    from ni4c_envs.env import ControlVectorEnv
+
+    system = env.unwrapped.system
+    n = len(x)
+    venv = ControlVectorEnv(system, num_envs=n, max_episode_steps=10**9)
+    _, info = venv.reset(seed=int(rng.integers(2**31)), options={"state": x})
+    x0 = info["state"]
+    states, ok = [x0], np.ones(n, dtype=bool)
+    for _ in range(2):
+        _, _, term, trunc, info = venv.step(u)
+        ok &= ~(term | trunc)
+        states.append(info["state"].copy())
+    venv.close()
+    box = system.region("train")
+    noise_scale = obs_noise * 0.5 * (box[1] - box[0])
+    x1, x2 = (s + noise_scale * rng.standard_normal(s.shape) for s in states[1:])
+    ai = system.angle_indices
+    d1 = _wrap_diff(x1 - x0, ai)
+    d2 = _wrap_diff(x2 - x0, ai)
+    f_hat = (4.0 * d1 - d2) / (2.0 * system.dt)
+    ok &= np.isfinite(f_hat).all(axis=1)
+    return f_hat, ok, 2 * n
+
+
+def collect(
+    env, n: int, seed: int = 0, source: str = "derivatives", region: str = "train",
+    near_eq_fraction: float = 0.0, near_eq_scale: float = 0.1, obs_noise: float = 0.0,
+    x: np.ndarray | None = None, u: np.ndarray | None = None, meta: dict | None = None,
+) -> Dataset:
+    """Collect ``n`` samples from the black-box plant ``env``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An ni4c env (``env.unwrapped.system`` and ``env.unwrapped.f``).
+    n : int
+        Number of samples (>= 1).
+    seed : int
+        Seed of the state/input sampling (and transition noise).
+    source : {"derivatives", "transitions"}
+        See the module docstring.
+    region : str
+        Sampling box name of the system ("train", "roa", "X").
+    near_eq_fraction, near_eq_scale : float
+        Fraction of states drawn from the box shrunk around x_eq (see `sample_states`).
+    obs_noise : float
+        Relative observation noise for ``source="transitions"``.
+    x, u : array, optional
+        Use these states / inputs instead of sampling (Algorithm 2).
+
+    Returns
+    -------
+    Dataset
+        With ``meta["queries"]`` (black-box f evaluations) or ``meta["env_steps"]``.
+    """
+    from ni4c_envs.wrappers import ZeroInputQuery
+
+    if int(n) < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    base = env.unwrapped
+    if not hasattr(base, "system") or not hasattr(base, "f"):
+        raise ValueError("env must be an ni4c ControlEnv (env.unwrapped.system and .f)")
+    system = base.system
+    rng = np.random.default_rng(seed)
+    if x is None:
+        x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale)
+    if u is None:
+        u = rng.uniform(system.u_low, system.u_high, size=(len(x), system.action_dim))
+    x = np.asarray(x, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    info: dict[str, Any] = {
+        "source": source, "seed": int(seed), "region": region,
+        "near_eq_fraction": near_eq_fraction, "near_eq_scale": near_eq_scale,
+    }
+    if source == "derivatives":
+        q0 = base.query_count
+        fu = base.f(x, u)
+        f0 = ZeroInputQuery(env).f0(x)
+        info["queries"] = int(base.query_count - q0)
+        info["env_steps"] = 0
+    elif source == "transitions":
+        fu, ok_u, steps_u = _transition_derivatives(env, x, u, rng, obs_noise)
+        f0, ok_0, steps_0 = _transition_derivatives(env, x, np.zeros_like(u), rng, obs_noise)
+        ok = ok_u & ok_0
+        x, u, fu, f0 = x[ok], u[ok], fu[ok], f0[ok]
+        info.update(queries=0, env_steps=int(steps_u + steps_0), dropped=int((~ok).sum()),
+                    obs_noise=obs_noise)
+        if len(x) == 0:
+            raise ValueError("every transition sample left X; use a smaller sampling region")
+    else:
+        raise ValueError(f"source must be 'derivatives' or 'transitions', got {source!r}")
+    info.update(meta or {})
+    return Dataset(x, u, np.asarray(fu, dtype=np.float64), np.asarray(f0, dtype=np.float64), info)

@@ -1,0 +1,243 @@
+"""Networks of NI4C (paper sec. III): MLP, input-effect net, NN_P, stable hypothesis, bounded policy.
+
+All networks take *physical* states and inputs and normalise internally with constants stored as
+buffers, so a saved state dict is self-contained. Coordinates:
+
+* ``x`` (B, nx): the whole state. NN_P and the policy see all of it (normalised to [-1, 1] over the
+  training box).
+* ``e`` (B, ne): error coordinates ``(x - x_eq)[error_indices]`` with angles wrapped. V, Q, the
+  stable hypothesis and the stage-2 loss act on them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = [
+    "MLP",
+    "InputEffectNet",
+    "PNet",
+    "StableHypothesis",
+    "BoundedPolicy",
+    "ErrorMap",
+]
+
+
+class MLP(nn.Module):
+    """ReLU multilayer perceptron (paper: 3 hidden layers of 64).
+
+    Parameters
+    ----------
+    n_in, n_out : int
+        Input and output widths.
+    hidden : int
+        Width of every hidden layer.
+    depth : int
+        Number of hidden layers (>= 1).
+    dropout : float
+        Dropout probability after every hidden ReLU (0 disables; used for MC dropout).
+    """
+
+    def __init__(self, n_in: int, n_out: int, hidden: int = 64, depth: int = 3, dropout: float = 0.0):
+        super().__init__()
+        if depth < 1 or hidden < 1:
+            raise ValueError(f"depth and hidden must be >= 1, got {depth} and {hidden}")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+        widths = [n_in] + [hidden] * depth
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.out = nn.Linear(hidden, n_out)
+        self.dropout = float(dropout)
+
+    def forward(self, x: torch.Tensor, masks: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """Forward pass.
+
+        ``masks`` (optional): one tensor per hidden layer, broadcastable to that layer's output,
+        already scaled by ``1 / (1 - p)``; used instead of random dropout (fixed MC samples).
+        """
+        for k, layer in enumerate(self.hidden):
+            x = torch.relu(layer(x))
+            if masks is not None:
+                x = x * masks[k]
+            elif self.dropout > 0.0 and self.training:
+                x = nn.functional.dropout(x, self.dropout, True)
+        return self.out(x)
+
+    def sample_masks(self, n: int, generator: torch.Generator | None = None) -> list[torch.Tensor]:
+        """``n`` fixed dropout masks per hidden layer, shape (n, 1, hidden), scaled by 1/(1-p)."""
+        keep = 1.0 - self.dropout
+        masks = []
+        for layer in self.hidden:
+            m = torch.rand(n, 1, layer.out_features, generator=generator) < keep
+            masks.append(m.to(torch.float32) / keep)
+        return masks
+
+
+class ErrorMap(nn.Module):
+    """Maps states to normalised states and to error coordinates (buffers only, no weights).
+
+    Parameters
+    ----------
+    x_eq : (nx,) tensor
+    x_center, x_scale : (nx,) tensors
+        Normalisation ``(x - center) / scale`` (the training box mapped to [-1, 1]).
+    error_indices : sequence of int
+    angle_indices : sequence of int
+        State coordinates that are angles; their errors are wrapped to [-pi, pi).
+    """
+
+    def __init__(self, x_eq, x_center, x_scale, error_indices, angle_indices):
+        super().__init__()
+        self.register_buffer("x_eq", torch.as_tensor(x_eq, dtype=torch.float32))
+        self.register_buffer("x_center", torch.as_tensor(x_center, dtype=torch.float32))
+        self.register_buffer("x_scale", torch.as_tensor(x_scale, dtype=torch.float32))
+        self.register_buffer("err_idx", torch.as_tensor(list(error_indices), dtype=torch.long))
+        ang = [k for k, i in enumerate(error_indices) if i in set(angle_indices)]
+        self.register_buffer("err_ang", torch.as_tensor(ang, dtype=torch.long))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.x_center) / self.x_scale
+
+    def error(self, x: torch.Tensor) -> torch.Tensor:
+        e = (x - self.x_eq).index_select(-1, self.err_idx)
+        if self.err_ang.numel():
+            ea = e.index_select(-1, self.err_ang)
+            ea = torch.remainder(ea + math.pi, 2.0 * math.pi) - math.pi
+            e = e.index_copy(-1, self.err_ang, ea)
+        return e
+
+
+class InputEffectNet(nn.Module):
+    """``ĝ(x, u) = s ⊙ (h(x̃, ũ) − h(x̃, 0̃))``: the learned input effect, ``ĝ(x, 0) = 0`` exactly.
+
+    ``x̃``, ``ũ`` are the normalised state and input (``0̃`` the normalised zero input) and ``s`` a
+    per-row output scale. Rows where ``u == 0`` are set to exactly zero as well, so the property
+    does not depend on floating-point reproducibility of the two forward passes.
+
+    Parameters
+    ----------
+    emap : ErrorMap
+        Shared state normalisation.
+    nu, nx : int
+    u_center, u_scale : (nu,) tensors
+        Input normalisation (the action box mapped to [-1, 1]).
+    out_scale : (nx,) tensor
+        Output scale ``s`` (per-row spread of ``f(x, u) − f(x, 0)`` in the data, floored).
+    hidden, depth, dropout : see `MLP`.
+    """
+
+    def __init__(self, emap, nx, nu, u_center, u_scale, out_scale, hidden=64, depth=3, dropout=0.0):
+        super().__init__()
+        self.emap = emap
+        self.register_buffer("u_center", torch.as_tensor(u_center, dtype=torch.float32))
+        self.register_buffer("u_scale", torch.as_tensor(u_scale, dtype=torch.float32))
+        self.register_buffer("out_scale", torch.as_tensor(out_scale, dtype=torch.float32))
+        self.h = MLP(nx + nu, nx, hidden, depth, dropout)
+
+    def normalised(self, x: torch.Tensor, u: torch.Tensor, masks=None) -> torch.Tensor:
+        """``ĝ / s``: the input effect in normalised output units."""
+        xn = self.emap.normalise(x)
+        un = (u - self.u_center) / self.u_scale
+        u0 = (-self.u_center / self.u_scale).expand_as(un)
+        both = torch.cat([torch.cat([xn, un], -1), torch.cat([xn, u0], -1)], 0)
+        if masks is not None:
+            masks = [torch.cat([m, m], 0) if m.shape[0] == x.shape[0] else m for m in masks]
+        out = self.h(both, masks)
+        b = x.shape[0]
+        diff = out[:b] - out[b:]
+        zero_u = (u == 0).all(-1, keepdim=True)
+        return torch.where(zero_u, torch.zeros_like(diff), diff)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.normalised(x, u) * self.out_scale
+
+
+class PNet(nn.Module):
+    """NN_P: ``P(x) = A(x)ᵀA(x) + B(x) − B(x)ᵀ`` with A (l × ne), B (ne × ne) from one MLP of x̃."""
+
+    def __init__(self, emap, nx, ne, rank=None, hidden=64, depth=3, dropout=0.0):
+        super().__init__()
+        self.emap = emap
+        self.ne = int(ne)
+        self.rank = int(rank or ne)
+        self.mlp = MLP(nx, self.rank * self.ne + self.ne * self.ne, hidden, depth, dropout)
+
+    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+        out = self.mlp(self.emap.normalise(x), masks)
+        lead = out.shape[:-1]
+        a = out[..., : self.rank * self.ne].reshape(*lead, self.rank, self.ne)
+        b = out[..., self.rank * self.ne :].reshape(*lead, self.ne, self.ne)
+        return a.transpose(-1, -2) @ a + b - b.transpose(-1, -2)
+
+
+class StableHypothesis(nn.Module):
+    """Theorem 1: ``f_s = −P∇V − ReLU(−W + αV) / (‖∇V‖² + ε) ∇V`` over error coordinates.
+
+    ``V = eᵀQe``, ``∇V = 2Qe``, ``W = ∇Vᵀ P ∇V``. With ``ε > 0`` the decay is
+    ``∇Vᵀ f_s ≤ −αV · ‖∇V‖² / (‖∇V‖² + ε)``; since ``‖∇V‖² ≥ 4 λ_min(Q) V`` the bound is
+    ``≤ −αV + αεV/(‖∇V‖² + ε)``, i.e. exact ``−αV`` up to a relative ``ε/‖∇V‖²`` that only matters
+    within ``‖∇V‖² ~ ε`` of the origin (ε = 1e-9 default). ``eps_mode="scaled"`` removes even that:
+    the correction is computed as ``ReLU(·)/‖∇V‖²`` with ``‖∇V‖²`` clamped below at ε, which is the
+    exact Theorem 1 expression wherever ``‖∇V‖² ≥ ε``.
+    """
+
+    def __init__(self, pnet: PNet, Q, alpha: float, eps: float = 1e-9):
+        super().__init__()
+        self.pnet = pnet
+        self.emap = pnet.emap
+        self.register_buffer("Q", torch.as_tensor(Q, dtype=torch.float32))
+        self.alpha = float(alpha)
+        self.eps = float(eps)
+
+    def lyapunov(self, e: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("...i,ij,...j->...", e, self.Q, e)
+
+    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+        e = self.emap.error(x)
+        grad = 2.0 * e @ self.Q  # Q symmetric
+        v = (e * (e @ self.Q)).sum(-1, keepdim=True)
+        p = self.pnet(x, masks)
+        pg = (p @ grad.unsqueeze(-1)).squeeze(-1)
+        w = (grad * pg).sum(-1, keepdim=True)
+        g2 = (grad * grad).sum(-1, keepdim=True).clamp_min(self.eps)
+        return -pg - torch.relu(self.alpha * v - w) / g2 * grad
+
+
+class BoundedPolicy(nn.Module):
+    """``π(x) = u_eq + (u_high − u_low) ⊙ (σ(z(x) + b) − σ(b))``, ``z(x) = m(x̃) − m(x̃_eq)``.
+
+    σ is the logistic function (a shifted tanh, ``σ(y) = (1 + tanh(y/2))/2``) and
+    ``b = logit((u_eq − u_low)/(u_high − u_low))``. So π is smooth, its range is exactly the open box
+    (u_low, u_high) — asymmetric bounds and ``u_eq`` off-centre included — and ``π(x_eq) = u_eq``
+    (``z`` is set to exactly 0 where ``x == x_eq``).
+    """
+
+    def __init__(self, emap, nx, nu, u_low, u_high, u_eq, hidden=64, depth=3, dropout=0.0):
+        super().__init__()
+        self.emap = emap
+        u_low = torch.as_tensor(u_low, dtype=torch.float64)
+        u_high = torch.as_tensor(u_high, dtype=torch.float64)
+        u_eq = torch.as_tensor(u_eq, dtype=torch.float64)
+        span = u_high - u_low
+        r = ((u_eq - u_low) / span).clamp(1e-6, 1 - 1e-6)
+        self.register_buffer("u_eq", u_eq.float())
+        self.register_buffer("span", span.float())
+        self.register_buffer("bias", torch.log(r / (1 - r)).float())
+        self.register_buffer("sig_b", torch.sigmoid(torch.log(r / (1 - r))).float())
+        self.m = MLP(nx, nu, hidden, depth, dropout)
+
+    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+        xn = self.emap.normalise(x)
+        xn_eq = self.emap.normalise(self.emap.x_eq).expand(*x.shape[:-1], -1)
+        if masks is not None:
+            z = self.m(xn, masks) - self.m(xn_eq, masks)
+        else:
+            b = x.shape[0] if x.dim() > 1 else 1
+            out = self.m(torch.cat([xn.reshape(-1, xn.shape[-1]), xn_eq.reshape(-1, xn.shape[-1])]))
+            z = (out[:b] - out[b:]).reshape(*x.shape[:-1], -1)
+        at_eq = (x == self.emap.x_eq).all(-1, keepdim=True)
+        z = torch.where(at_eq, torch.zeros_like(z), z)
+        return self.u_eq + self.span * (torch.sigmoid(z + self.bias) - self.sig_b)

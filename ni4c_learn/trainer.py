@@ -1,0 +1,756 @@
+"""The NI4C learner: Algorithm 1 (two-stage training), Algorithm 2 (iterative), MC dropout.
+
+Only ``env.unwrapped.system`` facts (dims, boxes, bounds, x_eq, u_eq, Q, alpha, dt, error and angle
+indices) and black-box queries (``env.unwrapped.f``, `ZeroInputQuery.f0`, ``env.step``) are used.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ni4c_learn.config import NI4CConfig
+from ni4c_learn.data import Dataset, atomic_write_bytes, atomic_write_json, collect, sample_states
+from ni4c_learn.nets import BoundedPolicy, ErrorMap, InputEffectNet, PNet, StableHypothesis
+
+__all__ = ["NI4C", "NI4CModel", "TrainingDivergedError", "simulate_closed_loop",
+           "simple_roa", "failure_probability", "closed_loop_jacobian"]
+
+MODEL_FILE = "model.pt"
+CONFIG_FILE = "config.json"
+FORMAT_VERSION = 1
+
+
+class TrainingDivergedError(RuntimeError):
+    """A training loss became NaN or infinite (the message names the stage and epoch)."""
+
+
+# ---------------------------------------------------------------------------------- model
+class NI4CModel(nn.Module):
+    """The three NI4C networks plus all normalisation constants (buffers).
+
+    Parameters
+    ----------
+    system : ControlSystem
+        Plant description (facts only).
+    cfg : NI4CConfig
+    scales : dict of arrays, optional
+        ``g_scale`` (nx,), ``res_scale`` (ne,), ``v_mean`` () from the data; unit defaults.
+    """
+
+    def __init__(self, system, cfg: NI4CConfig, scales: dict[str, Any] | None = None):
+        super().__init__()
+        nx, nu = system.state_dim, system.action_dim
+        ne = len(system.error_indices)
+        box = system.region(cfg.region)
+        center = 0.5 * (box[0] + box[1])
+        half = 0.5 * (box[1] - box[0])
+        half = np.where(half > 0, half, 1.0)
+        self.emap = ErrorMap(system.x_eq, center, half, system.error_indices, system.angle_indices)
+        uc = 0.5 * (system.u_low + system.u_high)
+        us = 0.5 * (system.u_high - system.u_low)
+        scales = scales or {}
+        g_scale = scales.get("g_scale", np.ones(nx))
+        kw = dict(hidden=cfg.hidden, depth=cfg.depth, dropout=cfg.dropout)
+        self.g = InputEffectNet(self.emap, nx, nu, uc, us, g_scale, **kw)
+        self.p = PNet(self.emap, nx, ne, cfg.p_rank, **kw)
+        Q = system.Q if cfg.Q is None else np.asarray(cfg.Q, dtype=np.float64)
+        if Q.ndim == 1:
+            Q = np.diag(Q)
+        if Q.shape != (ne, ne) or not np.allclose(Q, Q.T) or np.linalg.eigvalsh(Q).min() <= 0:
+            raise ValueError(f"Q must be a symmetric positive-definite ({ne}, {ne}) matrix")
+        alpha = system.alpha if cfg.alpha is None else float(cfg.alpha)
+        if not alpha > 0:
+            raise ValueError(f"alpha must be > 0, got {alpha}")
+        self.fs = StableHypothesis(self.p, Q, alpha, cfg.eps)
+        self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw)
+        self.register_buffer(
+            "res_scale", torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
+        )
+        self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
+
+    def closed_loop_residual(self, x: torch.Tensor, f0e: torch.Tensor) -> torch.Tensor:
+        """Eq. 11 residual ``f(x,0) + ĝ(x, π(x)) − f_s(x)`` on error rows, divided by res_scale."""
+        u = self.pi(x)
+        g = self.g(x, u).index_select(-1, self.emap.err_idx)
+        return (f0e + g - self.fs(x)) / self.res_scale
+
+
+def _row_scale(*arrays: np.ndarray, floor: float) -> np.ndarray:
+    s = np.max(np.stack([a.std(axis=0) for a in arrays]), axis=0)
+    top = s.max() if s.size and np.isfinite(s).all() and s.max() > 0 else 1.0
+    return np.maximum(s, floor * top)
+
+
+def compute_scales(system, data: Dataset, cfg: NI4CConfig) -> dict[str, Any]:
+    """Per-row output scales and the mean V of the data (see `NI4CConfig.scale_floor`)."""
+    g = data.fu - data.f0
+    err = list(system.error_indices)
+    g_scale = _row_scale(g, floor=cfg.scale_floor)
+    if cfg.normalise_residual:
+        res_scale = _row_scale(data.f0[:, err], g[:, err], floor=cfg.scale_floor)
+    else:
+        res_scale = np.ones(len(err))
+    Q = system.Q if cfg.Q is None else np.asarray(cfg.Q, dtype=np.float64)
+    if np.ndim(Q) == 1:
+        Q = np.diag(Q)
+    e = system.error(data.x)
+    v_mean = float(np.einsum("bi,ij,bj->b", e, Q, e).mean())
+    return {"g_scale": g_scale, "res_scale": res_scale, "v_mean": max(v_mean, 1e-12)}
+
+
+# ---------------------------------------------------------------------------------- simulation
+def _env_system(env):
+    base = getattr(env, "unwrapped", env)
+    if not hasattr(base, "system") or not hasattr(base, "f"):
+        raise ValueError("env must be an ni4c ControlEnv (env.unwrapped.system and env.unwrapped.f)")
+    return base, base.system
+
+
+def simulate_closed_loop(
+    env, policy: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, horizon: float = 20.0,
+    v_threshold: float = 1e-3,
+) -> dict[str, np.ndarray]:
+    """Simulate ``x' = f(x, π(x))`` from the starts ``x0`` through the black-box ``env.unwrapped.f``.
+
+    RK4 with the input held over each ``dt`` (as the env steps), angles wrapped, the input clipped
+    to the bound. NI4C's rule (paper sec. IV-A): a start fails as soon as the state leaves X; it
+    succeeds if the running average ``V̄ ← 0.9 V̄ + 0.1 V`` (started at 100) ends ≤ ``v_threshold``.
+
+    Returns
+    -------
+    dict
+        ``success`` (N,) bool, ``left`` (N,) bool, ``vbar`` (N,), ``x_final`` (N, nx).
+    """
+    base, system = _env_system(env)
+    x = np.array(x0, dtype=np.float64, ndmin=2)
+    n = len(x)
+    alive = np.ones(n, dtype=bool)
+    vbar = np.full(n, 100.0)
+    dt = system.dt
+    ai = list(system.angle_indices)
+    for _ in range(int(round(horizon / dt))):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        xa = x[idx]
+        u = system.clip_action(np.asarray(policy(xa), dtype=np.float64).reshape(len(idx), -1))
+        with np.errstate(all="ignore"):
+            k1 = base.f(xa, u)
+            k2 = base.f(xa + 0.5 * dt * k1, u) if np.isfinite(k1).all() else k1
+            k3 = base.f(xa + 0.5 * dt * k2, u) if np.isfinite(k2).all() else k2
+            k4 = base.f(xa + dt * k3, u) if np.isfinite(k3).all() else k3
+            xn = xa + dt / 6.0 * (k1 + 2 * (k2 + k3) + k4)
+        if ai:
+            xn[:, ai] = (xn[:, ai] + np.pi) % (2 * np.pi) - np.pi
+        ok = system.in_bounds(xn)
+        x[idx] = xn
+        alive[idx[~ok]] = False
+        vbar[idx[ok]] = 0.9 * vbar[idx[ok]] + 0.1 * system.lyapunov(xn[ok])
+    success = alive & (vbar <= v_threshold)
+    return {"success": success, "left": ~alive, "vbar": vbar, "x_final": x}
+
+
+class SimpleROA:
+    """Result of `simple_roa` (subset of the shared estimator's result: fraction, success, x0)."""
+
+    def __init__(self, x0: np.ndarray, success: np.ndarray):
+        self.x0, self.success = x0, success
+        self.fraction = float(success.mean()) if len(success) else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"fraction": self.fraction, "n": int(len(self.success))}
+
+
+def simple_roa(env, policy, n: int = 1000, seed: int = 0, horizon: float = 20.0,
+               region: str = "roa", **_: Any) -> SimpleROA:
+    """A minimal ROA estimate: ``n`` uniform starts in ``region``, NI4C's rule (see
+    `simulate_closed_loop`). The shared estimator is `ni4c_learn.roa.estimate_roa`."""
+    _, system = _env_system(env)
+    x0 = system.sample(np.random.default_rng(seed), int(n), region)
+    return SimpleROA(x0, simulate_closed_loop(env, policy, x0, horizon)["success"])
+
+
+def _default_roa_fn():
+    try:
+        from ni4c_learn.roa import estimate_roa
+    except ImportError:  # pragma: no cover - roa.py is written in parallel
+        warnings.warn("ni4c_learn.roa not available; using ni4c_learn.trainer.simple_roa",
+                      stacklevel=3)
+        return simple_roa
+    return estimate_roa
+
+
+def closed_loop_jacobian(env, policy, x: np.ndarray | None = None, h: float = 1e-5) -> np.ndarray:
+    """Central finite-difference Jacobian of the *true* closed loop ``x ↦ f(x, π(x))`` at ``x``
+    (default x_eq), over the error coordinates' rows and columns (exogenous coordinates held)."""
+    base, system = _env_system(env)
+    x = system.x_eq.copy() if x is None else np.asarray(x, dtype=np.float64)
+    err = list(system.error_indices)
+    cols = []
+    for i in err:
+        d = np.zeros(system.state_dim)
+        d[i] = h
+        xp, xm = (x + d)[None], (x - d)[None]
+        fp = base.f(xp, system.clip_action(policy(xp)))[0]
+        fm = base.f(xm, system.clip_action(policy(xm)))[0]
+        cols.append((fp - fm)[err] / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+# ---------------------------------------------------------------------------------- training
+class _Stage:
+    """One training stage with pre-built tensors and index batching (no DataLoader)."""
+
+    def __init__(self, name, params, loss_fn, train, val, cfg, epochs, gen, writer, ckpt, module,
+                 curves, progress, trained):
+        self.trained = trained
+        self.name, self.params, self.loss_fn = name, list(params), loss_fn
+        self.train, self.val, self.cfg, self.epochs = train, val, cfg, epochs
+        self.gen, self.writer, self.ckpt, self.module = gen, writer, ckpt, module
+        self.curves, self.progress = curves, progress
+
+    def run(self) -> float:
+        cfg = self.cfg
+        try:
+            opt = torch.optim.Adam(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay if
+                                   self.name == "stage1" else 0.0, fused=True)
+        except (RuntimeError, TypeError):  # pragma: no cover - old torch
+            opt = torch.optim.Adam(self.params, lr=cfg.lr, foreach=True)
+        n = self.train[0].shape[0]
+        bs = min(cfg.batch_size, n)
+        best, best_state = math.inf, None
+        from tqdm.auto import tqdm
+
+        bar = tqdm(range(self.epochs), desc=f"NI4C {self.name}", disable=self.progress,
+                   leave=False, dynamic_ncols=True)
+        tr_curve = self.curves.setdefault(f"{self.name}/train_loss", [])
+        va_curve = self.curves.setdefault(f"{self.name}/val_loss", [])
+        for epoch in bar:
+            lr = max(cfg.lr * cfg.lr_decay**epoch, cfg.lr_min) if cfg.lr_min < cfg.lr else cfg.lr
+            for group in opt.param_groups:
+                group["lr"] = lr
+            for mod in self.trained:
+                mod.train()
+            perm = torch.randperm(n, generator=self.gen)
+            tensors = [t[perm] for t in self.train]
+            total = torch.zeros(())
+            n_batches = 0
+            for k in range(0, n - bs + 1, bs):
+                batch = [t[k:k + bs] for t in tensors]
+                loss = self.loss_fn(*batch)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.detach()
+                n_batches += 1
+            train_loss = float(total) / max(n_batches, 1)
+            self.module.eval()
+            with torch.no_grad():
+                val_loss = float(self.loss_fn(*self.val))
+            if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+                if best_state is not None:
+                    self._restore(best_state)
+                where = f" (best checkpoint kept in {self.ckpt})" if self.ckpt else ""
+                raise TrainingDivergedError(
+                    f"NI4C {self.name}: loss became non-finite at epoch {epoch + 1}/{self.epochs} "
+                    f"(train {train_loss}, val {val_loss}); best weights restored{where}"
+                )
+            tr_curve.append(train_loss)
+            va_curve.append(val_loss)
+            if self.writer is not None:
+                step = len(va_curve) - 1
+                self.writer.add_scalar(f"{self.name}/train_loss", train_loss, step)
+                self.writer.add_scalar(f"{self.name}/val_loss", val_loss, step)
+                self.writer.add_scalar("lr", lr, step + (0 if self.name == "stage1" else 10**6))
+            if val_loss < best:
+                best = val_loss
+                best_state = [p.detach().clone() for p in self.params]
+                if self.ckpt is not None:
+                    self._save_ckpt()
+            bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", refresh=False)
+        bar.close()
+        if best_state is not None:
+            self._restore(best_state)
+        return best
+
+    def _restore(self, state) -> None:
+        with torch.no_grad():
+            for p, s in zip(self.params, state):
+                p.copy_(s)
+
+    def _save_ckpt(self) -> None:
+        buf = io.BytesIO()
+        torch.save({k: v.detach().clone() for k, v in self.module.state_dict().items()}, buf)
+        atomic_write_bytes(Path(self.ckpt) / f"{self.name}_best.pt", buf.getvalue())
+
+
+class NI4C:
+    """Neural Identification for Control (Saha & Mukhopadhyay), on any ni4c ``ControlEnv``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        The black-box plant (``env.unwrapped.system`` facts and ``env.unwrapped.f`` queries).
+    seed : int
+        Seeds data sampling, weight initialisation and batching (same seed, same numbers on CPU).
+    **overrides
+        Any `NI4CConfig` field (``Q``, ``alpha``, ``hidden``, ``dropout``, ``weighting``, ...).
+
+    Attributes
+    ----------
+    samples_used : int
+        Black-box ``f`` queries (or env steps with ``data="transitions"``) spent learning.
+    learning_curves : dict[str, list[float]]
+        ``stage1/train_loss``, ``stage1/val_loss``, ``stage2/train_loss``, ``stage2/val_loss``.
+    fit_seconds : float
+        Wall time of the last `fit` / `fit_iterative`, data collection included.
+
+    Examples
+    --------
+    >>> import gymnasium as gym, ni4c_envs
+    >>> from ni4c_learn import NI4C
+    >>> env = gym.make("NLinkPendulum-v0", n=2)
+    >>> agent = NI4C(env, seed=0)
+    >>> agent.fit(n_train=10_000, n_val=5_000, epochs=300)  # doctest: +SKIP
+    >>> u = agent.policy(env.unwrapped.system.x_eq[None])  # doctest: +SKIP
+    """
+
+    def __init__(self, env, seed: int = 0, **overrides: Any):
+        _, self.system = _env_system(env)
+        self.env = env
+        self.seed = int(seed)
+        unknown = set(overrides) - NI4CConfig.field_names()
+        if unknown:
+            raise ValueError(f"unknown NI4C options {sorted(unknown)}; "
+                             f"expected fields of NI4CConfig: {sorted(NI4CConfig.field_names())}")
+        if "Q" in overrides and overrides["Q"] is not None:
+            overrides["Q"] = np.asarray(overrides["Q"], dtype=np.float64).tolist()
+        self.config = NI4CConfig(**overrides)
+        self.samples_used = 0
+        self.learning_curves: dict[str, list[float]] = {}
+        self.fit_seconds = 0.0
+        self.dataset: Dataset | None = None
+        self.val_dataset: Dataset | None = None
+        self.history: list[dict[str, Any]] = []
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.model = NI4CModel(self.system, self.config)
+        self.model.eval()
+
+    # ------------------------------------------------------------------ data
+    def collect_data(self, n: int, seed: int, **kw: Any) -> Dataset:
+        """Collect ``n`` samples with this agent's config (source, region, near-x_eq fraction)."""
+        cfg = self.config
+        spec = getattr(getattr(self.env, "unwrapped", self.env), "spec", None)
+        meta = {"env_id": getattr(spec, "id", None) if spec else None,
+                "env_kwargs": dict(getattr(spec, "kwargs", {}) or {}) if spec else {},
+                "system": self.system.name}
+        kw.setdefault("region", cfg.region)
+        kw.setdefault("near_eq_fraction", cfg.near_eq_fraction)
+        kw.setdefault("near_eq_scale", cfg.near_eq_scale)
+        data = collect(self.env, n, seed=seed, source=cfg.data, obs_noise=cfg.obs_noise,
+                       meta=_jsonable(meta), **kw)
+        self.samples_used += int(data.meta.get("queries", 0)) + int(data.meta.get("env_steps", 0))
+        return data
+
+    # ------------------------------------------------------------------ Algorithm 1
+    def fit(
+        self, n_train: int = 10_000, n_val: int = 5_000, epochs: int | None = None,
+        batch_size: int | None = None, lr: float | None = None, lr_decay: float | None = None,
+        dataset: Dataset | None = None, val_dataset: Dataset | None = None,
+        skip_stage1: bool = False, **overrides: Any,
+    ) -> NI4C:
+        """Algorithm 1: collect data, train ĝ (stage 1, eq. 7), then NN_P and π (stage 2, eq. 11).
+
+        Parameters
+        ----------
+        n_train, n_val : int
+            Training / validation samples (paper: 10K / 5K). Ignored for a given ``dataset``.
+        epochs, batch_size, lr, lr_decay : optional
+            Override the config (paper: 300, 32, 1e-3, 0.99).
+        dataset, val_dataset : Dataset, optional
+            Use these instead of collecting (``samples_used`` is then not increased).
+        skip_stage1 : bool
+            Keep the current ĝ (resume after stage 1).
+        **overrides
+            Other `NI4CConfig` fields (``tensorboard``, ``checkpoint_dir``, ``progress``, ...).
+
+        Returns
+        -------
+        NI4C
+            ``self``.
+        """
+        t0 = time.perf_counter()
+        for key, val in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr),
+                         ("lr_decay", lr_decay)):
+            if val is not None:
+                overrides[key] = val
+        self._update_config(overrides)
+        if dataset is None:
+            if int(n_train) < 1 or int(n_val) < 1:
+                raise ValueError(f"n_train and n_val must be >= 1, got {n_train}, {n_val}")
+            ss = np.random.SeedSequence(self.seed).spawn(2)
+            dataset = self.collect_data(int(n_train), int(ss[0].generate_state(1)[0]))
+            val_dataset = self.collect_data(int(n_val), int(ss[1].generate_state(1)[0]))
+        elif val_dataset is None:
+            raise ValueError("pass val_dataset together with dataset")
+        self.dataset, self.val_dataset = dataset, val_dataset
+        self._train(dataset, val_dataset, skip_stage1=skip_stage1)
+        self.fit_seconds = time.perf_counter() - t0
+        return self
+
+    def _update_config(self, overrides: dict[str, Any]) -> None:
+        if not overrides:
+            return
+        unknown = set(overrides) - NI4CConfig.field_names()
+        if unknown:
+            raise ValueError(f"unknown NI4C options {sorted(unknown)}")
+        structural = {"hidden", "depth", "p_rank", "dropout", "eps", "Q", "alpha", "region"}
+        changed = {k for k in overrides if k in structural and overrides[k] != getattr(self.config, k)}
+        if changed:
+            raise ValueError(f"{sorted(changed)} fix the network structure; pass them to NI4C(...)")
+        self.config = NI4CConfig.from_dict({**self.config.to_dict(), **overrides})
+
+    def _train(self, data: Dataset, val: Dataset, skip_stage1: bool = False) -> None:
+        cfg = self.config
+        threads_before = torch.get_num_threads()
+        if cfg.threads:
+            torch.set_num_threads(int(cfg.threads))
+        writer = None
+        if cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(cfg.tensorboard)
+        progress = None if cfg.progress is None else (not cfg.progress)
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed + 1)
+                gen = torch.Generator().manual_seed(self.seed + 2)
+                if not skip_stage1:
+                    scales = compute_scales(self.system, data, cfg)
+                    self.model = NI4CModel(self.system, cfg, scales)
+                m = self.model
+                t = _tensors(data, m)
+                v = _tensors(val, m)
+                if not skip_stage1:
+                    self._stage1(t, v, gen, writer)
+                self._stage2(t, v, gen, writer)
+                if writer is not None:
+                    hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
+                          for k, v in cfg.to_dict().items() if k != "extra"}
+                    final = {f"hparam/{k}": min(c) for k, c in self.learning_curves.items()
+                             if k.endswith("val_loss") and c}
+                    writer.add_hparams(hp, final, run_name="hparams")
+        finally:
+            if writer is not None:
+                writer.close()
+            if cfg.threads:
+                torch.set_num_threads(threads_before)
+        self.model.eval()
+
+    def _stage1(self, t, v, gen, writer) -> float:
+        g = self.model.g
+
+        def loss_fn(x, u, gn, f0e):
+            return ((g.normalised(x, u) - gn) ** 2).sum(-1).mean()
+
+        for p in g.parameters():
+            p.requires_grad_(True)
+        stage = _Stage("stage1", g.parameters(), loss_fn, t, v, self.config, self.config.epochs,
+                       gen, writer, self.config.checkpoint_dir, self.model, self.learning_curves,
+                       None if self.config.progress is None else not self.config.progress, [g])
+        return stage.run()
+
+    def _stage2(self, t, v, gen, writer) -> float:
+        m, cfg = self.model, self.config
+        for p in m.g.parameters():
+            p.requires_grad_(False)
+        weighted = cfg.weighting == "lyapunov"
+        c = float(cfg.weight_c)
+
+        def loss_fn(x, u, gn, f0e):
+            r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
+            if weighted:
+                e = m.emap.error(x)
+                vx = m.fs.lyapunov(e) / m.v_mean
+                # weight 1 at V = mean V, (1 + c)/c at x_eq: relative errors near x_eq count
+                return (r2 * ((1.0 + c) / (vx + c))).mean()
+            return r2.mean()
+
+        params = list(m.p.parameters()) + list(m.pi.parameters())
+        epochs = cfg.epochs_stage2 or cfg.epochs
+        stage = _Stage("stage2", params, loss_fn, t, v, cfg, epochs, gen, writer,
+                       cfg.checkpoint_dir, m, self.learning_curves,
+                       None if cfg.progress is None else not cfg.progress, [m.p, m.pi])
+        best = stage.run()
+        for p in m.g.parameters():
+            p.requires_grad_(True)
+        return best
+
+    # ------------------------------------------------------------------ Algorithm 2
+    def fit_iterative(
+        self, rounds: int = 3, n_per_round: int = 5_000, n_val: int = 2_000, epochs: int = 100,
+        initial_scale: float = 0.3, explore: float = 0.3, roa_fn: Callable | None = None,
+        roa_n: int = 1_000, roa_horizon: float = 10.0, roa_kwargs: dict | None = None,
+        **overrides: Any,
+    ) -> list[dict[str, Any]]:
+        """Algorithm 2 (paper sec. IV-C): grow the data from a small safe region along the ROA.
+
+        Round 1 trains on ``n_per_round`` samples from the sampling box shrunk around x_eq by
+        ``initial_scale``. After each round the ROA of the current π is estimated with
+        ``roa_fn(env, policy, n=roa_n, seed=..., horizon=roa_horizon, **roa_kwargs)`` (default:
+        `ni4c_learn.roa.estimate_roa`; any callable returning an object with ``fraction``,
+        ``success`` (N,) and ``x0`` (N, nx) works). The next round samples ``n_per_round`` new
+        states around the successful starts (jittered by 5% of the sampling box), applies
+        ``π(x)`` plus uniform exploration of ``explore`` × the half-range, clipped to the bound,
+        adds these samples to the data and retrains both stages.
+
+        Returns
+        -------
+        list of dict
+            Per round: ``round``, ``roa_fraction``, ``n_samples``, ``samples_used``, ``roa``
+            (the estimator's ``to_dict()`` where it has one).
+        """
+        t0 = time.perf_counter()
+        if int(rounds) < 1:
+            raise ValueError(f"rounds must be >= 1, got {rounds}")
+        if not 0 < initial_scale <= 1:
+            raise ValueError(f"initial_scale must be in (0, 1], got {initial_scale}")
+        overrides["epochs"] = epochs
+        self._update_config(overrides)
+        roa_fn = roa_fn or _default_roa_fn()
+        sys_ = self.system
+        rng = np.random.default_rng(self.seed + 1000)
+        box = sys_.region(self.config.region)
+        half = 0.5 * (box[1] - box[0])
+        x_tr = sample_states(sys_, rng, int(n_per_round), self.config.region, 1.0, initial_scale)
+        x_va = sample_states(sys_, rng, int(n_val), self.config.region, 1.0, initial_scale)
+        data = self.collect_data(len(x_tr), int(rng.integers(2**31)), x=x_tr)
+        val = self.collect_data(len(x_va), int(rng.integers(2**31)), x=x_va)
+        self.history = []
+        for r in range(int(rounds)):
+            self._train(data, val)
+            res = roa_fn(self.env, self.policy, n=int(roa_n), seed=self.seed + r,
+                         horizon=roa_horizon, **(roa_kwargs or {}))
+            rec = {"round": r + 1, "roa_fraction": float(res.fraction), "n_samples": len(data),
+                   "samples_used": int(self.samples_used)}
+            if hasattr(res, "to_dict"):
+                rec["roa"] = _jsonable(res.to_dict())
+            self.history.append(rec)
+            if r == int(rounds) - 1:
+                break
+            ok = np.asarray(res.x0)[np.asarray(res.success, dtype=bool)]
+            if len(ok) == 0:
+                warnings.warn("Algorithm 2: empty ROA estimate; sampling from the initial region",
+                              stacklevel=2)
+                ok = sample_states(sys_, rng, 100, self.config.region, 1.0, initial_scale)
+            pick = ok[rng.integers(len(ok), size=int(n_per_round))]
+            x_new = pick + 0.05 * half * rng.uniform(-1, 1, size=pick.shape)
+            x_new = np.clip(x_new, box[0], box[1])
+            span = 0.5 * (sys_.u_high - sys_.u_low)
+            u_new = self.policy(x_new) + explore * span * rng.uniform(-1, 1, size=(len(x_new), sys_.action_dim))
+            u_new = sys_.clip_action(u_new)
+            new = self.collect_data(len(x_new), int(rng.integers(2**31)), x=x_new, u=u_new)
+            data = _concat(data, new)
+        self.dataset, self.val_dataset = data, val
+        self.fit_seconds = time.perf_counter() - t0
+        return self.history
+
+    # ------------------------------------------------------------------ policy
+    def _as_tensor(self, x: Any) -> tuple[np.ndarray, torch.Tensor, bool]:
+        nx = self.system.state_dim
+        arr = np.asarray(x, dtype=np.float64)
+        single = arr.ndim == 1
+        if single:
+            arr = arr[None]
+        if arr.ndim != 2 or arr.shape[1] != nx:
+            raise ValueError(f"x must have shape ({nx},) or (B, {nx}), got {np.shape(x)}")
+        if not np.isfinite(arr).all():
+            raise ValueError("x contains NaN or inf")
+        return arr, torch.as_tensor(arr, dtype=torch.float32), single
+
+    def policy(self, x: Any) -> np.ndarray:
+        """``π(x)`` in physical units: (B, nx) -> (B, nu) (or (nx,) -> (nu,)), inside the bound.
+
+        Exactly ``u_eq`` at ``x_eq``.
+        """
+        arr, xt, single = self._as_tensor(x)
+        self.model.eval()
+        with torch.no_grad():
+            u = self.model.pi(xt).double().numpy()
+        u = self.system.clip_action(u)
+        at_eq = (arr == self.system.x_eq).all(axis=1)
+        u[at_eq] = self.system.u_eq
+        return u[0] if single else u
+
+    __call__ = policy
+
+    def policy_samples(self, x: Any, n_mc: int = 50, seed: int | None = None) -> np.ndarray:
+        """MC-dropout samples of π: (n_mc, B, nu); sample k uses one fixed dropout mask for the
+        whole batch (a sampled policy). Needs ``dropout > 0``."""
+        if self.config.dropout <= 0:
+            raise ValueError("policy_samples needs a model trained with dropout > 0 (NI4C(env, dropout=0.2))")
+        arr, xt, single = self._as_tensor(x)
+        masks = self.sample_policy_masks(n_mc, seed)
+        u = self._policy_with_masks(xt.unsqueeze(0).expand(int(n_mc), -1, -1), masks)
+        return u[:, 0] if single else u
+
+    def sample_policy_masks(self, n_mc: int, seed: int | None = None) -> list[torch.Tensor]:
+        """``n_mc`` fixed dropout masks of the policy net (see `policy_samples`)."""
+        if int(n_mc) < 1:
+            raise ValueError(f"n_mc must be >= 1, got {n_mc}")
+        gen = torch.Generator().manual_seed(self.seed + 7 if seed is None else int(seed))
+        return self.model.pi.m.sample_masks(int(n_mc), gen)
+
+    def _policy_with_masks(self, xt: torch.Tensor, masks) -> np.ndarray:
+        with torch.no_grad():
+            u = self.model.pi(xt, masks).double().numpy()
+        return np.clip(u, self.system.u_low, self.system.u_high)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write ``path/model.pt`` (a state dict of tensors) and ``path/config.json``; atomic."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        torch.save({k: v.detach().clone() for k, v in self.model.state_dict().items()}, buf)
+        atomic_write_bytes(path / MODEL_FILE, buf.getvalue())
+        atomic_write_json(path / CONFIG_FILE, {
+            "format_version": FORMAT_VERSION, "method": "ni4c", "seed": self.seed,
+            "config": _jsonable(self.config.to_dict()), "system": _system_signature(self.system),
+            "samples_used": int(self.samples_used), "fit_seconds": float(self.fit_seconds),
+            "learning_curves": self.learning_curves, "history": _jsonable(self.history),
+        })
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, env) -> NI4C:
+        """Load a model written by `save` for ``env``; corrupt or mismatched files raise ValueError."""
+        path = Path(path)
+        cfg_path, model_path = path / CONFIG_FILE, path / MODEL_FILE
+        if not cfg_path.exists() or not model_path.exists():
+            raise FileNotFoundError(f"{path}: expected {CONFIG_FILE} and {MODEL_FILE}")
+        try:
+            meta = json.loads(cfg_path.read_text())
+            cfg = meta["config"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"{cfg_path}: corrupt NI4C config ({exc})") from exc
+        if meta.get("method") != "ni4c" or meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{cfg_path}: not an NI4C model of format {FORMAT_VERSION}")
+        _, system = _env_system(env)
+        want, got = _system_signature(system), meta.get("system")
+        if want != got:
+            diff = sorted(k for k in want if not got or want[k] != got.get(k))
+            raise ValueError(f"{path}: model was trained for a different system (differs in {diff})")
+        try:
+            state = torch.load(model_path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ValueError(f"{model_path}: corrupt or unreadable weights ({exc})") from exc
+        agent = cls(env, seed=int(meta.get("seed", 0)), **cfg)
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+            raise ValueError(f"{model_path}: expected a state dict of tensors")
+        try:
+            agent.model.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"{model_path}: weights do not match the config ({exc})") from exc
+        agent.model.eval()
+        agent.samples_used = int(meta.get("samples_used", 0))
+        agent.fit_seconds = float(meta.get("fit_seconds", 0.0))
+        agent.learning_curves = {k: list(v) for k, v in meta.get("learning_curves", {}).items()}
+        agent.history = list(meta.get("history", []))
+        return agent
+
+
+def failure_probability(
+    agent: NI4C, x0: np.ndarray, n_mc: int = 50, horizon: float = 20.0, seed: int | None = None,
+    env=None, v_threshold: float = 1e-3,
+) -> np.ndarray:
+    """Per-start failure probability over ``n_mc`` MC-dropout closed-loop simulations.
+
+    Each of the ``n_mc`` sampled policies (one fixed dropout mask each, see
+    `NI4C.policy_samples`) is simulated from every start through the black-box plant with
+    NI4C's rule (see `simulate_closed_loop`); the result is the fraction of failed runs per start.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+    """
+    base, system = _env_system(env if env is not None else agent.env)
+    x0 = np.array(x0, dtype=np.float64, ndmin=2)
+    n, k = len(x0), int(n_mc)
+    masks = agent.sample_policy_masks(k, seed)
+    x = np.tile(x0, (k, 1))  # sample j owns rows j*n:(j+1)*n
+    alive = np.ones(k * n, dtype=bool)
+    vbar = np.full(k * n, 100.0)
+    dt, ai = system.dt, list(system.angle_indices)
+    for _ in range(int(round(horizon / dt))):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        xt = torch.as_tensor(x.reshape(k, n, -1), dtype=torch.float32)
+        u = agent._policy_with_masks(xt, masks).reshape(k * n, -1)[idx]
+        xa = x[idx]
+        with np.errstate(all="ignore"):
+            k1 = base.f(xa, u)
+            k2 = base.f(xa + 0.5 * dt * k1, u)
+            k3 = base.f(xa + 0.5 * dt * k2, u)
+            k4 = base.f(xa + dt * k3, u)
+            xn = xa + dt / 6.0 * (k1 + 2 * (k2 + k3) + k4)
+        if ai:
+            xn[:, ai] = (xn[:, ai] + np.pi) % (2 * np.pi) - np.pi
+        ok = system.in_bounds(xn)
+        x[idx[ok]] = xn[ok]
+        alive[idx[~ok]] = False
+        vbar[idx[ok]] = 0.9 * vbar[idx[ok]] + 0.1 * system.lyapunov(xn[ok])
+    success = alive & (vbar <= v_threshold)
+    return (~success).reshape(k, n).mean(axis=0)
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _tensors(d: Dataset, m: NI4CModel) -> list[torch.Tensor]:
+    """(x, u, normalised input effect (f(x,u) − f(x,0)) / s, f(x,0) error rows), float32."""
+    x = torch.as_tensor(d.x, dtype=torch.float32)
+    u = torch.as_tensor(d.u, dtype=torch.float32)
+    g = torch.as_tensor((d.fu - d.f0), dtype=torch.float32) / m.g.out_scale
+    f0e = torch.as_tensor(d.f0, dtype=torch.float32).index_select(-1, m.emap.err_idx)
+    return [x, u, g, f0e]
+
+
+def _concat(a: Dataset, b: Dataset) -> Dataset:
+    meta = dict(a.meta)
+    meta["n_parts"] = int(meta.get("n_parts", 1)) + 1
+    return Dataset(np.concatenate([a.x, b.x]), np.concatenate([a.u, b.u]),
+                   np.concatenate([a.fu, b.fu]), np.concatenate([a.f0, b.f0]), meta)
+
+
+def _system_signature(system) -> dict[str, Any]:
+    return _jsonable({
+        "name": system.name, "state_dim": system.state_dim, "action_dim": system.action_dim,
+        "error_indices": list(system.error_indices), "angle_indices": list(system.angle_indices),
+        "x_eq": np.round(system.x_eq, 12).tolist(), "u_eq": np.round(system.u_eq, 12).tolist(),
+        "u_low": np.round(system.u_low, 12).tolist(), "u_high": np.round(system.u_high, 12).tolist(),
+    })
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
