@@ -874,15 +874,24 @@ def _log_tensorboard(rec: dict[str, Any], tb_dir: str) -> None:
         writer.close()
 
 
+def _run_isolated(task: dict[str, Any]) -> dict[str, Any]:
+    """Run one cell in a fresh single-worker pool (a crash then takes down only this cell)."""
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init) as pool:
+        return pool.submit(run_cell, task).result()
+
+
 def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: Any) -> None:
+    """Run cells: in spawned workers (longest first), or in-process for ``jobs == 1`` and for
+    methods whose factory cannot be pickled. A worker that dies (segfault, out of memory,
+    ``os._exit``) breaks the pool: its cells are retried once, each in its own worker, and a cell
+    that kills its worker again is recorded as an error."""
     in_proc = [t for t in tasks if t["in_process"] or jobs == 1]
-    pooled = sorted((t for t in tasks if t not in in_proc),
+    pooled = sorted((t for t in tasks if not (t["in_process"] or jobs == 1)),
                     key=lambda t: -_budgets.cost_hint(t["method"]))
-    for attempt in range(2):
-        if not pooled:
-            break
+    broken: list[dict[str, Any]] = []
+    if pooled:
         ctx = mp.get_context("spawn")
-        broken: list[dict[str, Any]] = []
         with cf.ProcessPoolExecutor(max_workers=min(jobs, len(pooled)), mp_context=ctx,
                                     initializer=_worker_init) as pool:
             futs = {pool.submit(run_cell, t): t for t in pooled}
@@ -890,15 +899,22 @@ def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: Any) -> None:
                 task = futs[fut]
                 try:
                     rec = fut.result()
-                except cf.process.BrokenProcessPool as exc:
-                    if attempt == 0:
-                        broken.append(task)
-                        continue
-                    rec = _crash_record(task, exc)
+                except cf.process.BrokenProcessPool:
+                    broken.append(task)
+                    continue
                 except Exception as exc:  # noqa: BLE001 - pickling and the like
                     rec = _crash_record(task, exc)
                 _after_cell(task, rec, progress)
-        pooled = broken
+    if broken:
+        with cf.ThreadPoolExecutor(max_workers=min(jobs, len(broken))) as threads:
+            futs = {threads.submit(_run_isolated, t): t for t in broken}
+            for fut in cf.as_completed(futs):
+                task = futs[fut]
+                try:
+                    rec = fut.result()
+                except Exception as exc:  # noqa: BLE001 - the worker died again
+                    rec = _crash_record(task, exc)
+                _after_cell(task, rec, progress)
     for task in in_proc:
         rec = run_cell(task)
         _after_cell(task, rec, progress)

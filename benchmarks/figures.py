@@ -133,13 +133,15 @@ def plot_responses(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tup
     nrow = len(coords) + 1
     fig = Figure(figsize=(7.0, 2.2 * nrow + 0.4), layout="constrained")
     axes = fig.subplots(nrow, 1, sharex=True, squeeze=False)[:, 0]
-    for method, (_rec, arrays, seed) in items:
+    styles = ["-", "--", ":", "-."]
+    for m_idx, (method, (_rec, arrays, seed)) in enumerate(items):
+        color = f"C{m_idx % 10}"
         t, xs, us = arrays["resp_t"], arrays["resp_x"], arrays["resp_u"]
         for ax, c in zip(axes[:-1], coords, strict=True):
-            ax.plot(t, xs[:, c], label=f"{method} (seed {seed})")
+            ax.plot(t, xs[:, c], color=color, label=f"{method} (seed {seed})")
         for k in range(us.shape[1]):
-            axes[-1].plot(t[:-1], us[:, k], label=f"{method} {system.action_names[k]}"
-                          if us.shape[1] > 1 else method)
+            axes[-1].plot(t[:-1], us[:, k], styles[k % len(styles)], color=color,
+                          label=f"{method} {system.action_names[k]}" if us.shape[1] > 1 else method)
     for ax, c in zip(axes[:-1], coords, strict=True):
         ax.axhline(system.x_eq[c], color="k", linewidth=0.6, linestyle=":")
         ax.set_ylabel(system.state_names[c])

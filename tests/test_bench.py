@@ -93,7 +93,13 @@ class FailMethod(_FakeBase):
         raise RuntimeError("deliberate failure in fit")
 
 
-for _name, _cls in (("bzero", ZeroMethod), ("bgain", GainMethod), ("bfail", FailMethod)):
+class CrashMethod(_FakeBase):
+    def fit(self, steps=3):
+        os._exit(3)  # kills the worker process: no exception, no JSON
+
+
+for _name, _cls in (("bzero", ZeroMethod), ("bgain", GainMethod), ("bfail", FailMethod),
+                    ("bcrash", CrashMethod)):
     register_method(_name, _cls, overwrite=True)
 
 
@@ -180,6 +186,20 @@ def test_table_equals_estimate_roa_of_saved_policy(tmp_path):
         assert float(row["roa_ci_lo"]) == pytest.approx(res.ci95[0])
         assert float(row["roa_inside_train"]) == pytest.approx(res.fraction_inside_train)
         assert int(row["n_eval"]) == res.n == 120
+
+
+def test_dead_worker_and_unpicklable_method_are_contained(tmp_path):
+    class LocalGain(GainMethod):  # a local class cannot be pickled: runs in the main process
+        pass
+
+    register_method("blocal", LocalGain, overwrite=True)
+    env_dir = _run(tmp_path, "--seeds", "0", methods="bcrash,bgain,blocal")
+    rows = {r["method"]: r for r in _read_csv(env_dir / "table.csv")}
+    assert rows["bcrash"]["status"] == "error" and "BrokenProcessPool" in rows["bcrash"]["error"]
+    assert rows["bgain"]["status"] == "ok" and rows["blocal"]["status"] == "ok"
+    assert rows["blocal"]["roa_fraction"] == rows["bgain"]["roa_fraction"]
+    cell = json.loads((env_dir / "cells" / "blocal_seed0.json").read_text())
+    assert cell["pid"] == os.getpid()
 
 
 def test_usage_errors_exit_2(tmp_path):
