@@ -1,0 +1,383 @@
+"""LQR baseline: linearise the black box at the equilibrium, solve the Riccati equation, clip.
+
+Design
+------
+1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` by central finite
+   differences of the black-box vector field ``env.unwrapped.f``: one batched query of
+   ``2 * (nx + nu)`` points (counted in ``samples_used``), step ``h_i = fd_step * max(1, |z_i|)``.
+2. **Gain.** ``K = control.lqr(A_e, B_e, Q, R)`` with the system's Lyapunov weight ``Q``. For a
+   plant whose V weighs only some coordinates (``system.error_indices``, e.g. the tracking env,
+   whose reference phase is exogenous and uncontrollable), the design is done on the error
+   sub-block ``A_e = A[e][:, e]``, ``B_e = B[e]`` and the exogenous columns of the full gain are
+   zero (the coupling of the reference into the error dynamics is ignored). With all coordinates
+   weighted (every stabilisation task) this is plain LQR on the full state.
+3. **Control law.** ``u = clip(u_eq - K (x - x_eq))`` with angle coordinates of ``x - x_eq``
+   wrapped to [-pi, pi).
+4. **Choice of R.** If ``R`` is not given, ``R = r I`` for each ``r`` of a log grid (default
+   ``1e-5 ... 1e2``, 8 points) and the ``r`` with the largest ROA fraction
+   (`ni4c_learn.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn with seed
+   ``seed + SELECT_SEED_OFFSET``, i.e. a sample separate from the evaluation's ``seed=0`` sample,
+   horizon ``horizon`` seconds) wins; ties go to the smaller ``r``. This makes the baseline as
+   strong as an LQR with a scalar input weight can be. The simulated closed-loop steps of this
+   search are recorded as ``tuning_steps`` (a tuning cost like a hyper-parameter search, not part
+   of ``samples_used``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ni4c_envs.system import ControlSystem, as_batch
+
+__all__ = ["LQR", "linearize", "R_GRID", "SELECT_SEED_OFFSET"]
+
+R_GRID = tuple(10.0**k for k in range(-5, 3))  # 1e-5 ... 1e2
+SELECT_SEED_OFFSET = 10_007
+FORMAT_VERSION = 1
+
+
+def linearize(
+    f: Any, x_eq: np.ndarray, u_eq: np.ndarray, fd_step: float = 1e-5
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Central finite-difference Jacobians of ``f`` at ``(x_eq, u_eq)`` in one batched query.
+
+    Parameters
+    ----------
+    f : callable
+        Batched vector field ``f(x (B, nx), u (B, nu)) -> (B, nx)``.
+    x_eq, u_eq : numpy.ndarray
+        The linearisation point.
+    fd_step : float
+        Relative step; coordinate ``i`` uses ``fd_step * max(1, |z_i|)``.
+
+    Returns
+    -------
+    A : (nx, nx), B : (nx, nu), n_queries : int
+    """
+    x_eq = np.asarray(x_eq, dtype=np.float64)
+    u_eq = np.asarray(u_eq, dtype=np.float64)
+    nx, nu = x_eq.size, u_eq.size
+    z = np.concatenate([x_eq, u_eq])
+    h = fd_step * np.maximum(1.0, np.abs(z))
+    pts = np.repeat(z[None, :], 2 * (nx + nu), axis=0)
+    for i in range(nx + nu):
+        pts[2 * i, i] += h[i]
+        pts[2 * i + 1, i] -= h[i]
+    out = np.asarray(f(pts[:, :nx], pts[:, nx:]), dtype=np.float64)
+    if out.shape != (2 * (nx + nu), nx):
+        raise ValueError(f"f returned shape {out.shape}, expected {(2 * (nx + nu), nx)}")
+    jac = ((out[0::2] - out[1::2]) / (2.0 * h[:, None])).T  # (nx, nx + nu)
+    return jac[:, :nx].copy(), jac[:, nx:].copy(), pts.shape[0]
+
+
+def _system(env: Any) -> ControlSystem:
+    system = getattr(getattr(env, "unwrapped", None), "system", None)
+    if not isinstance(system, ControlSystem) or not hasattr(env.unwrapped, "f"):
+        raise ValueError("LQR needs an ni4c gym env (env.unwrapped.system and env.unwrapped.f)")
+    return system
+
+
+class LQR:
+    """Linear-quadratic regulator from a finite-difference linearisation of the black box.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An ni4c env; only ``env.unwrapped.system`` facts (dims, bounds, x_eq, u_eq, Q, angle and
+        error indices) and black-box queries ``env.unwrapped.f`` are used.
+    seed : int
+        Offsets the seed of the sample that chooses R (``seed + SELECT_SEED_OFFSET``).
+    R : array_like, optional
+        Input weight (``(nu, nu)``, its diagonal, or a scalar times I). None: chosen by ROA.
+    r_grid : sequence of float, optional
+        Candidate scalars ``r`` for ``R = r I`` (default `R_GRID`, 1e-5 ... 1e2).
+    n_select : int
+        ROA starts per candidate.
+    horizon : float
+        Seconds simulated per start when choosing R.
+    fd_step : float
+        Relative finite-difference step.
+
+    Attributes (after `fit`)
+    ------------------------
+    A, B : numpy.ndarray
+        Full linearisation (nx x nx, nx x nu).
+    K : numpy.ndarray, shape (nu, nx)
+        Gain on the full state (zero on exogenous columns).
+    R : numpy.ndarray, shape (nu, nu)
+        The R used.
+    eigenvalues : numpy.ndarray
+        Closed-loop eigenvalues of ``A_e - B_e K_e`` (the designed block).
+    samples_used : int
+        Black-box queries of the linearisation.
+    tuning_steps : int
+        Closed-loop plant steps simulated while choosing R.
+    learning_curves : dict
+        ``{"select/r": [...], "select/roa": [...]}`` over the R grid (empty with a given R).
+    fit_seconds : float
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        seed: int = 0,
+        R: Any = None,
+        r_grid: Any = None,
+        n_select: int = 2000,
+        horizon: float = 10.0,
+        fd_step: float = 1e-5,
+    ) -> None:
+        self.env = env
+        self.system = _system(env)
+        self.seed = int(seed)
+        self._R_given = None if R is None else self._as_R(R)
+        self.r_grid = tuple(R_GRID if r_grid is None else self._check_grid(r_grid))
+        self.n_select = self._check_n(n_select)
+        self.horizon = float(horizon)
+        self.fd_step = float(fd_step)
+        self.A: np.ndarray | None = None
+        self.B: np.ndarray | None = None
+        self.K: np.ndarray | None = None
+        self.R: np.ndarray | None = None
+        self.eigenvalues: np.ndarray | None = None
+        self.samples_used = 0
+        self.tuning_steps = 0
+        self.learning_curves: dict[str, list[float]] = {}
+        self.fit_seconds = 0.0
+
+    # ------------------------------------------------------------------ validation helpers
+    def _as_R(self, R: Any) -> np.ndarray:
+        nu = self.system.action_dim
+        arr = np.array(R, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = float(arr) * np.eye(nu)
+        elif arr.ndim == 1:
+            arr = np.diag(arr)
+        if arr.shape != (nu, nu) or not np.isfinite(arr).all() or not np.allclose(arr, arr.T):
+            raise ValueError(
+                f"R must be a scalar, a length-{nu} diagonal or a symmetric ({nu}, {nu}) matrix"
+            )
+        if np.linalg.eigvalsh(arr).min() <= 0:
+            raise ValueError("R must be positive definite")
+        return arr
+
+    @staticmethod
+    def _check_grid(r_grid: Any) -> list[float]:
+        vals = [float(r) for r in r_grid]
+        if not vals or any(not (np.isfinite(r) and r > 0) for r in vals):
+            raise ValueError(
+                f"r_grid must be a non-empty sequence of positive numbers, got {r_grid}"
+            )
+        return vals
+
+    @staticmethod
+    def _check_n(n: Any) -> int:
+        if int(n) < 1:
+            raise ValueError(f"n_select must be >= 1, got {n}")
+        return int(n)
+
+    # ------------------------------------------------------------------ fitting
+    def _design(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import control
+
+        sysm = self.system
+        e = list(sysm.error_indices)
+        Ae, Be = self.A[np.ix_(e, e)], self.B[e]
+        Ke, _, _ = control.lqr(Ae, Be, sysm.Q, R)
+        Ke = np.asarray(Ke, dtype=np.float64)
+        K = np.zeros((sysm.action_dim, sysm.state_dim))
+        K[:, e] = Ke
+        return K, np.linalg.eigvals(Ae - Be @ Ke)
+
+    def fit(
+        self,
+        r_grid: Any = None,
+        n_select: int | None = None,
+        horizon: float | None = None,
+        R: Any = None,
+    ) -> LQR:
+        """Linearise, choose R (unless given) and compute the gain.
+
+        Parameters
+        ----------
+        r_grid, n_select, horizon, R : optional
+            Override the constructor's values.
+
+        Returns
+        -------
+        LQR
+            ``self``.
+        """
+        from ni4c_learn.roa import estimate_roa
+
+        t0 = time.perf_counter()
+        if r_grid is not None:
+            self.r_grid = tuple(self._check_grid(r_grid))
+        if n_select is not None:
+            self.n_select = self._check_n(n_select)
+        if horizon is not None:
+            self.horizon = float(horizon)
+        if R is not None:
+            self._R_given = self._as_R(R)
+        base = self.env.unwrapped
+        sysm = self.system
+        q0 = int(getattr(base, "query_count", 0))
+        self.A, self.B, n_q = linearize(base.f, sysm.x_eq, sysm.u_eq, self.fd_step)
+        q1 = int(getattr(base, "query_count", q0 + n_q))
+        self.samples_used = q1 - q0 if q1 > q0 else n_q
+        self.learning_curves = {}
+        self.tuning_steps = 0
+
+        if self._R_given is not None:
+            self.R = self._R_given
+            self.K, self.eigenvalues = self._design(self.R)
+        else:
+            nu = sysm.action_dim
+            best = None
+            rs, roas = [], []
+            for r in self.r_grid:
+                Rr = r * np.eye(nu)
+                try:
+                    K, eig = self._design(Rr)
+                except Exception:  # Riccati failure for this r: not a candidate
+                    rs.append(r)
+                    roas.append(float("nan"))
+                    continue
+                self.K = K
+                res = estimate_roa(
+                    self.env,
+                    self.policy,
+                    n=self.n_select,
+                    seed=self.seed + SELECT_SEED_OFFSET,
+                    horizon=self.horizon,
+                )
+                self.tuning_steps += int(
+                    np.where(res.steps_to_fail >= 0, res.steps_to_fail, res.n_steps).sum()
+                )
+                rs.append(r)
+                roas.append(res.fraction)
+                if best is None or res.fraction > best[0]:
+                    best = (res.fraction, Rr, K, eig)
+            if best is None:
+                raise ValueError(f"control.lqr failed for every r in {self.r_grid}")
+            _, self.R, self.K, self.eigenvalues = best
+            self.learning_curves = {"select/r": rs, "select/roa": roas}
+        self.fit_seconds = time.perf_counter() - t0
+        return self
+
+    # ------------------------------------------------------------------ policy
+    def policy(self, x: Any) -> np.ndarray:
+        """``u = clip(u_eq - K (x - x_eq))``; (B, nx) -> (B, nu) or (nx,) -> (nu,)."""
+        if self.K is None:
+            raise RuntimeError("call fit() (or load()) before policy()")
+        sysm = self.system
+        xb, single = as_batch(x, sysm.state_dim, "x")
+        dx = xb - sysm.x_eq
+        if sysm.angle_indices:
+            idx = list(sysm.angle_indices)
+            dx[:, idx] = (dx[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+        u = np.clip(sysm.u_eq - dx @ self.K.T, sysm.u_low, sysm.u_high)
+        return u[0] if single else u
+
+    __call__ = policy
+
+    # ------------------------------------------------------------------ persistence
+    def _meta(self) -> dict[str, Any]:
+        spec = getattr(self.env, "spec", None)
+        return {
+            "method": "lqr",
+            "format_version": FORMAT_VERSION,
+            "env_id": getattr(spec, "id", None),
+            "system": self.system.name,
+            "state_dim": self.system.state_dim,
+            "action_dim": self.system.action_dim,
+            "seed": self.seed,
+            "r_grid": list(self.r_grid),
+            "n_select": self.n_select,
+            "horizon": self.horizon,
+            "fd_step": self.fd_step,
+            "R_given": self._R_given is not None,
+            "samples_used": int(self.samples_used),
+            "tuning_steps": int(self.tuning_steps),
+            "fit_seconds": float(self.fit_seconds),
+            "learning_curves": {
+                k: [None if not np.isfinite(v) else float(v) for v in vals]
+                for k, vals in self.learning_curves.items()
+            },
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write ``path/lqr.json`` (settings, counts) and ``path/lqr.npz`` (A, B, K, R,
+        eigenvalues), each atomically (temporary file + ``os.replace``)."""
+        if self.K is None:
+            raise RuntimeError("call fit() before save()")
+        d = Path(path)
+        d.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            "A": self.A,
+            "B": self.B,
+            "K": self.K,
+            "R": self.R,
+            "eigenvalues": np.asarray(self.eigenvalues, dtype=np.complex128),
+        }
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.tmp")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, d / "lqr.npz")
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(self._meta(), fh, indent=2)
+        os.replace(tmp, d / "lqr.json")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, env: Any) -> LQR:
+        """Rebuild a fitted LQR saved by `save` for ``env``.
+
+        Raises
+        ------
+        ValueError
+            Missing or corrupt files, or dimensions that do not match ``env``.
+        """
+        d = Path(path)
+        try:
+            meta = json.loads((d / "lqr.json").read_text())
+            with np.load(d / "lqr.npz", allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"cannot read an LQR model from {d}: {exc}") from exc
+        if meta.get("method") != "lqr":
+            raise ValueError(f"{d} does not hold an LQR model (method={meta.get('method')!r})")
+        obj = cls(
+            env,
+            seed=meta.get("seed", 0),
+            r_grid=meta.get("r_grid") or None,
+            n_select=meta.get("n_select", 2000),
+            horizon=meta.get("horizon", 10.0),
+            fd_step=meta.get("fd_step", 1e-5),
+        )
+        nx, nu = obj.system.state_dim, obj.system.action_dim
+        need = {"A": (nx, nx), "B": (nx, nu), "K": (nu, nx), "R": (nu, nu)}
+        for k, shape in need.items():
+            if k not in arrays or arrays[k].shape != shape:
+                got = None if k not in arrays else arrays[k].shape
+                raise ValueError(f"{d}: {k} has shape {got}, expected {shape} for this env")
+        obj.A, obj.B, obj.K, obj.R = (arrays[k].astype(np.float64) for k in ("A", "B", "K", "R"))
+        eig = arrays.get("eigenvalues")
+        obj.eigenvalues = eig if eig is None or np.any(eig.imag) else eig.real
+        if meta.get("R_given"):
+            obj._R_given = obj.R
+        obj.samples_used = int(meta.get("samples_used", 0))
+        obj.tuning_steps = int(meta.get("tuning_steps", 0))
+        obj.fit_seconds = float(meta.get("fit_seconds", 0.0))
+        obj.learning_curves = {
+            k: [float("nan") if v is None else float(v) for v in vals]
+            for k, vals in (meta.get("learning_curves") or {}).items()
+        }
+        return obj
