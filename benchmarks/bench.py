@@ -531,7 +531,9 @@ def run_cell(task: dict[str, Any]) -> dict[str, Any]:
         su = getattr(method, "samples_used", None)
         rec["samples_used"] = None if su is None else int(su)
         curves = getattr(method, "learning_curves", None) or {}
-        rec["learning_curves"] = {str(k): [float(v) for v in vals] for k, vals in curves.items()}
+        rec["learning_curves"] = {
+            str(k): [None if v is None else float(v) for v in vals] for k, vals in curves.items()
+        }
         rec["tensorboard"] = {"dir": tb_dir, "passed_as": tb_used}
 
         phase = "save"
@@ -980,7 +982,7 @@ def _row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
     ci_in = roa.get("ci95_inside_train") or [None, None]
     ci_out = roa.get("ci95_outside_train") or [None, None]
     err = rec.get("error") or {}
-    return {
+    row = {
         "env": env_id, "env_kwargs": json.dumps(kwargs, sort_keys=True),
         "method": rec.get("method"), "seed": rec.get("seed"), "status": rec.get("status"),
         "roa_fraction": roa.get("fraction"), "roa_ci_lo": ci[0], "roa_ci_hi": ci[1],
@@ -994,6 +996,11 @@ def _row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
         "eval_seconds": rec.get("eval_seconds"),
         "error": f"{err.get('type')}: {err.get('message')}" if rec.get("status") != "ok" else "",
     }
+    if rec.get("status") == "ok" and rec.get("load_error"):
+        le = rec["load_error"]
+        row["error"] = (f"saved model did not reload ({le.get('type')}: {le.get('message')}); "
+                        "the in-memory policy was evaluated")
+    return row
 
 
 def summarise(rows: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
@@ -1067,6 +1074,8 @@ def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict
     ]
     for r in rows:
         status = "ok" if r["status"] == "ok" else f"**{r['status']}**: {r['error']}"
+        if r["status"] == "ok" and r["error"]:
+            status = f"ok ({r['error']})"
         status = status.replace("|", "\\|").replace("\n", " ")
         if len(status) > 160:
             status = status[:157] + "..."
