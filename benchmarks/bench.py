@@ -59,6 +59,8 @@ __all__ = ["main", "run_bench", "run_cell", "parse_args", "env_tag", "paper_slic
 SCHEMA = 1
 DEFAULT_EVAL_SEED = 12345
 TB_ARG_NAMES = ("tensorboard_log", "log_dir", "logdir", "tb_log_dir", "tensorboard_dir")
+# Fitted attributes worth keeping in a cell's JSON when a method has them (LQR: R, K, ...).
+EXTRA_ATTRS = ("tuning_steps", "R", "K", "eigenvalues", "hyperparameters")
 QUIET_ARGS = {"progress": False, "progress_bar": False, "verbose": 0}
 
 
@@ -535,6 +537,8 @@ def run_cell(task: dict[str, Any]) -> dict[str, Any]:
             str(k): [None if v is None else float(v) for v in vals] for k, vals in curves.items()
         }
         rec["tensorboard"] = {"dir": tb_dir, "passed_as": tb_used}
+        rec["extras"] = {k: _jsonable(getattr(method, k)) for k in EXTRA_ATTRS
+                         if getattr(method, k, None) is not None}
 
         phase = "save"
         model_dir = Path(task["model_dir"])

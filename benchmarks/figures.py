@@ -204,6 +204,10 @@ def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]
     styles = ["-", "--", ":", "-."]
     for ax, (method, per_seed) in zip(axes.ravel(), items, strict=False):
         keys = sorted({k for _, c in per_seed for k in c})
+        x_keys = [k for k in keys if k.endswith("/r")]
+        if x_keys:  # a sweep (LQR's R grid): plot the other curves of that prefix against it
+            _plot_sweep(ax, method, per_seed, x_keys[0], styles)
+            continue
         colors = {k: f"C{i % 10}" for i, k in enumerate(keys)}
         positive = True
         for s_idx, (seed, c) in enumerate(per_seed):
@@ -221,6 +225,23 @@ def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]
         ax.legend(fontsize=6, loc="best")
     fig.suptitle(f"{title}: learning curves", fontsize=10)
     return _save(fig, path)
+
+
+def _plot_sweep(ax: Any, method: str, per_seed: list, x_key: str, styles: list[str]) -> None:
+    prefix = x_key[: -len("r")]
+    for s_idx, (seed, c) in enumerate(per_seed):
+        x = np.asarray(c.get(x_key, []), dtype=float)
+        for k_idx, (k, vals) in enumerate(sorted(c.items())):
+            if k == x_key or not k.startswith(prefix) or len(vals) != x.size:
+                continue
+            y = np.asarray([np.nan if v is None else v for v in vals], dtype=float)
+            ax.plot(x, y, styles[s_idx % len(styles)], marker="o", color=f"C{k_idx % 10}",
+                    label=f"{k} (seed {seed})" if len(per_seed) > 1 else k)
+    if x.size and np.all(x > 0):
+        ax.set_xscale("log")
+    ax.set_xlabel(x_key)
+    ax.set_title(f"{method}: selection sweep", fontsize=9)
+    ax.legend(fontsize=6, loc="best")
 
 
 def make_figures(

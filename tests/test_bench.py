@@ -261,6 +261,18 @@ def test_real_methods_end_to_end(tmp_path):
                  "phase_portrait.png", "learning_curves.png"):
         assert (env_dir / name).is_file(), name
     assert any((out / "tb").rglob("events.out.tfevents*"))
+    # the table is what the shared estimator gives for each saved (reloaded) policy
+    from ni4c_learn.roa import estimate_roa
+
+    cfg = json.loads((env_dir / "config.json").read_text())
+    env = gym.make("NLinkPendulum-v0", n=2)
+    for r in rows:
+        cell = json.loads((env_dir / "cells" / f"{r['method']}_seed0.json").read_text())
+        assert cell["evaluated"] == "reloaded model"
+        model = get_method(r["method"]).load(cell["model_path"], env)
+        res = estimate_roa(env, model.policy, n=cfg["n_eval"], seed=cfg["eval_seed"],
+                           horizon=cfg["horizon"])
+        assert float(r["roa_fraction"]) == res.fraction, r["method"]
     # LQR on the 2-link is a known stabiliser near upright: it must hold the training region
     lqr = next(r for r in rows if r["method"] == "lqr")
     assert float(lqr["roa_inside_train"]) > 0.5
