@@ -1,0 +1,423 @@
+"""PPO baseline: stable-baselines3 PPO on the same env, judged by the same ROA estimator.
+
+Setup (paper sec. IV-A, "Baselines for comparisons")
+----------------------------------------------------
+* Environment: the ni4c env itself (reward ``-(e^T Q e + du^T R du) dt``, termination on leaving X
+  with the env's terminal penalty, episodes truncated at 200 steps). Every reset -- including
+  SB3's automatic resets -- starts uniform in ``roa_region`` (`RegionReset`). For PPO only,
+  actions are rescaled to [-1, 1] (`gymnasium.wrappers.RescaleAction`); `PPO.policy` returns
+  physical units.
+* Budget: up to ``max_episodes = 3000`` episodes and ``total_timesteps = 3000 * 200 = 600_000``
+  env steps, whichever comes first. ``samples_used`` counts env steps.
+* Rollout buffer ``n_steps = 1000`` (one env), minibatches drawn from it for ``n_epochs`` passes,
+  then the buffer is emptied (SB3's PPO is exactly the paper's description).
+* Actor and critic: separate MLPs, 3 hidden layers of 64, ReLU.
+* The remaining hyper-parameters per env id are `PPO_DEFAULTS` (any of them can be overridden by
+  keyword); the search behind them is documented in `PPO_SEARCH`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import RescaleAction, TimeLimit
+from stable_baselines3.common.callbacks import BaseCallback
+
+from ni4c_envs.system import ControlSystem, as_batch
+
+__all__ = ["PPO", "PPO_DEFAULTS", "PPO_COMMON", "PPO_SEARCH", "RegionReset", "ppo_settings"]
+
+FORMAT_VERSION = 1
+PAPER_EPISODES = 3000
+PAPER_EPISODE_STEPS = 200
+PAPER_TIMESTEPS = PAPER_EPISODES * PAPER_EPISODE_STEPS
+
+# Fixed by the paper for every system.
+PPO_COMMON: dict[str, Any] = {
+    "n_steps": 1000,
+    "net_arch": {"pi": [64, 64, 64], "vf": [64, 64, 64]},
+    "activation_fn": "relu",
+}
+
+# Per-system hyper-parameters (SB3 PPO keyword arguments). See PPO_SEARCH for how they were chosen.
+_BASE: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "batch_size": 100,
+    "n_epochs": 10,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "log_std_init": 0.0,
+}
+PPO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "NLinkPendulum-v0": dict(_BASE),
+    "NLinkPendulumTrack-v0": dict(_BASE),
+    "CartPole-NI4C-v0": dict(_BASE),
+    "VehiclePath-v0": dict(_BASE),
+}
+
+# What was tried, on which budget, with what ROA (filled from benchmarks/results/ppo_search.json).
+PPO_SEARCH: dict[str, Any] = {}
+
+_POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
+
+
+def ppo_settings(env_id: str | None, **overrides: Any) -> dict[str, Any]:
+    """The hyper-parameters PPO uses on ``env_id``: common + per-env defaults + ``overrides``."""
+    out = dict(PPO_COMMON)
+    out.update(PPO_DEFAULTS.get(env_id or "", _BASE))
+    out.update(overrides)
+    return out
+
+
+class RegionReset(gym.Wrapper):
+    """Injects ``options={"region": region}`` into every ``reset`` (SB3's auto-resets included).
+
+    Explicit options passed to ``reset`` are merged on top (an explicit ``"state"`` wins).
+    """
+
+    def __init__(self, env: gym.Env, region: str = "roa") -> None:
+        super().__init__(env)
+        self.region = region
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> Any:
+        opts = {"region": self.region}
+        opts.update(options or {})
+        return self.env.reset(seed=seed, options=opts)
+
+
+def _has_time_limit(env: gym.Env) -> bool:
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, TimeLimit):
+            return True
+        e = e.env
+    return False
+
+
+def _activation(name: str) -> Any:
+    import torch
+
+    acts = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
+    if name not in acts:
+        raise ValueError(f"activation_fn must be one of {sorted(acts)}, got {name!r}")
+    return acts[name]
+
+
+class _Curves(BaseCallback):
+    """SB3 callback: stop after ``max_episodes`` episodes; record rollout statistics."""
+
+    def __init__(self, max_episodes: int | None) -> None:
+        super().__init__()
+        self.max_episodes = max_episodes
+        self.episodes = 0
+        self.curves: dict[str, list[float]] = {
+            "rollout/ep_rew_mean": [],
+            "rollout/ep_len_mean": [],
+            "rollout/timesteps": [],
+        }
+
+    def _on_step(self) -> bool:
+        self.episodes += int(np.sum(self.locals.get("dones", 0)))
+        return self.max_episodes is None or self.episodes < self.max_episodes
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.ep_info_buffer
+        if buf:
+            self.curves["rollout/ep_rew_mean"].append(float(np.mean([e["r"] for e in buf])))
+            self.curves["rollout/ep_len_mean"].append(float(np.mean([e["l"] for e in buf])))
+            self.curves["rollout/timesteps"].append(float(self.model.num_timesteps))
+
+
+class PPO:
+    """Proximal policy optimisation (stable-baselines3) with the paper's budget and networks.
+
+    Parameters
+    ----------
+    env_or_id : gymnasium.Env or str
+        An ni4c env (trained on directly, wrapped) or a registered id
+        (``gym.make(id, **env_kwargs)``).
+    seed : int
+        Seeds SB3 (torch, numpy) and the env.
+    total_timesteps : int, optional
+        Env-step budget; default 600,000 (3000 episodes x 200 steps).
+    max_episodes : int, optional
+        Episode cap (default 3000); None for no cap.
+    env_kwargs : dict, optional
+        Passed to ``gym.make`` when ``env_or_id`` is an id.
+    tensorboard_log : str, optional
+        Folder for SB3's TensorBoard logs.
+    verbose : int
+        SB3 verbosity.
+    torch_threads : int, optional
+        ``torch.set_num_threads`` during `fit` (restored afterwards); default: leave as is.
+    **ppo_kwargs
+        Override `PPO_DEFAULTS` / `PPO_COMMON` entries (SB3 PPO keywords, plus ``net_arch``,
+        ``activation_fn`` ("relu", "tanh", "elu") and ``log_std_init`` for the policy).
+
+    Attributes (after `fit`)
+    ------------------------
+    model : stable_baselines3.PPO
+    samples_used : int
+        Env steps taken while learning.
+    queries_used : int
+        Vector-field evaluations behind them (4 per RK4 step).
+    episodes : int
+    learning_curves : dict
+        ``"rollout/ep_rew_mean"``, ``"rollout/ep_len_mean"``, ``"rollout/timesteps"`` per rollout.
+    fit_seconds : float
+    """
+
+    def __init__(
+        self,
+        env_or_id: Any,
+        seed: int = 0,
+        total_timesteps: int | None = None,
+        max_episodes: int | None = PAPER_EPISODES,
+        env_kwargs: dict | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        torch_threads: int | None = None,
+        **ppo_kwargs: Any,
+    ) -> None:
+        if isinstance(env_or_id, str):
+            import ni4c_envs  # noqa: F401  (registers the ids)
+
+            self.env = gym.make(env_or_id, **(env_kwargs or {}))
+        elif isinstance(env_or_id, gym.Env):
+            if env_kwargs:
+                raise ValueError("env_kwargs only apply when env_or_id is an env id")
+            self.env = env_or_id
+        else:
+            raise ValueError(f"env_or_id must be a gymnasium env or an env id, got {env_or_id!r}")
+        system = getattr(self.env.unwrapped, "system", None)
+        if not isinstance(system, ControlSystem):
+            raise ValueError("PPO needs an ni4c env (env.unwrapped.system)")
+        self.system: ControlSystem = system
+        spec = getattr(self.env, "spec", None)
+        self.env_id: str | None = (
+            env_or_id if isinstance(env_or_id, str) else getattr(spec, "id", None)
+        )
+        self.env_kwargs = dict(env_kwargs or {})
+        self.seed = int(seed)
+        self.total_timesteps = int(PAPER_TIMESTEPS if total_timesteps is None else total_timesteps)
+        if self.total_timesteps < 1:
+            raise ValueError(f"total_timesteps must be >= 1, got {total_timesteps}")
+        self.max_episodes = None if max_episodes is None else int(max_episodes)
+        self.tensorboard_log = tensorboard_log
+        self.verbose = int(verbose)
+        self.torch_threads = torch_threads
+        self.hyperparameters = ppo_settings(self.env_id, **ppo_kwargs)
+        self.model: Any = None
+        self.samples_used = 0
+        self.queries_used = 0
+        self.episodes = 0
+        self.learning_curves: dict[str, list[float]] = {}
+        self.fit_seconds = 0.0
+
+    # ------------------------------------------------------------------ training
+    def _train_env(self) -> gym.Env:
+        env = self.env
+        if not _has_time_limit(env):
+            env = TimeLimit(env, PAPER_EPISODE_STEPS)
+        env = RegionReset(env, "roa")
+        ones = np.ones(self.system.action_dim, dtype=np.float32)
+        return RescaleAction(env, min_action=-ones, max_action=ones)
+
+    def _build(self) -> Any:
+        from stable_baselines3 import PPO as SB3PPO
+
+        hp = dict(self.hyperparameters)
+        policy_kwargs = {
+            "net_arch": hp.pop("net_arch"),
+            "activation_fn": _activation(hp.pop("activation_fn")),
+        }
+        for key in list(hp):
+            if key in _POLICY_KEYS:
+                policy_kwargs[key] = hp.pop(key)
+        return SB3PPO(
+            "MlpPolicy",
+            self._train_env(),
+            seed=self.seed,
+            device="cpu",
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=self.tensorboard_log,
+            verbose=self.verbose,
+            **hp,
+        )
+
+    def fit(
+        self,
+        total_timesteps: int | None = None,
+        max_episodes: int | None = -1,
+        progress_bar: bool = False,
+        tensorboard_log: str | None = None,
+    ) -> PPO:
+        """Train from scratch (or continue a loaded model) for the budget.
+
+        Parameters
+        ----------
+        total_timesteps : int, optional
+            Overrides the constructor's env-step budget.
+        max_episodes : int or None, optional
+            Overrides the episode cap (None: no cap; -1, the default, keeps the constructor's).
+        progress_bar : bool
+            SB3's progress bar (needs tqdm and rich).
+        tensorboard_log : str, optional
+            Overrides the constructor's TensorBoard folder.
+
+        Returns
+        -------
+        PPO
+            ``self``.
+        """
+        import torch
+
+        if total_timesteps is not None:
+            if int(total_timesteps) < 1:
+                raise ValueError(f"total_timesteps must be >= 1, got {total_timesteps}")
+            self.total_timesteps = int(total_timesteps)
+        if max_episodes != -1:
+            self.max_episodes = None if max_episodes is None else int(max_episodes)
+        if tensorboard_log is not None:
+            self.tensorboard_log = tensorboard_log
+        t0 = time.perf_counter()
+        old_threads = torch.get_num_threads()
+        if self.torch_threads is not None:
+            torch.set_num_threads(int(self.torch_threads))
+        try:
+            if self.model is None:
+                self.model = self._build()
+            else:
+                if self.model.get_env() is None:
+                    self.model.set_env(self._train_env())
+                if self.tensorboard_log is not None:
+                    self.model.tensorboard_log = self.tensorboard_log
+            q0 = int(getattr(self.env.unwrapped, "query_count", 0))
+            steps0 = int(self.model.num_timesteps)
+            cb = _Curves(self.max_episodes)
+            self.model.learn(
+                total_timesteps=self.total_timesteps,
+                callback=cb,
+                progress_bar=progress_bar,
+                tb_log_name="ppo",
+                reset_num_timesteps=steps0 == 0,
+            )
+        finally:
+            torch.set_num_threads(old_threads)
+        self.samples_used += int(self.model.num_timesteps) - steps0
+        self.queries_used += int(getattr(self.env.unwrapped, "query_count", 0)) - q0
+        self.episodes += cb.episodes
+        for k, v in cb.curves.items():
+            self.learning_curves.setdefault(k, []).extend(v)
+        self.fit_seconds += time.perf_counter() - t0
+        return self
+
+    # ------------------------------------------------------------------ policy
+    def policy(self, x: Any) -> np.ndarray:
+        """Deterministic action in physical units; (B, nx) -> (B, nu) or (nx,) -> (nu,)."""
+        if self.model is None:
+            raise RuntimeError("call fit() (or load()) before policy()")
+        xb, single = as_batch(x, self.system.state_dim, "x")
+        obs = xb.astype(np.float32)
+        a, _ = self.model.predict(obs, deterministic=True)
+        a = np.clip(np.asarray(a, dtype=np.float64).reshape(xb.shape[0], -1), -1.0, 1.0)
+        low, high = self.system.u_low, self.system.u_high
+        u = low + 0.5 * (a + 1.0) * (high - low)
+        return u[0] if single else u
+
+    __call__ = policy
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike) -> None:
+        """Write ``path/ppo.zip`` (SB3's format) and ``path/ppo.json`` (settings, counts, curves),
+        each atomically."""
+        if self.model is None:
+            raise RuntimeError("call fit() before save()")
+        d = Path(path)
+        d.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".zip")
+        os.close(fd)
+        self.model.save(tmp)
+        os.replace(tmp, d / "ppo.zip")
+        meta = {
+            "method": "ppo",
+            "format_version": FORMAT_VERSION,
+            "env_id": self.env_id,
+            "env_kwargs": self.env_kwargs,
+            "system": self.system.name,
+            "state_dim": self.system.state_dim,
+            "action_dim": self.system.action_dim,
+            "seed": self.seed,
+            "total_timesteps": self.total_timesteps,
+            "max_episodes": self.max_episodes,
+            "hyperparameters": self.hyperparameters,
+            "samples_used": int(self.samples_used),
+            "queries_used": int(self.queries_used),
+            "episodes": int(self.episodes),
+            "fit_seconds": float(self.fit_seconds),
+            "learning_curves": self.learning_curves,
+        }
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(meta, fh, indent=2)
+        os.replace(tmp, d / "ppo.json")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, env: Any) -> PPO:
+        """Rebuild a PPO saved by `save` for ``env`` (an env instance or id).
+
+        Raises
+        ------
+        ValueError
+            Missing or corrupt files, or spaces that do not match ``env``.
+        """
+        from stable_baselines3 import PPO as SB3PPO
+
+        d = Path(path)
+        try:
+            meta = json.loads((d / "ppo.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"cannot read PPO metadata {d / 'ppo.json'}: {exc}") from exc
+        if meta.get("method") != "ppo":
+            raise ValueError(f"{d} does not hold a PPO model (method={meta.get('method')!r})")
+        hp = dict(meta.get("hyperparameters") or {})
+        env_kwargs = meta.get("env_kwargs") if isinstance(env, str) else None
+        obj = cls(
+            env,
+            seed=meta.get("seed", 0),
+            total_timesteps=meta.get("total_timesteps"),
+            max_episodes=meta.get("max_episodes"),
+            env_kwargs=env_kwargs,
+            **hp,
+        )
+        if (obj.system.state_dim, obj.system.action_dim) != (
+            meta.get("state_dim"),
+            meta.get("action_dim"),
+        ):
+            raise ValueError(
+                f"{d}: model is for state/action dims {meta.get('state_dim')}/"
+                f"{meta.get('action_dim')}, env has {obj.system.state_dim}/{obj.system.action_dim}"
+            )
+        try:
+            obj.model = SB3PPO.load(d / "ppo.zip", device="cpu")
+        except Exception as exc:  # noqa: BLE001  (SB3 raises many kinds on a bad zip)
+            raise ValueError(f"cannot load the SB3 model {d / 'ppo.zip'}: {exc}") from exc
+        if obj.model.observation_space.shape != (obj.system.state_dim,):
+            raise ValueError(f"{d}: observation space {obj.model.observation_space} != env's")
+        obj.samples_used = int(meta.get("samples_used", 0))
+        obj.queries_used = int(meta.get("queries_used", 0))
+        obj.episodes = int(meta.get("episodes", 0))
+        obj.fit_seconds = float(meta.get("fit_seconds", 0.0))
+        obj.learning_curves = {k: list(v) for k, v in (meta.get("learning_curves") or {}).items()}
+        return obj

@@ -1,0 +1,94 @@
+"""Small PPO hyper-parameter search (the evidence behind `baselines.ppo.PPO_DEFAULTS`).
+
+Each configuration is trained on one env with one seed for ``--timesteps`` env steps (less than the
+paper's 600K, for time), then judged by `ni4c_learn.roa.estimate_roa` on ``--n-eval`` uniform starts
+in ``roa_region`` drawn with seed 1234 (not the bench's evaluation seed 0). Results are appended to
+``benchmarks/results/ppo_search.json`` (atomic rewrite after every configuration).
+
+    python -m benchmarks.ppo_search --env NLinkPendulum-v0 --timesteps 150000 --configs base,lr1e-3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+CONFIGS: dict[str, dict[str, Any]] = {
+    "base": {},
+    "lr1e-3": {"learning_rate": 1e-3},
+    "gamma995": {"gamma": 0.995, "gae_lambda": 0.98},
+    "std-1": {"log_std_init": -1.0},
+    "bs250ep20": {"batch_size": 250, "n_epochs": 20},
+    "gamma995_std-1": {"gamma": 0.995, "gae_lambda": 0.98, "log_std_init": -1.0},
+    "lr1e-4": {"learning_rate": 1e-4},
+    "clip0.1": {"clip_range": 0.1},
+}
+
+OUT = Path(__file__).resolve().parent / "results" / "ppo_search.json"
+
+
+def _write(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=2)
+    os.replace(tmp, path)
+
+
+def run(env_id: str, name: str, timesteps: int, seed: int, n_eval: int) -> dict[str, Any]:
+    """Train one configuration and return its record."""
+    import gymnasium as gym
+    import torch
+
+    import ni4c_envs  # noqa: F401
+    from baselines.ppo import PPO
+    from ni4c_learn.roa import estimate_roa
+
+    torch.set_num_threads(1)
+    env = gym.make(env_id)
+    m = PPO(env, seed=seed, total_timesteps=timesteps, **CONFIGS[name])
+    m.fit()
+    res = estimate_roa(env, m.policy, n=n_eval, seed=1234, horizon=20.0)
+    curve = m.learning_curves.get("rollout/ep_rew_mean", [])
+    return {
+        "env_id": env_id,
+        "config": name,
+        "overrides": CONFIGS[name],
+        "seed": seed,
+        "timesteps": m.samples_used,
+        "episodes": m.episodes,
+        "fit_seconds": m.fit_seconds,
+        "final_ep_rew_mean": curve[-1] if curve else None,
+        "best_ep_rew_mean": max(curve) if curve else None,
+        "roa": res.to_dict(),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", default="NLinkPendulum-v0")
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--timesteps", type=int, default=150_000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-eval", type=int, default=2000)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    for name in args.configs.split(","):
+        t0 = time.perf_counter()
+        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval)
+        rec["wall_seconds"] = time.perf_counter() - t0
+        data = json.loads(out.read_text()) if out.exists() else []
+        data.append(rec)
+        _write(out, data)
+        print(f"{args.env} {name}: ROA {rec['roa']['fraction']:.3f} "
+              f"rew {rec['final_ep_rew_mean']} ({rec['wall_seconds']:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
