@@ -7,5 +7,11 @@ from ni4c_learn.config import NI4CConfig
 from ni4c_learn.data import Dataset, collect
 from ni4c_learn.trainer import NI4C, TrainingDivergedError, failure_probability
 
-__all__ = ["NI4C", "NI4CConfig", "Dataset", "collect", "TrainingDivergedError",
-           "failure_probability"]
+__all__ = [
+    "NI4C",
+    "NI4CConfig",
+    "Dataset",
+    "collect",
+    "TrainingDivergedError",
+    "failure_probability",
+]

@@ -14,7 +14,8 @@ class NI4CConfig:
     """Hyper-parameters of NI4C. Defaults are the paper's (sec. IV-A) unless noted.
 
     Plant facts (Q, alpha, bounds, regions, x_eq, u_eq) are *not* repeated here: they are read from
-    ``env.unwrapped.system``. ``Q`` and ``alpha`` may be overridden (``NI4C(env, Q=..., alpha=...)``);
+    ``env.unwrapped.system``. ``Q`` and ``alpha`` may be overridden
+    (``NI4C(env, Q=..., alpha=...)``);
     ``None`` means "the system's value".
     """
 
@@ -27,7 +28,8 @@ class NI4CConfig:
     dropout: float = 0.0
     """Dropout probability in all nets (0: off; 0.2 for MC dropout, paper sec. IV-C)."""
     eps: float = 1e-9
-    """ε guarding ``‖∇V‖²`` in Theorem 1's correction term (‖∇V‖² is clamped below at ε)."""
+    """Guard of ``‖∇V‖²`` in Theorem 1's correction: clamped below at ``eps·4λ_min(Q)²``, i.e.
+    active only within ``‖e‖ < √eps`` of x_eq (the authors' code added an absolute 1e-7)."""
     Q: list | None = None
     """Lyapunov weight over the error coordinates; None = ``system.Q``."""
     alpha: float | None = None
@@ -48,9 +50,11 @@ class NI4CConfig:
     """Half-width of the near-x_eq box relative to the training box."""
 
     weighting: str = "lyapunov"
-    """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper) or "lyapunov"
-    (residual² / (V(x)/mean V + weight_c), so relative errors near x_eq count; keeps Theorem 1
-    intact since only the loss changes, never f_s). Part of the Hurwitz fix."""
+    """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper), "lyapunov"
+    (residual² · (1 + c) / (V(x)/mean V + c)) or "distance" (the same with the squared distance
+    to x_eq in box-normalised error coordinates instead of V, so coordinates with tiny Q weights
+    count too). Relative errors near x_eq then matter; Theorem 1 stays intact since only the loss
+    changes, never f_s. Part of the Hurwitz fix."""
     weight_c: float = 0.05
     """Offset c of the Lyapunov weighting (relative to the mean V of the data)."""
     normalise_residual: bool = True
@@ -91,8 +95,10 @@ class NI4CConfig:
     def __post_init__(self) -> None:
         if self.data not in ("derivatives", "transitions"):
             raise ValueError(f"data must be 'derivatives' or 'transitions', got {self.data!r}")
-        if self.weighting not in ("none", "lyapunov"):
-            raise ValueError(f"weighting must be 'none' or 'lyapunov', got {self.weighting!r}")
+        if self.weighting not in ("none", "lyapunov", "distance"):
+            raise ValueError(
+                f"weighting must be 'none', 'lyapunov' or 'distance', got {self.weighting!r}"
+            )
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
         if not 0.0 < self.near_eq_scale <= 1.0:
@@ -101,7 +107,9 @@ class NI4CConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (self.lr > 0 and 0 < self.lr_decay <= 1):
-            raise ValueError(f"lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}")
+            raise ValueError(
+                f"lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.eps <= 0:

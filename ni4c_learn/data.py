@@ -65,7 +65,9 @@ class Dataset:
         n = len(self.x)
         for name in ("u", "fu", "f0"):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"dataset arrays differ in length: x {n}, {name} {len(getattr(self, name))}")
+                raise ValueError(
+                    f"dataset arrays differ in length: x {n}, {name} {len(getattr(self, name))}"
+                )
         if self.fu.shape != self.x.shape or self.f0.shape != self.x.shape:
             raise ValueError("fu and f0 must have the shape of x")
 
@@ -76,7 +78,7 @@ class Dataset:
         return Dataset(self.x[idx], self.u[idx], self.fu[idx], self.f0[idx], dict(self.meta))
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Save as ``path`` (``.npz``, arrays) + ``path`` with ``.json`` suffix (metadata); atomic."""
+        """Save ``path`` (``.npz``, arrays) and its ``.json`` sibling (metadata); atomic."""
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -119,8 +121,12 @@ def _shrunk_box(system, region: str, scale: float) -> np.ndarray:
 
 
 def sample_states(
-    system, rng: np.random.Generator, n: int, region: str = "train",
-    near_eq_fraction: float = 0.0, near_eq_scale: float = 0.1,
+    system,
+    rng: np.random.Generator,
+    n: int,
+    region: str = "train",
+    near_eq_fraction: float = 0.0,
+    near_eq_scale: float = 0.1,
 ) -> np.ndarray:
     """``n`` states uniform in the region, a fraction of them from the box shrunk around x_eq.
 
@@ -172,9 +178,17 @@ def _transition_derivatives(env, x: np.ndarray, u: np.ndarray, rng, obs_noise: f
 
 
 def collect(
-    env, n: int, seed: int = 0, source: str = "derivatives", region: str = "train",
-    near_eq_fraction: float = 0.0, near_eq_scale: float = 0.1, obs_noise: float = 0.0,
-    x: np.ndarray | None = None, u: np.ndarray | None = None, meta: dict | None = None,
+    env,
+    n: int,
+    seed: int = 0,
+    source: str = "derivatives",
+    region: str = "train",
+    near_eq_fraction: float = 0.0,
+    near_eq_scale: float = 0.1,
+    obs_noise: float = 0.0,
+    x: np.ndarray | None = None,
+    u: np.ndarray | None = None,
+    meta: dict | None = None,
 ) -> Dataset:
     """Collect ``n`` samples from the black-box plant ``env``.
 
@@ -218,8 +232,11 @@ def collect(
     x = np.asarray(x, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     info: dict[str, Any] = {
-        "source": source, "seed": int(seed), "region": region,
-        "near_eq_fraction": near_eq_fraction, "near_eq_scale": near_eq_scale,
+        "source": source,
+        "seed": int(seed),
+        "region": region,
+        "near_eq_fraction": near_eq_fraction,
+        "near_eq_scale": near_eq_scale,
     }
     if source == "derivatives":
         q0 = base.query_count
@@ -232,8 +249,12 @@ def collect(
         f0, ok_0, steps_0 = _transition_derivatives(env, x, np.zeros_like(u), rng, obs_noise)
         ok = ok_u & ok_0
         x, u, fu, f0 = x[ok], u[ok], fu[ok], f0[ok]
-        info.update(queries=0, env_steps=int(steps_u + steps_0), dropped=int((~ok).sum()),
-                    obs_noise=obs_noise)
+        info.update(
+            queries=0,
+            env_steps=int(steps_u + steps_0),
+            dropped=int((~ok).sum()),
+            obs_noise=obs_noise,
+        )
         if len(x) == 0:
             raise ValueError("every transition sample left X; use a smaller sampling region")
     else:

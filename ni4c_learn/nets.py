@@ -1,4 +1,4 @@
-"""Networks of NI4C (paper sec. III): MLP, input-effect net, NN_P, stable hypothesis, bounded policy.
+"""Networks of NI4C (paper sec. III): MLP, input effect ĝ, NN_P, stable f_s, bounded policy.
 
 All networks take *physical* states and inputs and normalise internally with constants stored as
 buffers, so a saved state dict is self-contained. Coordinates:
@@ -41,14 +41,16 @@ class MLP(nn.Module):
         Dropout probability after every hidden ReLU (0 disables; used for MC dropout).
     """
 
-    def __init__(self, n_in: int, n_out: int, hidden: int = 64, depth: int = 3, dropout: float = 0.0):
+    def __init__(
+        self, n_in: int, n_out: int, hidden: int = 64, depth: int = 3, dropout: float = 0.0
+    ):
         super().__init__()
         if depth < 1 or hidden < 1:
             raise ValueError(f"depth and hidden must be >= 1, got {depth} and {hidden}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout}")
         widths = [n_in] + [hidden] * depth
-        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
         self.out = nn.Linear(hidden, n_out)
         self.dropout = float(dropout)
 
@@ -174,14 +176,12 @@ class PNet(nn.Module):
 
 
 class StableHypothesis(nn.Module):
-    """Theorem 1: ``f_s = −P∇V − ReLU(−W + αV) / (‖∇V‖² + ε) ∇V`` over error coordinates.
+    """Theorem 1: ``f_s = −P∇V − ReLU(−W + αV) / max(‖∇V‖², ε') ∇V`` over error coordinates.
 
-    ``V = eᵀQe``, ``∇V = 2Qe``, ``W = ∇Vᵀ P ∇V``. With ``ε > 0`` the decay is
-    ``∇Vᵀ f_s ≤ −αV · ‖∇V‖² / (‖∇V‖² + ε)``; since ``‖∇V‖² ≥ 4 λ_min(Q) V`` the bound is
-    ``≤ −αV + αεV/(‖∇V‖² + ε)``, i.e. exact ``−αV`` up to a relative ``ε/‖∇V‖²`` that only matters
-    within ``‖∇V‖² ~ ε`` of the origin (ε = 1e-9 default). ``eps_mode="scaled"`` removes even that:
-    the correction is computed as ``ReLU(·)/‖∇V‖²`` with ``‖∇V‖²`` clamped below at ε, which is the
-    exact Theorem 1 expression wherever ``‖∇V‖² ≥ ε``.
+    ``V = eᵀQe``, ``∇V = 2Qe``, ``W = ∇Vᵀ P ∇V``. The guard ``ε' = ε · 4 λ_min(Q)²`` is relative
+    to Q: since ``‖∇V‖² ≥ 4 λ_min(Q)² ‖e‖²`` it is active only where ``‖e‖² < ε`` (ε = 1e-9:
+    within 3e-5 of x_eq), and elsewhere f_s is exactly Theorem 1's, so ``∇Vᵀ f_s ≤ −αV``. (An
+    absolute ε would, with Q weights of 1e-4, weaken the decay over a visible part of the box.)
     """
 
     def __init__(self, pnet: PNet, Q, alpha: float, eps: float = 1e-9):
@@ -190,7 +190,9 @@ class StableHypothesis(nn.Module):
         self.emap = pnet.emap
         self.register_buffer("Q", torch.as_tensor(Q, dtype=torch.float32))
         self.alpha = float(alpha)
-        self.eps = float(eps)
+        lam_min = float(torch.linalg.eigvalsh(torch.as_tensor(Q, dtype=torch.float64)).min())
+        # ‖∇V‖² ≥ 4 λ_min(Q)² ‖e‖²: the clamp below acts only where ‖e‖² < eps
+        self.register_buffer("g2_min", torch.tensor(float(eps) * 4.0 * lam_min**2))
 
     def lyapunov(self, e: torch.Tensor) -> torch.Tensor:
         return torch.einsum("...i,ij,...j->...", e, self.Q, e)
@@ -202,7 +204,7 @@ class StableHypothesis(nn.Module):
         p = self.pnet(x, masks)
         pg = (p @ grad.unsqueeze(-1)).squeeze(-1)
         w = (grad * pg).sum(-1, keepdim=True)
-        g2 = (grad * grad).sum(-1, keepdim=True).clamp_min(self.eps)
+        g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), self.g2_min)
         return -pg - torch.relu(self.alpha * v - w) / g2 * grad
 
 
@@ -210,7 +212,8 @@ class BoundedPolicy(nn.Module):
     """``π(x) = u_eq + (u_high − u_low) ⊙ (σ(z(x) + b) − σ(b))``, ``z(x) = m(x̃) − m(x̃_eq)``.
 
     σ is the logistic function (a shifted tanh, ``σ(y) = (1 + tanh(y/2))/2``) and
-    ``b = logit((u_eq − u_low)/(u_high − u_low))``. So π is smooth, its range is exactly the open box
+    ``b = logit((u_eq − u_low)/(u_high − u_low))``. So π is smooth, its range is exactly the open
+    box
     (u_low, u_high) — asymmetric bounds and ``u_eq`` off-centre included — and ``π(x_eq) = u_eq``
     (``z`` is set to exactly 0 where ``x == x_eq``).
     """
@@ -226,7 +229,6 @@ class BoundedPolicy(nn.Module):
         self.register_buffer("u_eq", u_eq.float())
         self.register_buffer("span", span.float())
         self.register_buffer("bias", torch.log(r / (1 - r)).float())
-        self.register_buffer("sig_b", torch.sigmoid(torch.log(r / (1 - r))).float())
         self.m = MLP(nx, nu, hidden, depth, dropout)
 
     def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
@@ -240,4 +242,5 @@ class BoundedPolicy(nn.Module):
             z = (out[:b] - out[b:]).reshape(*x.shape[:-1], -1)
         at_eq = (x == self.emap.x_eq).all(-1, keepdim=True)
         z = torch.where(at_eq, torch.zeros_like(z), z)
-        return self.u_eq + self.span * (torch.sigmoid(z + self.bias) - self.sig_b)
+        u = self.u_eq + self.span * (torch.sigmoid(z + self.bias) - torch.sigmoid(self.bias))
+        return torch.where(at_eq, self.u_eq.expand_as(u), u)

@@ -24,8 +24,15 @@ from ni4c_learn.config import NI4CConfig
 from ni4c_learn.data import Dataset, atomic_write_bytes, atomic_write_json, collect, sample_states
 from ni4c_learn.nets import BoundedPolicy, ErrorMap, InputEffectNet, PNet, StableHypothesis
 
-__all__ = ["NI4C", "NI4CModel", "TrainingDivergedError", "simulate_closed_loop",
-           "simple_roa", "failure_probability", "closed_loop_jacobian"]
+__all__ = [
+    "NI4C",
+    "NI4CModel",
+    "TrainingDivergedError",
+    "simulate_closed_loop",
+    "simple_roa",
+    "failure_probability",
+    "closed_loop_jacobian",
+]
 
 MODEL_FILE = "model.pt"
 CONFIG_FILE = "config.json"
@@ -79,6 +86,16 @@ class NI4CModel(nn.Module):
             "res_scale", torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
         )
         self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
+        self.register_buffer("d_mean", torch.as_tensor(float(scales.get("d_mean", 1.0))))
+
+    def weight_distance(self, x: torch.Tensor, kind: str) -> torch.Tensor:
+        """Distance-to-x_eq measure of the loss weighting, normalised to mean 1 over the data:
+        ``V(x)/mean V`` ("lyapunov") or ``‖e/h‖²/mean`` with h the box half-widths ("distance")."""
+        e = self.emap.error(x)
+        if kind == "lyapunov":
+            return self.fs.lyapunov(e) / self.v_mean
+        h = self.emap.x_scale.index_select(-1, self.emap.err_idx)
+        return ((e / h) ** 2).sum(-1) / self.d_mean
 
     def closed_loop_residual(self, x: torch.Tensor, f0e: torch.Tensor) -> torch.Tensor:
         """Eq. 11 residual ``f(x,0) + ĝ(x, π(x)) − f_s(x)`` on error rows, divided by res_scale."""
@@ -107,22 +124,36 @@ def compute_scales(system, data: Dataset, cfg: NI4CConfig) -> dict[str, Any]:
         Q = np.diag(Q)
     e = system.error(data.x)
     v_mean = float(np.einsum("bi,ij,bj->b", e, Q, e).mean())
-    return {"g_scale": g_scale, "res_scale": res_scale, "v_mean": max(v_mean, 1e-12)}
+    box = system.region(cfg.region)
+    half = 0.5 * (box[1] - box[0])
+    half = np.where(half > 0, half, 1.0)[err]
+    d_mean = float(((e / half) ** 2).sum(axis=1).mean())
+    return {
+        "g_scale": g_scale,
+        "res_scale": res_scale,
+        "v_mean": max(v_mean, 1e-12),
+        "d_mean": max(d_mean, 1e-12),
+    }
 
 
 # ---------------------------------------------------------------------------------- simulation
 def _env_system(env):
     base = getattr(env, "unwrapped", env)
     if not hasattr(base, "system") or not hasattr(base, "f"):
-        raise ValueError("env must be an ni4c ControlEnv (env.unwrapped.system and env.unwrapped.f)")
+        raise ValueError(
+            "env must be an ni4c ControlEnv (env.unwrapped.system and env.unwrapped.f)"
+        )
     return base, base.system
 
 
 def simulate_closed_loop(
-    env, policy: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, horizon: float = 20.0,
+    env,
+    policy: Callable[[np.ndarray], np.ndarray],
+    x0: np.ndarray,
+    horizon: float = 20.0,
     v_threshold: float = 1e-3,
 ) -> dict[str, np.ndarray]:
-    """Simulate ``x' = f(x, π(x))`` from the starts ``x0`` through the black-box ``env.unwrapped.f``.
+    """Simulate ``x' = f(x, π(x))`` from ``x0`` through the black-box ``env.unwrapped.f``.
 
     RK4 with the input held over each ``dt`` (as the env steps), angles wrapped, the input clipped
     to the bound. NI4C's rule (paper sec. IV-A): a start fails as soon as the state leaves X; it
@@ -173,8 +204,9 @@ class SimpleROA:
         return {"fraction": self.fraction, "n": int(len(self.success))}
 
 
-def simple_roa(env, policy, n: int = 1000, seed: int = 0, horizon: float = 20.0,
-               region: str = "roa", **_: Any) -> SimpleROA:
+def simple_roa(
+    env, policy, n: int = 1000, seed: int = 0, horizon: float = 20.0, region: str = "roa", **_: Any
+) -> SimpleROA:
     """A minimal ROA estimate: ``n`` uniform starts in ``region``, NI4C's rule (see
     `simulate_closed_loop`). The shared estimator is `ni4c_learn.roa.estimate_roa`."""
     _, system = _env_system(env)
@@ -186,8 +218,9 @@ def _default_roa_fn():
     try:
         from ni4c_learn.roa import estimate_roa
     except ImportError:  # pragma: no cover - roa.py is written in parallel
-        warnings.warn("ni4c_learn.roa not available; using ni4c_learn.trainer.simple_roa",
-                      stacklevel=3)
+        warnings.warn(
+            "ni4c_learn.roa not available; using ni4c_learn.trainer.simple_roa", stacklevel=3
+        )
         return simple_roa
     return estimate_roa
 
@@ -213,9 +246,25 @@ def closed_loop_jacobian(env, policy, x: np.ndarray | None = None, h: float = 1e
 class _Stage:
     """One training stage with pre-built tensors and index batching (no DataLoader)."""
 
-    def __init__(self, name, params, loss_fn, train, val, cfg, epochs, gen, writer, ckpt, module,
-                 curves, progress, trained):
+    def __init__(
+        self,
+        name,
+        params,
+        loss_fn,
+        train,
+        val,
+        cfg,
+        epochs,
+        gen,
+        writer,
+        ckpt,
+        module,
+        curves,
+        progress,
+        trained,
+    ):
         self.trained = trained
+        self.step_offset = len(curves.get("stage1/val_loss", [])) if name == "stage2" else 0
         self.name, self.params, self.loss_fn = name, list(params), loss_fn
         self.train, self.val, self.cfg, self.epochs = train, val, cfg, epochs
         self.gen, self.writer, self.ckpt, self.module = gen, writer, ckpt, module
@@ -224,8 +273,12 @@ class _Stage:
     def run(self) -> float:
         cfg = self.cfg
         try:
-            opt = torch.optim.Adam(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay if
-                                   self.name == "stage1" else 0.0, fused=True)
+            opt = torch.optim.Adam(
+                self.params,
+                lr=cfg.lr,
+                weight_decay=cfg.weight_decay if self.name == "stage1" else 0.0,
+                fused=True,
+            )
         except (RuntimeError, TypeError):  # pragma: no cover - old torch
             opt = torch.optim.Adam(self.params, lr=cfg.lr, foreach=True)
         n = self.train[0].shape[0]
@@ -233,8 +286,13 @@ class _Stage:
         best, best_state = math.inf, None
         from tqdm.auto import tqdm
 
-        bar = tqdm(range(self.epochs), desc=f"NI4C {self.name}", disable=self.progress,
-                   leave=False, dynamic_ncols=True)
+        bar = tqdm(
+            range(self.epochs),
+            desc=f"NI4C {self.name}",
+            disable=self.progress,
+            leave=False,
+            dynamic_ncols=True,
+        )
         tr_curve = self.curves.setdefault(f"{self.name}/train_loss", [])
         va_curve = self.curves.setdefault(f"{self.name}/val_loss", [])
         for epoch in bar:
@@ -248,7 +306,7 @@ class _Stage:
             total = torch.zeros(())
             n_batches = 0
             for k in range(0, n - bs + 1, bs):
-                batch = [t[k:k + bs] for t in tensors]
+                batch = [t[k : k + bs] for t in tensors]
                 loss = self.loss_fn(*batch)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -273,7 +331,7 @@ class _Stage:
                 step = len(va_curve) - 1
                 self.writer.add_scalar(f"{self.name}/train_loss", train_loss, step)
                 self.writer.add_scalar(f"{self.name}/val_loss", val_loss, step)
-                self.writer.add_scalar("lr", lr, step + (0 if self.name == "stage1" else 10**6))
+                self.writer.add_scalar("lr", lr, self.step_offset + step)
             if val_loss < best:
                 best = val_loss
                 best_state = [p.detach().clone() for p in self.params]
@@ -287,7 +345,7 @@ class _Stage:
 
     def _restore(self, state) -> None:
         with torch.no_grad():
-            for p, s in zip(self.params, state):
+            for p, s in zip(self.params, state, strict=True):
                 p.copy_(s)
 
     def _save_ckpt(self) -> None:
@@ -333,8 +391,10 @@ class NI4C:
         self.seed = int(seed)
         unknown = set(overrides) - NI4CConfig.field_names()
         if unknown:
-            raise ValueError(f"unknown NI4C options {sorted(unknown)}; "
-                             f"expected fields of NI4CConfig: {sorted(NI4CConfig.field_names())}")
+            raise ValueError(
+                f"unknown NI4C options {sorted(unknown)}; "
+                f"expected fields of NI4CConfig: {sorted(NI4CConfig.field_names())}"
+            )
         if "Q" in overrides and overrides["Q"] is not None:
             overrides["Q"] = np.asarray(overrides["Q"], dtype=np.float64).tolist()
         self.config = NI4CConfig(**overrides)
@@ -354,23 +414,39 @@ class NI4C:
         """Collect ``n`` samples with this agent's config (source, region, near-x_eq fraction)."""
         cfg = self.config
         spec = getattr(getattr(self.env, "unwrapped", self.env), "spec", None)
-        meta = {"env_id": getattr(spec, "id", None) if spec else None,
-                "env_kwargs": dict(getattr(spec, "kwargs", {}) or {}) if spec else {},
-                "system": self.system.name}
+        meta = {
+            "env_id": getattr(spec, "id", None) if spec else None,
+            "env_kwargs": dict(getattr(spec, "kwargs", {}) or {}) if spec else {},
+            "system": self.system.name,
+        }
         kw.setdefault("region", cfg.region)
         kw.setdefault("near_eq_fraction", cfg.near_eq_fraction)
         kw.setdefault("near_eq_scale", cfg.near_eq_scale)
-        data = collect(self.env, n, seed=seed, source=cfg.data, obs_noise=cfg.obs_noise,
-                       meta=_jsonable(meta), **kw)
+        data = collect(
+            self.env,
+            n,
+            seed=seed,
+            source=cfg.data,
+            obs_noise=cfg.obs_noise,
+            meta=_jsonable(meta),
+            **kw,
+        )
         self.samples_used += int(data.meta.get("queries", 0)) + int(data.meta.get("env_steps", 0))
         return data
 
     # ------------------------------------------------------------------ Algorithm 1
     def fit(
-        self, n_train: int = 10_000, n_val: int = 5_000, epochs: int | None = None,
-        batch_size: int | None = None, lr: float | None = None, lr_decay: float | None = None,
-        dataset: Dataset | None = None, val_dataset: Dataset | None = None,
-        skip_stage1: bool = False, **overrides: Any,
+        self,
+        n_train: int = 10_000,
+        n_val: int = 5_000,
+        epochs: int | None = None,
+        batch_size: int | None = None,
+        lr: float | None = None,
+        lr_decay: float | None = None,
+        dataset: Dataset | None = None,
+        val_dataset: Dataset | None = None,
+        skip_stage1: bool = False,
+        **overrides: Any,
     ) -> NI4C:
         """Algorithm 1: collect data, train ĝ (stage 1, eq. 7), then NN_P and π (stage 2, eq. 11).
 
@@ -393,8 +469,12 @@ class NI4C:
             ``self``.
         """
         t0 = time.perf_counter()
-        for key, val in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr),
-                         ("lr_decay", lr_decay)):
+        for key, val in (
+            ("epochs", epochs),
+            ("batch_size", batch_size),
+            ("lr", lr),
+            ("lr_decay", lr_decay),
+        ):
             if val is not None:
                 overrides[key] = val
         self._update_config(overrides)
@@ -418,7 +498,9 @@ class NI4C:
         if unknown:
             raise ValueError(f"unknown NI4C options {sorted(unknown)}")
         structural = {"hidden", "depth", "p_rank", "dropout", "eps", "Q", "alpha", "region"}
-        changed = {k for k in overrides if k in structural and overrides[k] != getattr(self.config, k)}
+        changed = {
+            k for k in overrides if k in structural and overrides[k] != getattr(self.config, k)
+        }
         if changed:
             raise ValueError(f"{sorted(changed)} fix the network structure; pass them to NI4C(...)")
         self.config = NI4CConfig.from_dict({**self.config.to_dict(), **overrides})
@@ -433,7 +515,6 @@ class NI4C:
             from torch.utils.tensorboard import SummaryWriter
 
             writer = SummaryWriter(cfg.tensorboard)
-        progress = None if cfg.progress is None else (not cfg.progress)
         try:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed + 1)
@@ -448,10 +529,16 @@ class NI4C:
                     self._stage1(t, v, gen, writer)
                 self._stage2(t, v, gen, writer)
                 if writer is not None:
-                    hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
-                          for k, v in cfg.to_dict().items() if k != "extra"}
-                    final = {f"hparam/{k}": min(c) for k, c in self.learning_curves.items()
-                             if k.endswith("val_loss") and c}
+                    hp = {
+                        k: (v if isinstance(v, (int, float, str, bool)) else str(v))
+                        for k, v in cfg.to_dict().items()
+                        if k != "extra"
+                    }
+                    final = {
+                        f"hparam/{k}": min(c)
+                        for k, c in self.learning_curves.items()
+                        if k.endswith("val_loss") and c
+                    }
                     writer.add_hparams(hp, final, run_name="hparams")
         finally:
             if writer is not None:
@@ -468,32 +555,56 @@ class NI4C:
 
         for p in g.parameters():
             p.requires_grad_(True)
-        stage = _Stage("stage1", g.parameters(), loss_fn, t, v, self.config, self.config.epochs,
-                       gen, writer, self.config.checkpoint_dir, self.model, self.learning_curves,
-                       None if self.config.progress is None else not self.config.progress, [g])
+        stage = _Stage(
+            "stage1",
+            g.parameters(),
+            loss_fn,
+            t,
+            v,
+            self.config,
+            self.config.epochs,
+            gen,
+            writer,
+            self.config.checkpoint_dir,
+            self.model,
+            self.learning_curves,
+            None if self.config.progress is None else not self.config.progress,
+            [g],
+        )
         return stage.run()
 
     def _stage2(self, t, v, gen, writer) -> float:
         m, cfg = self.model, self.config
         for p in m.g.parameters():
             p.requires_grad_(False)
-        weighted = cfg.weighting == "lyapunov"
+        kind = cfg.weighting
         c = float(cfg.weight_c)
 
         def loss_fn(x, u, gn, f0e):
             r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
-            if weighted:
-                e = m.emap.error(x)
-                vx = m.fs.lyapunov(e) / m.v_mean
-                # weight 1 at V = mean V, (1 + c)/c at x_eq: relative errors near x_eq count
-                return (r2 * ((1.0 + c) / (vx + c))).mean()
+            if kind != "none":
+                # weight 1 at mean distance, (1 + c)/c at x_eq: relative errors near x_eq count
+                return (r2 * ((1.0 + c) / (m.weight_distance(x, kind) + c))).mean()
             return r2.mean()
 
         params = list(m.p.parameters()) + list(m.pi.parameters())
         epochs = cfg.epochs_stage2 or cfg.epochs
-        stage = _Stage("stage2", params, loss_fn, t, v, cfg, epochs, gen, writer,
-                       cfg.checkpoint_dir, m, self.learning_curves,
-                       None if cfg.progress is None else not cfg.progress, [m.p, m.pi])
+        stage = _Stage(
+            "stage2",
+            params,
+            loss_fn,
+            t,
+            v,
+            cfg,
+            epochs,
+            gen,
+            writer,
+            cfg.checkpoint_dir,
+            m,
+            self.learning_curves,
+            None if cfg.progress is None else not cfg.progress,
+            [m.p, m.pi],
+        )
         best = stage.run()
         for p in m.g.parameters():
             p.requires_grad_(True)
@@ -501,9 +612,17 @@ class NI4C:
 
     # ------------------------------------------------------------------ Algorithm 2
     def fit_iterative(
-        self, rounds: int = 3, n_per_round: int = 5_000, n_val: int = 2_000, epochs: int = 100,
-        initial_scale: float = 0.3, explore: float = 0.3, roa_fn: Callable | None = None,
-        roa_n: int = 1_000, roa_horizon: float = 10.0, roa_kwargs: dict | None = None,
+        self,
+        rounds: int = 3,
+        n_per_round: int = 5_000,
+        n_val: int = 2_000,
+        epochs: int = 100,
+        initial_scale: float = 0.3,
+        explore: float = 0.3,
+        roa_fn: Callable | None = None,
+        roa_n: int = 1_000,
+        roa_horizon: float = 10.0,
+        roa_kwargs: dict | None = None,
         **overrides: Any,
     ) -> list[dict[str, Any]]:
         """Algorithm 2 (paper sec. IV-C): grow the data from a small safe region along the ROA.
@@ -542,10 +661,20 @@ class NI4C:
         self.history = []
         for r in range(int(rounds)):
             self._train(data, val)
-            res = roa_fn(self.env, self.policy, n=int(roa_n), seed=self.seed + r,
-                         horizon=roa_horizon, **(roa_kwargs or {}))
-            rec = {"round": r + 1, "roa_fraction": float(res.fraction), "n_samples": len(data),
-                   "samples_used": int(self.samples_used)}
+            res = roa_fn(
+                self.env,
+                self.policy,
+                n=int(roa_n),
+                seed=self.seed + r,
+                horizon=roa_horizon,
+                **(roa_kwargs or {}),
+            )
+            rec = {
+                "round": r + 1,
+                "roa_fraction": float(res.fraction),
+                "n_samples": len(data),
+                "samples_used": int(self.samples_used),
+            }
             if hasattr(res, "to_dict"):
                 rec["roa"] = _jsonable(res.to_dict())
             self.history.append(rec)
@@ -553,14 +682,18 @@ class NI4C:
                 break
             ok = np.asarray(res.x0)[np.asarray(res.success, dtype=bool)]
             if len(ok) == 0:
-                warnings.warn("Algorithm 2: empty ROA estimate; sampling from the initial region",
-                              stacklevel=2)
+                warnings.warn(
+                    "Algorithm 2: empty ROA estimate; sampling from the initial region",
+                    stacklevel=2,
+                )
                 ok = sample_states(sys_, rng, 100, self.config.region, 1.0, initial_scale)
             pick = ok[rng.integers(len(ok), size=int(n_per_round))]
             x_new = pick + 0.05 * half * rng.uniform(-1, 1, size=pick.shape)
             x_new = np.clip(x_new, box[0], box[1])
             span = 0.5 * (sys_.u_high - sys_.u_low)
-            u_new = self.policy(x_new) + explore * span * rng.uniform(-1, 1, size=(len(x_new), sys_.action_dim))
+            u_new = self.policy(x_new) + explore * span * rng.uniform(
+                -1, 1, size=(len(x_new), sys_.action_dim)
+            )
             u_new = sys_.clip_action(u_new)
             new = self.collect_data(len(x_new), int(rng.integers(2**31)), x=x_new, u=u_new)
             data = _concat(data, new)
@@ -601,7 +734,9 @@ class NI4C:
         """MC-dropout samples of π: (n_mc, B, nu); sample k uses one fixed dropout mask for the
         whole batch (a sampled policy). Needs ``dropout > 0``."""
         if self.config.dropout <= 0:
-            raise ValueError("policy_samples needs a model trained with dropout > 0 (NI4C(env, dropout=0.2))")
+            raise ValueError(
+                "policy_samples needs a model trained with dropout > 0 (NI4C(env, dropout=0.2))"
+            )
         arr, xt, single = self._as_tensor(x)
         masks = self.sample_policy_masks(n_mc, seed)
         u = self._policy_with_masks(xt.unsqueeze(0).expand(int(n_mc), -1, -1), masks)
@@ -627,17 +762,25 @@ class NI4C:
         buf = io.BytesIO()
         torch.save({k: v.detach().clone() for k, v in self.model.state_dict().items()}, buf)
         atomic_write_bytes(path / MODEL_FILE, buf.getvalue())
-        atomic_write_json(path / CONFIG_FILE, {
-            "format_version": FORMAT_VERSION, "method": "ni4c", "seed": self.seed,
-            "config": _jsonable(self.config.to_dict()), "system": _system_signature(self.system),
-            "samples_used": int(self.samples_used), "fit_seconds": float(self.fit_seconds),
-            "learning_curves": self.learning_curves, "history": _jsonable(self.history),
-        })
+        atomic_write_json(
+            path / CONFIG_FILE,
+            {
+                "format_version": FORMAT_VERSION,
+                "method": "ni4c",
+                "seed": self.seed,
+                "config": _jsonable(self.config.to_dict()),
+                "system": _system_signature(self.system),
+                "samples_used": int(self.samples_used),
+                "fit_seconds": float(self.fit_seconds),
+                "learning_curves": self.learning_curves,
+                "history": _jsonable(self.history),
+            },
+        )
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike, env) -> NI4C:
-        """Load a model written by `save` for ``env``; corrupt or mismatched files raise ValueError."""
+        """Load a model written by `save` for ``env``; corrupt/mismatched files: ValueError."""
         path = Path(path)
         cfg_path, model_path = path / CONFIG_FILE, path / MODEL_FILE
         if not cfg_path.exists() or not model_path.exists():
@@ -653,13 +796,17 @@ class NI4C:
         want, got = _system_signature(system), meta.get("system")
         if want != got:
             diff = sorted(k for k in want if not got or want[k] != got.get(k))
-            raise ValueError(f"{path}: model was trained for a different system (differs in {diff})")
+            raise ValueError(
+                f"{path}: model was trained for a different system (differs in {diff})"
+            )
         try:
             state = torch.load(model_path, map_location="cpu", weights_only=True)
         except Exception as exc:
             raise ValueError(f"{model_path}: corrupt or unreadable weights ({exc})") from exc
         agent = cls(env, seed=int(meta.get("seed", 0)), **cfg)
-        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        if not isinstance(state, dict) or not all(
+            isinstance(v, torch.Tensor) for v in state.values()
+        ):
             raise ValueError(f"{model_path}: expected a state dict of tensors")
         try:
             agent.model.load_state_dict(state, strict=True)
@@ -674,8 +821,13 @@ class NI4C:
 
 
 def failure_probability(
-    agent: NI4C, x0: np.ndarray, n_mc: int = 50, horizon: float = 20.0, seed: int | None = None,
-    env=None, v_threshold: float = 1e-3,
+    agent: NI4C,
+    x0: np.ndarray,
+    n_mc: int = 50,
+    horizon: float = 20.0,
+    seed: int | None = None,
+    env=None,
+    v_threshold: float = 1e-3,
 ) -> np.ndarray:
     """Per-start failure probability over ``n_mc`` MC-dropout closed-loop simulations.
 
@@ -731,17 +883,29 @@ def _tensors(d: Dataset, m: NI4CModel) -> list[torch.Tensor]:
 def _concat(a: Dataset, b: Dataset) -> Dataset:
     meta = dict(a.meta)
     meta["n_parts"] = int(meta.get("n_parts", 1)) + 1
-    return Dataset(np.concatenate([a.x, b.x]), np.concatenate([a.u, b.u]),
-                   np.concatenate([a.fu, b.fu]), np.concatenate([a.f0, b.f0]), meta)
+    return Dataset(
+        np.concatenate([a.x, b.x]),
+        np.concatenate([a.u, b.u]),
+        np.concatenate([a.fu, b.fu]),
+        np.concatenate([a.f0, b.f0]),
+        meta,
+    )
 
 
 def _system_signature(system) -> dict[str, Any]:
-    return _jsonable({
-        "name": system.name, "state_dim": system.state_dim, "action_dim": system.action_dim,
-        "error_indices": list(system.error_indices), "angle_indices": list(system.angle_indices),
-        "x_eq": np.round(system.x_eq, 12).tolist(), "u_eq": np.round(system.u_eq, 12).tolist(),
-        "u_low": np.round(system.u_low, 12).tolist(), "u_high": np.round(system.u_high, 12).tolist(),
-    })
+    return _jsonable(
+        {
+            "name": system.name,
+            "state_dim": system.state_dim,
+            "action_dim": system.action_dim,
+            "error_indices": list(system.error_indices),
+            "angle_indices": list(system.angle_indices),
+            "x_eq": np.round(system.x_eq, 12).tolist(),
+            "u_eq": np.round(system.u_eq, 12).tolist(),
+            "u_low": np.round(system.u_low, 12).tolist(),
+            "u_high": np.round(system.u_high, 12).tolist(),
+        }
+    )
 
 
 def _jsonable(obj: Any) -> Any:

@@ -1,0 +1,233 @@
+"""NI4C training: stabilisation, determinism, persistence, errors, logging, CLI, data sources."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_ni4c_plants import double_integrator, inverted_pendulum, tracking_integrator
+
+from ni4c_learn import NI4C, TrainingDivergedError, failure_probability
+from ni4c_learn.data import Dataset, collect
+from ni4c_learn.trainer import closed_loop_jacobian, simple_roa
+
+torch.set_num_threads(1)
+TINY = dict(n_train=1000, n_val=300, epochs=8, progress=False)
+
+
+@pytest.fixture(scope="module")
+def di_agent():
+    env = double_integrator()
+    return NI4C(env, seed=0).fit(**TINY)
+
+
+def test_double_integrator_closed_loop_is_hurwitz(di_agent):
+    env = di_agent.env
+    J = closed_loop_jacobian(env, di_agent.policy)
+    assert J.shape == (2, 2)
+    assert np.linalg.eigvals(J).real.max() < 0
+    # an untrained policy of the same architecture need not stabilise: the test is informative
+    assert di_agent.samples_used == 2 * (1000 + 300)
+    curves = di_agent.learning_curves
+    assert set(curves) == {
+        "stage1/train_loss",
+        "stage1/val_loss",
+        "stage2/train_loss",
+        "stage2/val_loss",
+    }
+    assert all(len(c) == 8 for c in curves.values())
+    assert curves["stage1/val_loss"][-1] < curves["stage1/val_loss"][0]
+    assert di_agent.fit_seconds > 0
+
+
+def test_double_integrator_policy_reaches_origin(di_agent):
+    res = simple_roa(di_agent.env, di_agent.policy, n=100, seed=0, horizon=20.0, region="train")
+    assert res.fraction > 0.9
+
+
+def test_same_seed_same_weights_and_save_load_round_trip(di_agent, tmp_path):
+    env = di_agent.env
+    other = NI4C(env, seed=0).fit(**TINY)
+    for (k, a), b in zip(
+        di_agent.model.state_dict().items(), other.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    different = NI4C(env, seed=1).fit(n_train=200, n_val=50, epochs=1, progress=False)
+    assert not torch.equal(different.model.pi.m.out.weight, other.model.pi.m.out.weight)
+
+    di_agent.save(tmp_path / "m")
+    loaded = NI4C.load(tmp_path / "m", env)
+    x = np.random.default_rng(0).uniform(-3, 3, (500, 2))
+    assert np.array_equal(loaded.policy(x), di_agent.policy(x))
+    assert loaded.samples_used == di_agent.samples_used
+    assert loaded.learning_curves == di_agent.learning_curves
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert cfg["config"]["epochs"] == 8 and cfg["method"] == "ni4c"
+
+
+def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
+    di_agent.save(tmp_path / "m")
+    with pytest.raises(ValueError, match="different system"):
+        NI4C.load(tmp_path / "m", inverted_pendulum())
+    (tmp_path / "m" / "model.pt").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="corrupt"):
+        NI4C.load(tmp_path / "m", di_agent.env)
+    di_agent.save(tmp_path / "m")
+    (tmp_path / "m" / "config.json").write_text("{broken")
+    with pytest.raises(ValueError, match="corrupt"):
+        NI4C.load(tmp_path / "m", di_agent.env)
+    # weights of a different architecture
+    di_agent.save(tmp_path / "m")
+    NI4C(di_agent.env, seed=0, hidden=8).save(tmp_path / "small")
+    (tmp_path / "m" / "model.pt").write_bytes((tmp_path / "small" / "model.pt").read_bytes())
+    with pytest.raises(ValueError, match="do not match"):
+        NI4C.load(tmp_path / "m", di_agent.env)
+    # a pickled non-tensor object is refused by weights_only loading
+    import pickle
+
+    (tmp_path / "m" / "model.pt").write_bytes(pickle.dumps({"a": object}))
+    with pytest.raises(ValueError):
+        NI4C.load(tmp_path / "m", di_agent.env)
+
+
+def test_nan_loss_names_stage_and_epoch_and_keeps_checkpoint(tmp_path):
+    env = double_integrator()
+    data = collect(env, 300, seed=0)
+    val = collect(env, 100, seed=1)
+    agent = NI4C(env, seed=0, checkpoint_dir=str(tmp_path), progress=False)
+    orig = type(agent.model).closed_loop_residual
+
+    def poisoned(self, x, f0e):  # stage 2 diverges
+        return orig(self, x, f0e) * torch.tensor(float("nan"))
+
+    type(agent.model).closed_loop_residual = poisoned
+    with pytest.raises(TrainingDivergedError, match=r"stage2.*epoch 1/"):
+        agent.fit(dataset=data, val_dataset=val, epochs=2)
+    type(agent.model).closed_loop_residual = orig
+    assert (tmp_path / "stage1_best.pt").exists()
+    state = torch.load(tmp_path / "stage1_best.pt", weights_only=True)
+    assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+
+
+def test_tensorboard_tags(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    env = double_integrator()
+    NI4C(env, seed=0, tensorboard=str(tmp_path)).fit(
+        n_train=200, n_val=50, epochs=2, progress=False
+    )
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {
+        "stage1/train_loss",
+        "stage1/val_loss",
+        "stage2/train_loss",
+        "stage2/val_loss",
+        "lr",
+    } <= tags
+    assert len(acc.Scalars("lr")) == 4
+    assert any(p.is_dir() for p in tmp_path.iterdir())  # hparams run
+
+
+def test_dataset_save_load_and_transitions_source(tmp_path):
+    env = inverted_pendulum()
+    d = collect(env, 400, seed=0, source="transitions", meta={"env_id": "custom"})
+    assert d.meta["queries"] == 0 and d.meta["env_steps"] == 4 * 400
+    exact = env.unwrapped.system.dynamics(d.x, d.u)
+    rel = np.abs(d.fu - exact).max(axis=0) / np.abs(exact).max(axis=0)
+    assert np.all(rel < 0.01)  # second-order estimator, dt = 0.01
+    path = d.save(tmp_path / "train")
+    back = Dataset.load(path)
+    assert np.array_equal(back.x, d.x) and np.array_equal(back.f0, d.f0)
+    assert back.meta["env_id"] == "custom" and back.meta["n"] == len(d)
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="not a valid"):
+        Dataset.load(tmp_path / "bad.npz")
+    agent = NI4C(env, seed=0, data="transitions", obs_noise=1e-4)
+    agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
+    assert agent.samples_used == 4 * 400
+    assert agent.policy(np.zeros((1, 2))).shape == (1, 1)
+
+
+def test_cli_smoke(tmp_path, capsys):
+    import ni4c_envs
+    from ni4c_learn.cli import main
+
+    env_id = ni4c_envs.ENV_IDS[0]
+    try:
+        import gymnasium as gym
+
+        gym.make(env_id, n=2)
+    except Exception:  # pragma: no cover - env helper not landed yet
+        pytest.skip(f"{env_id} not importable yet")
+    out = tmp_path / "run"
+    argv = [
+        "--env",
+        env_id,
+        "--env-kwargs",
+        "n=2",
+        "--epochs",
+        "1",
+        "--n-train",
+        "200",
+        "--n-val",
+        "50",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert str(out / "model") in text and "tensorboard" in text
+    for rel in (
+        "model/model.pt",
+        "model/config.json",
+        "config.json",
+        "dataset/train.npz",
+        "dataset/val.json",
+        "checkpoints/stage1_done.pt",
+    ):
+        assert (out / rel).exists(), rel
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env_kwargs"] == {"n": 2} and cfg["seed"] == 3 and cfg["config"]["epochs"] == 1
+    assert main(argv + ["--resume"]) == 0
+    assert "resumed stage 1" in capsys.readouterr().out
+
+
+def test_fit_iterative_with_pluggable_roa():
+    env = double_integrator()
+    calls = []
+
+    def roa_fn(env_, policy, n, seed, horizon, **kw):
+        calls.append(n)
+        return simple_roa(env_, policy, n=n, seed=seed, horizon=horizon, region="train")
+
+    agent = NI4C(env, seed=0, progress=False)
+    hist = agent.fit_iterative(
+        rounds=2, n_per_round=300, n_val=100, epochs=3, roa_fn=roa_fn, roa_n=50, roa_horizon=5.0
+    )
+    assert len(hist) == 2 and calls == [50, 50]
+    assert hist[1]["n_samples"] == 600 and hist[0]["n_samples"] == 300
+    assert all(0.0 <= h["roa_fraction"] <= 1.0 for h in hist)
+    assert agent.samples_used > hist[0]["samples_used"]
+
+
+def test_mc_dropout_samples_and_failure_probability():
+    env = tracking_integrator()
+    agent = NI4C(env, seed=0, dropout=0.2).fit(n_train=300, n_val=100, epochs=3, progress=False)
+    x = np.random.default_rng(0).uniform(-1, 1, (7, 2))
+    s = agent.policy_samples(x, n_mc=20)
+    assert s.shape == (20, 7, 1)
+    assert s.std(axis=0).max() > 0  # samples differ
+    assert np.all(s >= -2.0) and np.all(s <= 2.0)
+    assert np.array_equal(s, agent.policy_samples(x, n_mc=20))  # seeded
+    p = failure_probability(agent, x, n_mc=10, horizon=2.0)
+    assert p.shape == (7,) and np.all((p >= 0) & (p <= 1))
+    far = np.array([[4.9, 0.0]])  # e' = 0.5 e + u with |u| <= 2 cannot recover from 4.9
+    assert failure_probability(agent, far, n_mc=5, horizon=3.0)[0] == 1.0
+    with pytest.raises(ValueError, match="dropout"):
+        NI4C(env, seed=0).policy_samples(x)
