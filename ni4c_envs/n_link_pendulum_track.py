@@ -67,11 +67,17 @@ class Reference:
             raise ValueError("amplitudes and phases must be (n, K) arrays of one shape")
         self.w0 = float(w0)
         self.n, self.K = self.amplitudes.shape
-        k = np.arange(1, self.K + 1, dtype=np.float64)
-        # sin(k phi + c) = sin(k phi) cos c + cos(k phi) sin c: (K, n) weights of S_k, C_k
-        a, c = self.amplitudes.T, self.phases.T
-        self._r_s, self._r_c = a * np.cos(c), a * np.sin(c)
-        self._k = k[:, None]
+        # One (3n, 2K) matrix W maps the harmonics H = [sin phi, cos phi, sin 2phi, cos 2phi, ..]
+        # to [r; r'; r''] (sin(k phi + c) = sin(k phi) cos c + cos(k phi) sin c).
+        k = np.arange(1, self.K + 1, dtype=np.float64)[None, :]
+        a, ca, sa = self.amplitudes, np.cos(self.phases), np.sin(self.phases)
+        w = self.w0
+        n, K = self.n, self.K
+        W = np.zeros((3 * n, 2 * K))
+        W[:n, 0::2], W[:n, 1::2] = a * ca, a * sa
+        W[n : 2 * n, 0::2], W[n : 2 * n, 1::2] = -w * k * a * sa, w * k * a * ca
+        W[2 * n :, 0::2], W[2 * n :, 1::2] = -(w * w) * k * k * a * ca, -(w * w) * k * k * a * sa
+        self.W = W
 
     @classmethod
     def random(
@@ -90,26 +96,38 @@ class Reference:
         c = rng.uniform(-np.pi, np.pi, (n, n_harmonics))
         return cls(a, c, w0)
 
-    def _harmonics(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``S[:, k-1] = sin(k phi)``, ``C[:, k-1] = cos(k phi)`` (angle-addition recursion)."""
-        phi = np.asarray(phi, dtype=np.float64).reshape(-1)
-        S = np.empty((phi.shape[0], self.K))
-        C = np.empty((phi.shape[0], self.K))
-        s1, c1 = np.sin(phi), np.cos(phi)
-        S[:, 0], C[:, 0] = s1, c1
-        for j in range(1, self.K):
-            S[:, j] = S[:, j - 1] * c1 + C[:, j - 1] * s1
-            C[:, j] = C[:, j - 1] * c1 - S[:, j - 1] * s1
-        return S, C
+    def rows(self, phi: np.ndarray) -> np.ndarray:
+        """``[r; r'; r'']`` as a (3n, B) array (contiguous rows) for phases ``phi`` (B,)."""
+        B = phi.shape[0]
+        H = np.empty((2 * self.K, B))
+        s1, c1 = H[0], H[1]
+        # sin and cos from t = tan(phi/2) (numpy's float64 tan is vectorised, sin/cos are not)
+        np.multiply(phi, 0.5, out=s1)
+        np.tan(s1, out=s1)
+        np.multiply(s1, s1, out=c1)
+        c1 += 1.0
+        np.divide(2.0, c1, out=c1)
+        s1 *= c1
+        c1 -= 1.0
+        tmp = np.empty(B)
+        for j in range(1, self.K):  # angle addition: (j+1) phi = j phi + phi
+            sp, cp, sn, cn = H[2 * j - 2], H[2 * j - 1], H[2 * j], H[2 * j + 1]
+            np.multiply(sp, c1, out=sn)
+            np.multiply(cp, s1, out=tmp)
+            sn += tmp
+            np.multiply(cp, c1, out=cn)
+            np.multiply(sp, s1, out=tmp)
+            cn -= tmp
+        # einsum's own loop: a BLAS matmul of this thin shape is slower, and much slower
+        # when OpenBLAS threads compete with other work
+        return np.einsum("ij,jb->ib", self.W, H)
 
     def __call__(self, phi: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(r, r', r'')`` at phases ``phi`` (shape (B,)), each of shape (B, n)."""
-        S, C = self._harmonics(phi)
-        k, w = self._k, self.w0
-        r = S @ self._r_s + C @ self._r_c
-        rd = w * (C @ (k * self._r_s) - S @ (k * self._r_c))
-        rdd = -(w * w) * (S @ (k * k * self._r_s) + C @ (k * k * self._r_c))
-        return r, rd, rdd
+        phi = np.ascontiguousarray(phi, dtype=np.float64).reshape(-1)
+        R = self.rows(phi).T
+        n = self.n
+        return R[:, :n].copy(), R[:, n : 2 * n].copy(), R[:, 2 * n :].copy()
 
 
 class TrackingDynamics:
@@ -129,14 +147,16 @@ class TrackingDynamics:
 
     def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         n = self.n
-        r, rd, rdd = self.reference(x[:, 2 * n])
-        xp = np.empty((x.shape[0], 2 * n))
-        np.add(x[:, :n], r, out=xp[:, :n])
-        np.add(x[:, n : 2 * n], rd, out=xp[:, n:])
-        fp = self.pendulum(xp, u)
+        B = x.shape[0]
+        R = self.reference.rows(x[:, 2 * n])  # (3n, B): r, r', r''
+        XT = np.empty((2 * n, B))  # pendulum state [theta; omega], rows contiguous
+        for i in range(2 * n):
+            np.add(x[:, i], R[i], out=XT[i])
+        fp = self.pendulum(XT.T, u)
         out = np.empty_like(x)
         out[:, :n] = x[:, n : 2 * n]
-        np.subtract(fp[:, n:], rdd, out=out[:, n : 2 * n])
+        for i in range(n):
+            np.subtract(fp[:, n + i], R[2 * n + i], out=out[:, n + i])
         out[:, 2 * n] = self.reference.w0
         return out
 
