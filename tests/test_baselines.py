@@ -1,0 +1,228 @@
+"""LQR and PPO baselines through the shared method interface."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+import ni4c_envs  # noqa: F401  (registers the ids)
+from baselines import LQR, PPO, get_method
+from baselines.lqr import linearize
+from baselines.ppo import PPO_DEFAULTS, RegionReset, ppo_settings
+from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn.roa import estimate_roa
+
+torch.set_num_threads(1)
+
+# issue 2 / settings.md: the 2-link upright linearisation
+DW_DTHETA = np.array([[39.24, -19.62], [-39.24, 39.24]])
+DW_DU = np.array([[4.0, -4.0], [-4.0, 8.0]])
+
+
+def _known_2link() -> tuple[np.ndarray, np.ndarray]:
+    A = np.zeros((4, 4))
+    A[:2, 2:] = np.eye(2)
+    A[2:, :2] = DW_DTHETA
+    B = np.zeros((4, 2))
+    B[2:] = DW_DU
+    return A, B
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    return gym.make("NLinkPendulum-v0")
+
+
+@pytest.fixture(scope="module")
+def fitted_lqr(pendulum):
+    return LQR(pendulum, seed=0, r_grid=[1e-3, 1e-1], n_select=100, horizon=5.0).fit()
+
+
+# ---------------------------------------------------------------------------------------- LQR
+def test_finite_differences_match_known_linearisation(pendulum):
+    base = pendulum.unwrapped
+    q0 = base.query_count
+    A, B, n_q = linearize(base.f, base.system.x_eq, base.system.u_eq)
+    A_true, B_true = _known_2link()
+    np.testing.assert_allclose(A, A_true, atol=1e-6)
+    np.testing.assert_allclose(B, B_true, atol=1e-6)
+    assert n_q == 2 * (4 + 2) and base.query_count - q0 == n_q
+
+
+def test_lqr_gain_equals_care_solution(fitted_lqr):
+    m = fitted_lqr
+    A_true, B_true = _known_2link()
+    np.testing.assert_allclose(m.A, A_true, atol=1e-6)
+    np.testing.assert_allclose(m.B, B_true, atol=1e-6)
+    assert m.samples_used == 12
+    Q = m.system.Q
+    P = scipy.linalg.solve_continuous_are(A_true, B_true, Q, m.R)
+    K = np.linalg.solve(m.R, B_true.T @ P)
+    np.testing.assert_allclose(m.K, K, rtol=1e-5, atol=1e-6)
+    # closed loop Hurwitz, eigenvalues are those of A - BK
+    assert np.all(np.real(m.eigenvalues) < 0)
+    np.testing.assert_allclose(
+        np.sort_complex(m.eigenvalues), np.sort_complex(np.linalg.eigvals(A_true - B_true @ K)),
+        rtol=1e-6,
+    )
+
+
+def test_lqr_choice_of_r_is_best_roa(fitted_lqr):
+    m = fitted_lqr
+    rs, roas = m.learning_curves["select/r"], m.learning_curves["select/roa"]
+    assert rs == [1e-3, 1e-1] and len(roas) == 2
+    best = rs[int(np.argmax(roas))]
+    np.testing.assert_allclose(m.R, best * np.eye(2))
+    assert m.tuning_steps > 0 and m.fit_seconds > 0
+    # the choice is reproduced by an independent ROA run on the selection sample
+    again = LQR(m.env, R=best).fit()
+    res = estimate_roa(
+        m.env, again.policy, n=100, seed=m.seed + 10_007, horizon=5.0
+    )
+    assert res.fraction == pytest.approx(max(roas))
+
+
+def test_lqr_stabilises_small_starts(pendulum, fitted_lqr):
+    sysm = pendulum.unwrapped.system
+    x0 = sysm.sample(np.random.default_rng(5), 200, "train") * 0.2
+    res = estimate_roa(pendulum, fitted_lqr.policy, x0=x0, horizon=10.0)
+    assert res.fraction == 1.0
+    # and with the input off the same starts fall over (so the check means something)
+    off = estimate_roa(pendulum, lambda x: np.zeros((len(x), 2)), x0=x0, horizon=10.0)
+    assert off.fraction == 0.0
+
+
+def test_lqr_control_law_wraps_and_clips(fitted_lqr):
+    m = fitted_lqr
+    x = np.array([[np.pi - 0.01, 0.0, 0.0, 0.0], [-np.pi + 0.01 + 2 * np.pi, 0.0, 0, 0]])
+    u = m.policy(x)
+    dx = np.array([[np.pi - 0.01, 0, 0, 0], [-np.pi + 0.01, 0, 0, 0]])
+    expected = np.clip(-dx @ m.K.T, -10, 10)
+    np.testing.assert_allclose(u, expected)
+    assert (np.abs(u) <= 10).all() and (np.abs(u) == 10).any()
+    small = np.array([0.01, -0.02, 0.03, 0.0])
+    np.testing.assert_allclose(m.policy(small), -m.K @ small)
+    with pytest.raises(ValueError, match="shape"):
+        m.policy(np.zeros((3, 5)))
+
+
+def test_lqr_fixed_r_and_bad_input(pendulum):
+    m = LQR(pendulum, R=0.01).fit()
+    np.testing.assert_allclose(m.R, 0.01 * np.eye(2))
+    assert m.learning_curves == {}
+    with pytest.raises(ValueError, match="positive definite"):
+        LQR(pendulum, R=[1.0, -1.0])
+    with pytest.raises(ValueError, match="r_grid"):
+        LQR(pendulum, r_grid=[1.0, -2.0])
+    with pytest.raises(ValueError, match="ni4c gym env"):
+        LQR(gym.make("Pendulum-v1"))
+    with pytest.raises(RuntimeError, match="fit"):
+        LQR(pendulum).policy(np.zeros(4))
+
+
+def test_lqr_save_load_round_trip(tmp_path, pendulum, fitted_lqr):
+    fitted_lqr.save(tmp_path / "model")
+    meta = json.loads((tmp_path / "model" / "lqr.json").read_text())
+    assert meta["method"] == "lqr" and meta["samples_used"] == 12
+    loaded = LQR.load(tmp_path / "model", pendulum)
+    for k in ("A", "B", "K", "R"):
+        np.testing.assert_array_equal(getattr(loaded, k), getattr(fitted_lqr, k))
+    x = pendulum.unwrapped.system.sample(np.random.default_rng(0), 50, "roa")
+    np.testing.assert_array_equal(loaded.policy(x), fitted_lqr.policy(x))
+    assert loaded.learning_curves == fitted_lqr.learning_curves
+    with pytest.raises(ValueError, match="dims|shape"):
+        LQR.load(tmp_path / "model", gym.make("NLinkPendulum-v0", n=3))
+    with pytest.raises(ValueError, match="cannot read"):
+        LQR.load(tmp_path / "missing", pendulum)
+
+
+def test_lqr_tracking_env_designs_on_error_block():
+    env = gym.make("NLinkPendulumTrack-v0")
+    sysm = env.unwrapped.system
+    m = LQR(env, R=1e-2).fit()
+    exo = [i for i in range(sysm.state_dim) if i not in sysm.error_indices]
+    assert exo and np.all(m.K[:, exo] == 0.0)
+    assert np.all(np.real(m.eigenvalues) < 0) and len(m.eigenvalues) == len(sysm.error_indices)
+
+
+def test_registry_returns_baselines():
+    assert get_method("lqr") is LQR and get_method("ppo") is PPO
+
+
+# ---------------------------------------------------------------------------------------- PPO
+def test_ppo_smoke_fit_policy_save_load(tmp_path, pendulum):
+    m = PPO(pendulum, seed=0, total_timesteps=2000, tensorboard_log=str(tmp_path / "tb"))
+    m.fit()
+    assert m.samples_used == 2000
+    assert m.queries_used == 4 * 2000  # one RK4 step = 4 vector-field evaluations
+    assert m.episodes > 0 and m.fit_seconds > 0
+    curve = m.learning_curves["rollout/ep_rew_mean"]
+    assert len(curve) == 2 and all(np.isfinite(curve)) and all(c < 0 for c in curve)
+    assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
+    hp = m.hyperparameters
+    assert hp["n_steps"] == 1000 and hp["net_arch"] == {"pi": [64] * 3, "vf": [64] * 3}
+    assert m.model.policy.activation_fn is torch.nn.ReLU
+
+    x = pendulum.unwrapped.system.sample(np.random.default_rng(1), 64, "roa")
+    u = m.policy(x)
+    assert u.shape == (64, 2) and (np.abs(u) <= 10).all()
+    # physical units: the network's [-1, 1] action scaled by the bound 10
+    a, _ = m.model.predict(x.astype(np.float32), deterministic=True)
+    np.testing.assert_allclose(u, 10.0 * np.clip(a, -1, 1), rtol=1e-6, atol=1e-6)
+    assert m.policy(x[0]).shape == (2,)
+
+    m.save(tmp_path / "model")
+    loaded = PPO.load(tmp_path / "model", pendulum)
+    np.testing.assert_array_equal(loaded.policy(x), u)
+    assert loaded.samples_used == 2000 and loaded.learning_curves == m.learning_curves
+    res = estimate_roa(pendulum, loaded.policy, n=50, seed=0, horizon=2.0)
+    assert res.n == 50  # the estimator accepts it as any other policy
+    with pytest.raises(ValueError, match="cannot read"):
+        PPO.load(tmp_path / "missing", pendulum)
+
+
+def test_ppo_episode_cap_and_roa_starts():
+    # A plant whose roa_region is far wider than its train_region: starts must come from the former.
+    sysm = ControlSystem(
+        name="drift",
+        state_dim=1,
+        action_dim=1,
+        dt=0.05,
+        f=lambda x, u: 0.5 * x + u,
+        state_bounds=[[-5.0], [5.0]],
+        train_region=[[-0.1], [0.1]],
+        roa_region=[[-4.0], [4.0]],
+        Q=[1.0],
+        alpha=0.5,
+        u_low=[-1.0],
+        u_high=[1.0],
+    )
+    env = gym.wrappers.TimeLimit(ControlEnv(sysm), 200)
+    m = PPO(env, seed=1, total_timesteps=5000, max_episodes=4)
+    train_env = m._train_env()
+    starts = [train_env.reset(seed=i)[1]["state"][0] for i in range(20)]
+    assert max(abs(s) for s in starts) > 0.5  # not from train_region
+    assert train_env.action_space.low[0] == -1.0 and train_env.action_space.high[0] == 1.0
+    m.fit()
+    assert m.episodes == 4 and m.samples_used < 5000
+    # an explicit state still wins over the injected region
+    obs, info = RegionReset(env).reset(options={"state": [0.05]})
+    assert info["state"][0] == pytest.approx(0.05)
+
+
+def test_ppo_defaults_and_bad_input():
+    for env_id in ni4c_envs.ENV_IDS:
+        assert env_id in PPO_DEFAULTS
+    hp = ppo_settings("NLinkPendulum-v0", learning_rate=1e-3)
+    assert hp["learning_rate"] == 1e-3 and hp["n_steps"] == 1000
+    with pytest.raises(ValueError, match="env"):
+        PPO(42)
+    with pytest.raises(ValueError, match="total_timesteps"):
+        PPO("NLinkPendulum-v0", total_timesteps=0)
+    with pytest.raises(RuntimeError, match="fit"):
+        PPO("NLinkPendulum-v0").policy(np.zeros(4))
