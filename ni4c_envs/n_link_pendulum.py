@@ -256,8 +256,9 @@ class NLinkPendulumEnv(ControlEnv):
 
     ## Arguments
     ``gym.make("NLinkPendulum-v0", n=2, masses=None, lengths=None, g=9.81, damping=0.0,
-    dt=0.01, u_max=10.0, Q=None, alpha=0.5, render_mode=None)``; see
-    `make_n_link_pendulum_system`. Invalid values raise ``ValueError`` at ``gym.make``.
+    dt=0.01, u_max=10.0, Q=None, alpha=0.5, render_mode=None, penalty_horizon=200)``; see
+    `make_n_link_pendulum_system` (``penalty_horizon`` sizes the terminal penalty, see
+    `ControlEnv`). Invalid values raise ``ValueError`` at ``gym.make``.
     ``render_mode="rgb_array"`` draws the links and masses.
 
     ## Version History

@@ -339,7 +339,9 @@ class NLinkPendulumTrackEnv(ControlEnv):
     ## Arguments
     ``gym.make("NLinkPendulumTrack-v0", w0=2.0, amplitude=0.3, n_harmonics=2,
     reference_seed=0, masses=None, lengths=None, g=9.81, damping=0.0, dt=0.01, u_max=10.0,
-    Q=None, alpha=0.5, render_mode=None)``; see `make_n_link_pendulum_track_system`.
+    Q=None, alpha=0.5, n=2, render_mode=None, penalty_horizon=200)``; see
+    `make_n_link_pendulum_track_system` (``n`` other than 2 works too: state
+    ``[e_theta (n), e_omega (n), phi]``).
     ``render_mode="rgb_array"`` draws the links and a grey ghost of the reference.
 
     ## Version History
