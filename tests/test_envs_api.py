@@ -82,8 +82,10 @@ def test_spaces_system_and_registered_limit(env_id, kwargs):
     assert np.isfinite(env.observation_space.high).all()
     np.testing.assert_allclose(env.action_space.low, system.u_low.astype(np.float32))
     np.testing.assert_allclose(env.action_space.high, system.u_high.astype(np.float32))
-    # the equilibrium is an equilibrium of the black box
-    np.testing.assert_allclose(env.unwrapped.f(system.x_eq, system.u_eq), 0.0, atol=1e-9)
+    # the equilibrium is an equilibrium of the black box (a tracking task has none: its
+    # exogenous reference phase keeps moving and the feed-forward is state-dependent)
+    if len(system.error_indices) == system.state_dim:
+        np.testing.assert_allclose(env.unwrapped.f(system.x_eq, system.u_eq), 0.0, atol=1e-9)
     # the regions lie inside X
     for box in (system.train_region, system.roa_region):
         assert system.in_bounds(box).all()
