@@ -140,6 +140,20 @@ def bench_linalg_baseline(
     return res
 
 
+def derivation_seconds(ns: tuple[int, ...] = (1, 2, 3, 4)) -> dict[str, float]:
+    """Wall time of Kane's derivation plus code generation per n, from a cleared cache."""
+    from ni4c_envs import _kane
+
+    out = {}
+    for n in ns:
+        _kane.derive.cache_clear()
+        _kane.compile_dynamics.cache_clear()
+        t0 = time.perf_counter()
+        _kane.compile_dynamics(n)
+        out[f"n={n}"] = time.perf_counter() - t0
+    return out
+
+
 def atomic_write_json(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -193,9 +207,16 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{r['f_batch_100000'] / base['f_batch_100000']:.1f}x faster at B=1e5)"
             )
 
+    deriv = derivation_seconds()
+    print(
+        "\nKane derivation + code generation (s): "
+        + ", ".join(f"{k}: {v:.2f}" for k, v in deriv.items())
+    )
+
     import numpy
 
     payload = {
+        "derivation_seconds": deriv,
         "units": "states per second",
         "batches": list(BATCHES),
         "rk4_step_batch": STEP_BATCH,

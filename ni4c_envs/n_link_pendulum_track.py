@@ -18,6 +18,7 @@ is exogenous (policies see it, V ignores it).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -148,6 +149,8 @@ class TrackingDynamics:
     def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         n = self.n
         B = x.shape[0]
+        if B == 1:  # one state: float arithmetic, no small-array overhead
+            return self._single(x, u)
         R = self.reference.rows(x[:, 2 * n])  # (3n, B): r, r', r''
         XT = np.empty((2 * n, B))  # pendulum state [theta; omega], rows contiguous
         for i in range(2 * n):
@@ -158,6 +161,21 @@ class TrackingDynamics:
         for i in range(n):
             np.subtract(fp[:, n + i], R[2 * n + i], out=out[:, n + i])
         out[:, 2 * n] = self.reference.w0
+        return out
+
+    def _single(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        n, ref = self.n, self.reference
+        phi = float(x[0, 2 * n])
+        h = [math.sin(k * phi) for k in range(1, ref.K + 1)]
+        c = [math.cos(k * phi) for k in range(1, ref.K + 1)]
+        H = [v for pair in zip(h, c, strict=True) for v in pair]
+        R = [sum(wij * hj for wij, hj in zip(row, H, strict=True)) for row in ref.W.tolist()]
+        xs = x[0].tolist()
+        xp = np.array([[xs[i] + R[i] for i in range(2 * n)]])
+        fp = self.pendulum(xp, u)[0].tolist()
+        out = np.empty_like(x)
+        out[0, : 2 * n] = xs[n : 2 * n] + [fp[n + i] - R[2 * n + i] for i in range(n)]
+        out[0, 2 * n] = ref.w0
         return out
 
     def feedforward(self, phi: Any) -> np.ndarray:

@@ -358,3 +358,32 @@ def test_pickle_roundtrip():
     rng = np.random.default_rng(3)
     x, u = random_states(rng, 2, 30), rng.uniform(-10, 10, (30, 2))
     np.testing.assert_array_equal(f2(x, u), sys.f(x, u))
+
+
+def test_layouts_broadcast_input_and_threads():
+    """Non-contiguous/broadcast inputs and concurrent threads give the same numbers."""
+    import threading
+
+    sys = make_n_link_pendulum_system(n=3, damping=0.05)
+    rng = np.random.default_rng(5)
+    x, u = random_states(rng, 3, 5000), rng.uniform(-10, 10, (5000, 3))
+    ref = sys.f(x, u)
+    np.testing.assert_array_equal(sys.f(np.asfortranarray(x), np.asfortranarray(u)), ref)
+    np.testing.assert_array_equal(sys.f(x[::2], u[::2]), ref[::2])
+    one_u = sys.dynamics(x[:50], u[0])  # u broadcast over the batch (stride-0 view)
+    np.testing.assert_allclose(one_u, sys.f(x[:50], np.repeat(u[:1], 50, axis=0)), rtol=1e-15)
+
+    results: dict[int, np.ndarray] = {}
+
+    def work(k: int) -> None:
+        xs, us = x[k::2], u[k::2]
+        for _ in range(20):
+            results[k] = sys.f(xs, us)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    np.testing.assert_array_equal(results[0], ref[0::2])
+    np.testing.assert_array_equal(results[1], ref[1::2])
