@@ -136,7 +136,10 @@ def plot_responses(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tup
     styles = ["-", "--", ":", "-."]
     for m_idx, (method, (_rec, arrays, seed)) in enumerate(items):
         color = f"C{m_idx % 10}"
-        t, xs, us = arrays["resp_t"], arrays["resp_x"], arrays["resp_u"]
+        t, xs, us = arrays["resp_t"], arrays["resp_x"].copy(), arrays["resp_u"]
+        ok = np.isfinite(xs).all(axis=1)
+        for c in system.angle_indices:  # show angles continuous (no jumps at ±π)
+            xs[ok, c] = np.unwrap(xs[ok, c])
         for ax, c in zip(axes[:-1], coords, strict=True):
             ax.plot(t, xs[:, c], color=color, label=f"{method} (seed {seed})")
         for k in range(us.shape[1]):
@@ -152,7 +155,8 @@ def plot_responses(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tup
         axes[-1].legend(fontsize=7, loc="best", ncol=2)
     x0 = items[0][1][1]["resp_x"][0]
     start = ", ".join(f"{system.state_names[k]}={x0[k]:.2f}" for k in range(len(x0)))
-    fig.suptitle(f"{title}: closed loop from {start}\n(curves end where a run leaves X)",
+    fig.suptitle(f"{title}: closed loop from {start}\n(angles unwrapped; curves end where a run "
+                 "leaves X)",
                  fontsize=9)
     return _save(fig, path)
 
@@ -190,58 +194,71 @@ def plot_phase_portrait(reps: dict[str, tuple[dict, dict, int]], system: Any, sl
     return _save(fig, path)
 
 
+X_SUFFIXES = ("/timesteps", "/r", "/steps", "/episodes")
+
+
+def _curve_panels(per_seed: list[tuple[int, dict[str, list[float]]]]) -> dict[str, list[str]]:
+    """Group a method's curve keys into panels: train/val variants of one quantity share a panel
+    (``stage1/train_loss`` + ``stage1/val_loss`` -> ``stage1/loss``); x-axis keys are left out."""
+    keys = sorted({k for _, c in per_seed for k in c})
+    panels: dict[str, list[str]] = {}
+    for k in keys:
+        if k.endswith(X_SUFFIXES):
+            continue
+        group = k.replace("train_", "").replace("val_", "").replace("/train", "").replace(
+            "/val", "")
+        panels.setdefault(group, []).append(k)
+    return panels
+
+
+def _x_for(c: dict[str, list[float]], key: str, n: int) -> tuple[np.ndarray, str | None]:
+    prefix = key.rsplit("/", 1)[0] + "/" if "/" in key else ""
+    for suffix in X_SUFFIXES:
+        xk = prefix + suffix.lstrip("/")
+        if xk in c and len(c[xk]) == n:
+            return np.asarray(c[xk], dtype=float), xk
+    return np.arange(n, dtype=float), None
+
+
 def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]]]]], title: str,
                          path: Path) -> Path | None:
-    """One panel per method with every curve it reported, one line style per seed."""
-    items = [(m, c) for m, c in curves.items() if any(cc for _, cc in c)]
-    if not items:
+    """One panel per (method, quantity): train and validation together, one line style per seed;
+    curves are drawn against their own x-axis key (``*/timesteps``, LQR's ``select/r``) if any."""
+    panels = [(m, g, ks, per_seed) for m, per_seed in curves.items()
+              for g, ks in _curve_panels(per_seed).items()]
+    if not panels:
         return None
-    rows, cols = _grid_cols(len(items), 3)
+    rows, cols = _grid_cols(len(panels), 3)
     fig = Figure(figsize=(4.4 * cols, 3.2 * rows + 0.4), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
-    for ax in axes.ravel()[len(items):]:
+    for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
     styles = ["-", "--", ":", "-."]
-    for ax, (method, per_seed) in zip(axes.ravel(), items, strict=False):
-        keys = sorted({k for _, c in per_seed for k in c})
-        x_keys = [k for k in keys if k.endswith("/r")]
-        if x_keys:  # a sweep (LQR's R grid): plot the other curves of that prefix against it
-            _plot_sweep(ax, method, per_seed, x_keys[0], styles)
-            continue
-        colors = {k: f"C{i % 10}" for i, k in enumerate(keys)}
-        positive = True
+    for ax, (method, group, keys, per_seed) in zip(axes.ravel(), panels, strict=False):
+        positive, xlabel, logx = True, "epoch / update", False
         for s_idx, (seed, c) in enumerate(per_seed):
-            for k in keys:
+            for k_idx, k in enumerate(keys):
                 vals = np.asarray([np.nan if v is None else v for v in c.get(k, [])], dtype=float)
                 if vals.size == 0:
                     continue
-                positive &= bool(np.all(vals[np.isfinite(vals)] > 0))
-                ax.plot(np.arange(vals.size), vals, styles[s_idx % len(styles)],
-                        color=colors[k], label=f"{k} (seed {seed})" if len(per_seed) > 1 else k)
-        if positive and any("loss" in k for k in keys):
+                x, xk = _x_for(c, k, vals.size)
+                if xk is not None:
+                    xlabel = xk
+                    logx = xk.endswith("/r") and bool(np.all(x > 0))
+                finite = vals[np.isfinite(vals)]
+                positive &= bool(finite.size and np.all(finite > 0))
+                label = k if len(per_seed) == 1 else f"{k} (seed {seed})"
+                ax.plot(x, vals, styles[s_idx % len(styles)], color=f"C{k_idx % 10}",
+                        marker="o" if vals.size <= 20 else None, markersize=3, label=label)
+        if positive and "loss" in group:
             ax.set_yscale("log")
-        ax.set_title(method, fontsize=9)
-        ax.set_xlabel("epoch / update")
+        if logx:
+            ax.set_xscale("log")
+        ax.set_title(f"{method}: {group}", fontsize=9)
+        ax.set_xlabel(xlabel)
         ax.legend(fontsize=6, loc="best")
     fig.suptitle(f"{title}: learning curves", fontsize=10)
     return _save(fig, path)
-
-
-def _plot_sweep(ax: Any, method: str, per_seed: list, x_key: str, styles: list[str]) -> None:
-    prefix = x_key[: -len("r")]
-    for s_idx, (seed, c) in enumerate(per_seed):
-        x = np.asarray(c.get(x_key, []), dtype=float)
-        for k_idx, (k, vals) in enumerate(sorted(c.items())):
-            if k == x_key or not k.startswith(prefix) or len(vals) != x.size:
-                continue
-            y = np.asarray([np.nan if v is None else v for v in vals], dtype=float)
-            ax.plot(x, y, styles[s_idx % len(styles)], marker="o", color=f"C{k_idx % 10}",
-                    label=f"{k} (seed {seed})" if len(per_seed) > 1 else k)
-    if x.size and np.all(x > 0):
-        ax.set_xscale("log")
-    ax.set_xlabel(x_key)
-    ax.set_title(f"{method}: selection sweep", fontsize=9)
-    ax.legend(fontsize=6, loc="best")
 
 
 def make_figures(
