@@ -162,7 +162,13 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
+        if np.iscomplexobj(obj):
+            if np.allclose(obj.imag, 0.0):
+                return _jsonable(obj.real.tolist())
+            return {"real": _jsonable(obj.real.tolist()), "imag": _jsonable(obj.imag.tolist())}
         return _jsonable(obj.tolist())
+    if isinstance(obj, (complex, np.complexfloating)):
+        return [float(obj.real), float(obj.imag)]
     if isinstance(obj, (np.bool_, bool)):
         return bool(obj)
     if isinstance(obj, (np.integer,)):
