@@ -2,7 +2,8 @@
 
 Design
 ------
-1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` by central finite
+1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` (``u_ff`` at x_eq's
+   phase with the tracking feed-forward below) by central finite
    differences of the black-box vector field ``env.unwrapped.f``: one batched query of
    ``2 * (nx + nu)`` points (counted in ``samples_used``), step ``h_i = fd_step * max(1, |z_i|)``.
 2. **Gain.** ``K = control.lqr(A_e, B_e, Q, R)`` with the system's Lyapunov weight ``Q``. For a
@@ -13,6 +14,13 @@ Design
    weighted (every stabilisation task) this is plain LQR on the full state.
 3. **Control law.** ``u = clip(u_eq - K (x - x_eq))`` with angle coordinates of ``x - x_eq``
    wrapped to [-pi, pi).
+   *Tracking feed-forward.* When the exogenous coordinates are a single phase angle (the
+   tracking env's reference phase), holding the error at zero needs a phase-dependent input, so
+   ``u_eq`` is replaced by a feed-forward table ``u_ff(phi)``: on ``n_phase`` (128) phases, with
+   the error coordinates at ``x_eq``, Newton iterations on ``f_e(x, u) = 0`` (least squares,
+   finite-difference input Jacobian, all black-box queries counted in ``samples_used``), then
+   periodic linear interpolation in ``phi``. ``feedforward=False`` turns it off (plain
+   regulation about ``u_eq``, which cannot hold a moving reference).
 4. **Choice of R.** If ``R`` is not given, ``R = r I`` for each ``r`` of a log grid (default
    ``1e-5 ... 1e2``, 8 points) and the ``r`` with the largest ROA fraction
    (`ni4c_learn.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn with seed
@@ -104,6 +112,10 @@ class LQR:
         Seconds simulated per start when choosing R.
     fd_step : float
         Relative finite-difference step.
+    feedforward : bool
+        Use a phase feed-forward table when the exogenous coordinates are one phase angle.
+    n_phase : int
+        Phases in that table.
 
     Attributes (after `fit`)
     ------------------------
@@ -122,6 +134,8 @@ class LQR:
     learning_curves : dict
         ``{"select/r": [...], "select/roa": [...]}`` over the R grid (empty with a given R).
     fit_seconds : float
+    ff_index, ff_u : int or None, numpy.ndarray or None
+        Phase coordinate and ``(n_phase, nu)`` table of the tracking feed-forward (None if unused).
     """
 
     def __init__(
@@ -133,6 +147,8 @@ class LQR:
         n_select: int = 2000,
         horizon: float = 10.0,
         fd_step: float = 1e-5,
+        feedforward: bool = True,
+        n_phase: int = 128,
     ) -> None:
         self.env = env
         self.system = _system(env)
@@ -142,6 +158,12 @@ class LQR:
         self.n_select = self._check_n(n_select)
         self.horizon = float(horizon)
         self.fd_step = float(fd_step)
+        self.feedforward = bool(feedforward)
+        self.n_phase = int(n_phase)
+        if self.n_phase < 4:
+            raise ValueError(f"n_phase must be >= 4, got {n_phase}")
+        self.ff_index: int | None = None  # exogenous phase coordinate of the feed-forward table
+        self.ff_u: np.ndarray | None = None  # (n_phase, nu) on linspace(-pi, pi, endpoint=False)
         self.A: np.ndarray | None = None
         self.B: np.ndarray | None = None
         self.K: np.ndarray | None = None
@@ -196,6 +218,47 @@ class LQR:
         K[:, e] = Ke
         return K, np.linalg.eigvals(Ae - Be @ Ke)
 
+    def _feedforward_table(self, f: Any) -> tuple[int | None, np.ndarray | None, int]:
+        """Newton solve of ``f_e(x_eq with phase phi, u) = 0`` on a phase grid.
+
+        Returns the phase index, the ``(n_phase, nu)`` table and the queries spent.
+        """
+        sysm = self.system
+        exo = [i for i in range(sysm.state_dim) if i not in sysm.error_indices]
+        if not self.feedforward or len(exo) != 1 or exo[0] not in sysm.angle_indices:
+            return None, None, 0
+        j, e, nu = exo[0], list(sysm.error_indices), sysm.action_dim
+        phases = np.linspace(-np.pi, np.pi, self.n_phase, endpoint=False)
+        X = np.repeat(sysm.x_eq[None, :], self.n_phase, axis=0)
+        X[:, j] = phases
+        u = np.repeat(sysm.u_eq[None, :], self.n_phase, axis=0)
+        h = self.fd_step * np.maximum(1.0, np.abs(sysm.u_eq))
+        n_q = 0
+        for _ in range(6):
+            F = np.asarray(f(X, u), dtype=np.float64)[:, e]
+            n_q += self.n_phase
+            if np.abs(F).max() < 1e-9:
+                break
+            Bk = np.empty((self.n_phase, len(e), nu))
+            for k in range(nu):
+                d = np.zeros(nu)
+                d[k] = h[k]
+                Bk[:, :, k] = (f(X, u + d)[:, e] - f(X, u - d)[:, e]) / (2.0 * h[k])
+                n_q += 2 * self.n_phase
+            u = u - np.einsum("pij,pj->pi", np.linalg.pinv(Bk), F)
+        return j, np.clip(u, sysm.u_low, sysm.u_high), n_q
+
+    def _u_ref(self, x: np.ndarray) -> np.ndarray:
+        """``u_eq``, or the feed-forward table interpolated at each state's phase."""
+        if self.ff_u is None:
+            return self.system.u_eq
+        n = self.ff_u.shape[0]
+        pos = (x[:, self.ff_index] + np.pi) / (2.0 * np.pi) * n
+        lo = np.floor(pos)
+        w = (pos - lo)[:, None]
+        i0 = lo.astype(np.int64) % n
+        return (1.0 - w) * self.ff_u[i0] + w * self.ff_u[(i0 + 1) % n]
+
     def fit(
         self,
         r_grid: Any = None,
@@ -229,7 +292,10 @@ class LQR:
         base = self.env.unwrapped
         sysm = self.system
         q0 = int(getattr(base, "query_count", 0))
-        self.A, self.B, n_q = linearize(base.f, sysm.x_eq, sysm.u_eq, self.fd_step)
+        self.ff_index, self.ff_u, n_ff = self._feedforward_table(base.f)
+        u_lin = self._u_ref(sysm.x_eq[None, :]).reshape(-1)  # u_eq, or u_ff at x_eq's phase
+        self.A, self.B, n_q = linearize(base.f, sysm.x_eq, u_lin, self.fd_step)
+        n_q += n_ff
         q1 = int(getattr(base, "query_count", q0 + n_q))
         self.samples_used = q1 - q0 if q1 > q0 else n_q
         self.learning_curves = {}
@@ -274,7 +340,8 @@ class LQR:
 
     # ------------------------------------------------------------------ policy
     def policy(self, x: Any) -> np.ndarray:
-        """``u = clip(u_eq - K (x - x_eq))``; (B, nx) -> (B, nu) or (nx,) -> (nu,)."""
+        """``u = clip(u_eq - K (x - x_eq))`` (``u_eq`` -> ``u_ff(phase)`` with a feed-forward
+        table); (B, nx) -> (B, nu) or (nx,) -> (nu,)."""
         if self.K is None:
             raise RuntimeError("call fit() (or load()) before policy()")
         sysm = self.system
@@ -283,7 +350,7 @@ class LQR:
         if sysm.angle_indices:
             idx = list(sysm.angle_indices)
             dx[:, idx] = (dx[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
-        u = np.clip(sysm.u_eq - dx @ self.K.T, sysm.u_low, sysm.u_high)
+        u = np.clip(self._u_ref(xb) - dx @ self.K.T, sysm.u_low, sysm.u_high)
         return u[0] if single else u
 
     __call__ = policy
@@ -303,6 +370,9 @@ class LQR:
             "n_select": self.n_select,
             "horizon": self.horizon,
             "fd_step": self.fd_step,
+            "feedforward": self.feedforward,
+            "n_phase": self.n_phase,
+            "ff_index": self.ff_index,
             "R_given": self._R_given is not None,
             "samples_used": int(self.samples_used),
             "tuning_steps": int(self.tuning_steps),
@@ -327,6 +397,8 @@ class LQR:
             "R": self.R,
             "eigenvalues": np.asarray(self.eigenvalues, dtype=np.complex128),
         }
+        if self.ff_u is not None:
+            arrays["ff_u"] = self.ff_u
         fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.tmp")
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
@@ -361,6 +433,8 @@ class LQR:
             n_select=meta.get("n_select", 2000),
             horizon=meta.get("horizon", 10.0),
             fd_step=meta.get("fd_step", 1e-5),
+            feedforward=meta.get("feedforward", True),
+            n_phase=meta.get("n_phase", 128),
         )
         nx, nu = obj.system.state_dim, obj.system.action_dim
         need = {"A": (nx, nx), "B": (nx, nu), "K": (nu, nx), "R": (nu, nu)}
@@ -371,6 +445,11 @@ class LQR:
         obj.A, obj.B, obj.K, obj.R = (arrays[k].astype(np.float64) for k in ("A", "B", "K", "R"))
         eig = arrays.get("eigenvalues")
         obj.eigenvalues = eig if eig is None or np.any(eig.imag) else eig.real
+        if meta.get("ff_index") is not None:
+            ff = arrays.get("ff_u")
+            if ff is None or ff.ndim != 2 or ff.shape[1] != nu:
+                raise ValueError(f"{d}: feed-forward table missing or of the wrong shape")
+            obj.ff_index, obj.ff_u = int(meta["ff_index"]), ff.astype(np.float64)
         if meta.get("R_given"):
             obj._R_given = obj.R
         obj.samples_used = int(meta.get("samples_used", 0))

@@ -141,13 +141,32 @@ def test_lqr_save_load_round_trip(tmp_path, pendulum, fitted_lqr):
         LQR.load(tmp_path / "missing", pendulum)
 
 
-def test_lqr_tracking_env_designs_on_error_block():
+def test_lqr_tracking_env_designs_on_error_block_with_feedforward(tmp_path):
     env = gym.make("NLinkPendulumTrack-v0")
     sysm = env.unwrapped.system
-    m = LQR(env, R=1e-2).fit()
+    m = LQR(env, R=1e-3).fit()
     exo = [i for i in range(sysm.state_dim) if i not in sysm.error_indices]
     assert exo and np.all(m.K[:, exo] == 0.0)
     assert np.all(np.real(m.eigenvalues) < 0) and len(m.eigenvalues) == len(sysm.error_indices)
+    # the feed-forward table holds the error at zero: f_e(0 error, phase, u_ff(phase)) = 0
+    assert m.ff_index == exo[0] and m.ff_u.shape == (m.n_phase, 2)
+    phases = np.linspace(-np.pi, np.pi, m.n_phase, endpoint=False)
+    X = np.repeat(sysm.x_eq[None], m.n_phase, axis=0)
+    X[:, m.ff_index] = phases
+    resid = sysm.dynamics(X, m.ff_u)[:, list(sysm.error_indices)]
+    assert np.abs(resid).max() < 1e-8
+    assert m.samples_used == env.unwrapped.query_count  # every query counted
+    # small tracking errors at any phase are driven to zero with it, not without it
+    rng = np.random.default_rng(0)
+    x0 = sysm.sample(rng, 100, "train") * 0.2
+    x0[:, m.ff_index] = rng.uniform(-np.pi, np.pi, 100)
+    assert estimate_roa(env, m.policy, x0=x0, horizon=10.0).fraction == 1.0
+    plain = LQR(env, R=1e-3, feedforward=False).fit()
+    assert plain.ff_u is None
+    assert estimate_roa(env, plain.policy, x0=x0, horizon=10.0).fraction == 0.0
+    m.save(tmp_path / "t")
+    loaded = LQR.load(tmp_path / "t", env)
+    np.testing.assert_array_equal(loaded.policy(x0), m.policy(x0))
 
 
 def test_registry_returns_baselines():
