@@ -28,14 +28,20 @@ ENV_ID = "BenchLinear-v0"
 
 
 # ------------------------------------------------------------------------------------ the plant
-def _saddle(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x1' = x2, x2' = x1 + u: unstable with u = 0, stabilised by u = -3 x1 - 3 x2 (|u| <= 8)."""
-    return np.stack([x[:, 1], x[:, 0] + u[:, 0]], axis=1)
+class _Saddle:
+    """x1' = x2, x2' = a x1 + u: unstable with u = 0 (a > 0), stabilised by u = -3 x1 - 3 x2
+    for a < 3 (|u| <= 8)."""
+
+    def __init__(self, a: float = 1.0):
+        self.a = float(a)
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.stack([x[:, 1], self.a * x[:, 0] + u[:, 0]], axis=1)
 
 
-def make_system() -> ControlSystem:
+def make_system(a: float = 1.0) -> ControlSystem:
     return ControlSystem(
-        name="bench-saddle", state_dim=2, action_dim=1, dt=0.05, f=_saddle,
+        name="bench-saddle", state_dim=2, action_dim=1, dt=0.05, f=_Saddle(a),
         u_low=[-8.0], u_high=[8.0], state_bounds=[[-3.0, -3.0], [3.0, 3.0]],
         train_region=[[-1.0, -1.0], [1.0, 1.0]], roa_region=[[-2.0, -2.0], [2.0, 2.0]],
         Q=[1.0, 1.0], alpha=0.5, state_names=("theta", "omega"),
@@ -43,8 +49,8 @@ def make_system() -> ControlSystem:
 
 
 class SaddleEnv(ControlEnv):
-    def __init__(self, render_mode=None):
-        super().__init__(make_system(), render_mode=render_mode)
+    def __init__(self, render_mode=None, a=1.0):
+        super().__init__(make_system(a), render_mode=render_mode)
 
 
 if ENV_ID not in gym.registry:
@@ -200,6 +206,19 @@ def test_dead_worker_and_unpicklable_method_are_contained(tmp_path):
     assert rows["blocal"]["roa_fraction"] == rows["bgain"]["roa_fraction"]
     cell = json.loads((env_dir / "cells" / "blocal_seed0.json").read_text())
     assert cell["pid"] == os.getpid()
+
+
+def test_several_envs_with_their_kwargs(tmp_path):
+    argv = ["--env", ENV_ID, "--env", ENV_ID, "--env-kwargs", "a=4.0", "--method", "bgain",
+            "--seeds", "0", "--budget", "tiny", "--jobs", "1", "--no-figures",
+            "--out", str(tmp_path)]
+    assert bench.main(argv) == 0
+    plain = _read_csv(tmp_path / ENV_ID / "table.csv")[0]
+    hard = _read_csv(tmp_path / f"{ENV_ID}_a=4.0" / "table.csv")[0]
+    assert json.loads(hard["env_kwargs"]) == {"a": 4.0}
+    # the fixed gain stabilises a = 1 everywhere but not a = 4 (closed loop x1'' = x1 - 3 x1')
+    assert float(plain["roa_fraction"]) > 0.9 and float(hard["roa_fraction"]) < 0.1
+    assert not (tmp_path / ENV_ID / "roa_maps.png").exists()
 
 
 def test_usage_errors_exit_2(tmp_path):
