@@ -233,3 +233,25 @@ def test_action_clipped_to_bound_and_start_outside_x():
     # from 3.0 at speed <= 1 for 2 s the state cannot reach 0: not converged; 12 starts outside X
     assert list(res.fail_reason) == ["not_converged", "left_X"]
     assert res.steps_to_fail[1] == 0
+
+
+def test_fast_energy_and_bounds_match_system_methods():
+    import gymnasium as gym
+
+    import ni4c_envs  # noqa: F401
+    from ni4c_learn.roa import _bounds_checker, _energy
+
+    rng = np.random.default_rng(0)
+    track = gym.make("NLinkPendulumTrack-v0").unwrapped.system
+    shifted = _linear_system(
+        -1.0, nx=3, x_eq=[0.5, -1.0, 0.2], Q=[[2.0, 0.3], [0.3, 0.5]],
+        error_indices=(0, 2), angle_indices=(1,),
+    )
+    angled = _linear_system(-1.0, nx=2, x_eq=[1.0, 0.0], angle_indices=(0,))
+    for sysm in (track, shifted, angled, _cubic_system()):
+        x = rng.uniform(-12, 12, size=(500, sysm.state_dim))
+        if sysm.angle_indices:
+            idx = list(sysm.angle_indices)
+            x[:, idx] = (x[:, idx] + np.pi) % (2 * np.pi) - np.pi
+        np.testing.assert_allclose(_energy(sysm)(x), sysm.lyapunov(x), rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(_bounds_checker(sysm)(x), sysm.in_bounds(x))
