@@ -1055,7 +1055,7 @@ def _fmt_ms(stat: dict[str, Any], digits: int = 3) -> str:
 
 
 def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict[str, Any],
-                 cfg: dict[str, Any]) -> str:
+                 cfg: dict[str, Any], notes: Sequence[str] = ()) -> str:
     """The Markdown table of one env: per-method mean ± std, then every cell with its CI."""
     kw = ", ".join(f"{k}={v!r}" for k, v in sorted(spec["kwargs"].items()))
     title = f"{spec['id']}" + (f" ({kw})" if kw else "")
@@ -1097,6 +1097,8 @@ def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict
             f"{_fmt(r['samples_used'])} | {_fmt(r['fit_seconds'], 1)} | "
             f"{_fmt(r['eval_seconds'], 1)} |"
         )
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
 
@@ -1116,7 +1118,15 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], tasks: list[dict[str, 
     rows = [_row(spec["id"], spec["kwargs"], r) for r in recs]
     methods = list(dict.fromkeys(t["method"] for t in tasks))
     summary = summarise(rows, methods)
-    table = format_table(spec, rows, summary, cfg)
+    notes = []
+    for m in methods:
+        steps = [r.get("extras", {}).get("tuning_steps") for r in recs
+                 if r.get("method") == m and r.get("status") == "ok"]
+        steps = [int(v) for v in steps if v is not None]
+        if steps:
+            notes.append(f"{m}: besides `samples used`, its tuning simulated "
+                         f"{int(np.mean(steps))} closed-loop plant steps per seed (mean).")
+    table = format_table(spec, rows, summary, cfg, notes)
     _atomic_write_text(env_dir / "table.md", table)
     _atomic_write_text(env_dir / "table.csv", _csv_text(CSV_FIELDS, rows))
     srows = []
