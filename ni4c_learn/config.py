@@ -25,6 +25,11 @@ class NI4CConfig:
     """Number of hidden layers of all three MLPs (paper: 3)."""
     p_rank: int | None = None
     """Rows ``l`` of A in ``P = AᵀA + B − Bᵀ``; None = number of error coordinates."""
+    p_precondition: str = "balanced"
+    """Fixed diagonal D in ``P = D(ÃᵀÃ + B̃ − B̃ᵀ)D`` (still Theorem 1's form): "balanced"
+    (``D_i = sqrt(s_i / (2 Q_ii h_i))``, s_i the row's spread in the data, h_i the box
+    half-width) or "none" (D = 1, the paper). Without it P must reach ~1/Q_ii (1e4 for the
+    cart's Q = 1e-4), which the nets do not learn in the paper's budget."""
     dropout: float = 0.0
     """Dropout probability in all nets (0: off; 0.2 for MC dropout, paper sec. IV-C)."""
     eps: float = 1e-9
@@ -44,10 +49,14 @@ class NI4CConfig:
     region: str = "train"
     """Region the data are sampled from ("train" = ``system.train_region``, the paper's box)."""
     near_eq_fraction: float = 0.2
-    """Fraction of the data drawn from the training box shrunk around x_eq by ``near_eq_scale``
-    (densifies samples near x_eq; 0 = the paper's uniform sampling). Part of the Hurwitz fix."""
-    near_eq_scale: float = 0.1
-    """Half-width of the near-x_eq box relative to the training box."""
+    """Fraction of the data drawn from `ni4c_learn.data.near_eq_box` (densifies samples near
+    x_eq; 0 = the paper's uniform sampling). Part of the Hurwitz fix."""
+    near_eq_scale: float = 1.0
+    """Size of the near-x_eq box (relative; see ``near_eq_shape``)."""
+    near_eq_shape: str = "lyapunov"
+    """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
+    corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
+    around x_eq by ``near_eq_scale``."""
 
     weighting: str = "lyapunov"
     """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper), "lyapunov"
@@ -95,12 +104,20 @@ class NI4CConfig:
     def __post_init__(self) -> None:
         if self.data not in ("derivatives", "transitions"):
             raise ValueError(f"data must be 'derivatives' or 'transitions', got {self.data!r}")
+        if self.p_precondition not in ("balanced", "none"):
+            raise ValueError(
+                f"p_precondition must be 'balanced' or 'none', got {self.p_precondition!r}"
+            )
         if self.weighting not in ("none", "lyapunov", "distance"):
             raise ValueError(
                 f"weighting must be 'none', 'lyapunov' or 'distance', got {self.weighting!r}"
             )
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
+        if self.near_eq_shape not in ("lyapunov", "scaled"):
+            raise ValueError(
+                f"near_eq_shape must be 'lyapunov' or 'scaled', got {self.near_eq_shape!r}"
+            )
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
         for name in ("hidden", "depth", "epochs", "batch_size"):

@@ -25,7 +25,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Dataset", "collect", "sample_states", "atomic_write_bytes", "atomic_write_json"]
+__all__ = [
+    "Dataset",
+    "collect",
+    "sample_states",
+    "near_eq_box",
+    "atomic_write_bytes",
+    "atomic_write_json",
+]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -113,11 +120,39 @@ class Dataset:
         return cls(meta=meta, **arrays)
 
 
-def _shrunk_box(system, region: str, scale: float) -> np.ndarray:
+def near_eq_box(
+    system, region: str = "train", scale: float = 0.1, shape: str = "lyapunov", Q=None
+) -> np.ndarray:
+    """The box that the near-x_eq samples are drawn from, as (2, nx) ``[low, high]`` rows.
+
+    ``shape="scaled"``: the sampling box shrunk around x_eq by ``scale``. ``shape="lyapunov"``:
+    the *V-balanced* box: half-widths ``h'_i = scale · s / sqrt(Q_ii)`` with ``s`` the largest
+    value keeping it inside the sampling box (``s = min_i h_i sqrt(Q_ii)``), so every error
+    coordinate contributes equally to V at its corner. With Q weights spanning 1e-4..1 (cart
+    position vs pendulum angle) this is where the lightly weighted coordinates dominate V;
+    uniform samples of the training box almost never are. Exogenous coordinates keep their range.
+    """
     box = system.region(region).copy()
-    lo = system.x_eq + scale * (box[0] - system.x_eq)
-    hi = system.x_eq + scale * (box[1] - system.x_eq)
-    return np.stack([np.minimum(lo, hi), np.maximum(lo, hi)])
+    err = list(system.error_indices)
+    x_eq = system.x_eq
+    half = np.minimum(box[1] - x_eq, x_eq - box[0])  # symmetric around x_eq, inside the box
+    half = np.maximum(half, 0.0)
+    if shape == "scaled":
+        h = scale * half
+    elif shape == "lyapunov":
+        Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
+        if np.ndim(Q) == 1:
+            Q = np.diag(Q)
+        q = np.sqrt(np.diag(Q))
+        s = float(np.min(half[err] * q))
+        h = half.copy()
+        h[err] = scale * s / q
+    else:
+        raise ValueError(f"near_eq_box must be 'lyapunov' or 'scaled', got {shape!r}")
+    out = np.stack([x_eq - h, x_eq + h])
+    exo = [i for i in range(system.state_dim) if i not in set(err)]
+    out[:, exo] = box[:, exo]
+    return out
 
 
 def sample_states(
@@ -127,18 +162,14 @@ def sample_states(
     region: str = "train",
     near_eq_fraction: float = 0.0,
     near_eq_scale: float = 0.1,
+    near_eq_shape: str = "scaled",
+    Q=None,
 ) -> np.ndarray:
-    """``n`` states uniform in the region, a fraction of them from the box shrunk around x_eq.
-
-    Coordinates outside ``error_indices`` (exogenous, e.g. a reference phase) keep the full range.
-    """
+    """``n`` states uniform in the region, a fraction of them from `near_eq_box`."""
     n_near = int(round(near_eq_fraction * n))
     x = system.sample(rng, n - n_near, region)
     if n_near:
-        box = _shrunk_box(system, region, near_eq_scale)
-        full = system.region(region)
-        exo = [i for i in range(system.state_dim) if i not in set(system.error_indices)]
-        box[:, exo] = full[:, exo]
+        box = near_eq_box(system, region, near_eq_scale, near_eq_shape, Q)
         x = np.concatenate([x, rng.uniform(box[0], box[1], size=(n_near, system.state_dim))])
         x = x[rng.permutation(n)]
     return x
@@ -185,6 +216,8 @@ def collect(
     region: str = "train",
     near_eq_fraction: float = 0.0,
     near_eq_scale: float = 0.1,
+    near_eq_shape: str = "scaled",
+    Q=None,
     obs_noise: float = 0.0,
     x: np.ndarray | None = None,
     u: np.ndarray | None = None,
@@ -226,7 +259,7 @@ def collect(
     system = base.system
     rng = np.random.default_rng(seed)
     if x is None:
-        x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale)
+        x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale, near_eq_shape, Q)
     if u is None:
         u = rng.uniform(system.u_low, system.u_high, size=(len(x), system.action_dim))
     x = np.asarray(x, dtype=np.float64)
@@ -237,6 +270,7 @@ def collect(
         "region": region,
         "near_eq_fraction": near_eq_fraction,
         "near_eq_scale": near_eq_scale,
+        "near_eq_shape": near_eq_shape,
     }
     if source == "derivatives":
         q0 = base.query_count

@@ -50,7 +50,9 @@ class MLP(nn.Module):
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout}")
         widths = [n_in] + [hidden] * depth
-        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True))
+        self.hidden = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
+        )
         self.out = nn.Linear(hidden, n_out)
         self.dropout = float(dropout)
 
@@ -158,21 +160,32 @@ class InputEffectNet(nn.Module):
 
 
 class PNet(nn.Module):
-    """NN_P: ``P(x) = A(x)ᵀA(x) + B(x) − B(x)ᵀ`` with A (l × ne), B (ne × ne) from one MLP of x̃."""
+    """NN_P: ``P(x) = A(x)ᵀA(x) + B(x) − B(x)ᵀ`` with A (l × ne), B (ne × ne) from one MLP of x̃.
 
-    def __init__(self, emap, nx, ne, rank=None, hidden=64, depth=3, dropout=0.0):
+    A fixed positive diagonal preconditioner D (buffer ``d``, default ones) is folded in:
+    ``P = D (ÃᵀÃ + B̃ − B̃ᵀ) D = AᵀA + B − Bᵀ`` with ``A = ÃD``, ``B = DB̃D`` — still exactly
+    Theorem 1's form, so the stability guarantee is unchanged. It lets network outputs of order 1
+    represent the P of order 1/Q that coordinates with Q weights of 1e-4 need.
+    """
+
+    def __init__(self, emap, nx, ne, rank=None, hidden=64, depth=3, dropout=0.0, d=None):
         super().__init__()
         self.emap = emap
         self.ne = int(ne)
         self.rank = int(rank or ne)
         self.mlp = MLP(nx, self.rank * self.ne + self.ne * self.ne, hidden, depth, dropout)
+        d = torch.ones(self.ne) if d is None else torch.as_tensor(d, dtype=torch.float32)
+        if d.shape != (self.ne,) or not bool(torch.all(d > 0)):
+            raise ValueError(f"P preconditioner must be {self.ne} positive numbers")
+        self.register_buffer("d", d.clone())
 
     def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
         out = self.mlp(self.emap.normalise(x), masks)
         lead = out.shape[:-1]
         a = out[..., : self.rank * self.ne].reshape(*lead, self.rank, self.ne)
         b = out[..., self.rank * self.ne :].reshape(*lead, self.ne, self.ne)
-        return a.transpose(-1, -2) @ a + b - b.transpose(-1, -2)
+        core = a.transpose(-1, -2) @ a + b - b.transpose(-1, -2)
+        return self.d.unsqueeze(-1) * core * self.d
 
 
 class StableHypothesis(nn.Module):

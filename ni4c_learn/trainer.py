@@ -71,12 +71,18 @@ class NI4CModel(nn.Module):
         g_scale = scales.get("g_scale", np.ones(nx))
         kw = dict(hidden=cfg.hidden, depth=cfg.depth, dropout=cfg.dropout)
         self.g = InputEffectNet(self.emap, nx, nu, uc, us, g_scale, **kw)
-        self.p = PNet(self.emap, nx, ne, cfg.p_rank, **kw)
         Q = system.Q if cfg.Q is None else np.asarray(cfg.Q, dtype=np.float64)
         if Q.ndim == 1:
             Q = np.diag(Q)
         if Q.shape != (ne, ne) or not np.allclose(Q, Q.T) or np.linalg.eigvalsh(Q).min() <= 0:
             raise ValueError(f"Q must be a symmetric positive-definite ({ne}, {ne}) matrix")
+        d = None
+        if cfg.p_precondition == "balanced":
+            # D_i = sqrt(s_i / (2 Q_ii h_i)): −P∇V of order s_i (the row's spread) for e_i ~ h_i
+            s_res = np.asarray(scales.get("res_scale", np.ones(ne)), dtype=np.float64)
+            h_err = half[list(system.error_indices)]
+            d = np.sqrt(s_res / (2.0 * np.diag(Q) * h_err))
+        self.p = PNet(self.emap, nx, ne, cfg.p_rank, d=d, **kw)
         alpha = system.alpha if cfg.alpha is None else float(cfg.alpha)
         if not alpha > 0:
             raise ValueError(f"alpha must be > 0, got {alpha}")
@@ -422,6 +428,8 @@ class NI4C:
         kw.setdefault("region", cfg.region)
         kw.setdefault("near_eq_fraction", cfg.near_eq_fraction)
         kw.setdefault("near_eq_scale", cfg.near_eq_scale)
+        kw.setdefault("near_eq_shape", cfg.near_eq_shape)
+        kw.setdefault("Q", cfg.Q)
         data = collect(
             self.env,
             n,
@@ -497,7 +505,17 @@ class NI4C:
         unknown = set(overrides) - NI4CConfig.field_names()
         if unknown:
             raise ValueError(f"unknown NI4C options {sorted(unknown)}")
-        structural = {"hidden", "depth", "p_rank", "dropout", "eps", "Q", "alpha", "region"}
+        structural = {
+            "hidden",
+            "depth",
+            "p_rank",
+            "dropout",
+            "eps",
+            "Q",
+            "alpha",
+            "region",
+            "p_precondition",
+        }
         changed = {
             k for k in overrides if k in structural and overrides[k] != getattr(self.config, k)
         }

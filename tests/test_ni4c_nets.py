@@ -187,3 +187,40 @@ def test_normalisation_survives_identically_zero_row():
     assert sc["res_scale"][1] == pytest.approx(agent.config.scale_floor * sc["res_scale"].max())
     agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
     assert all(np.isfinite(c).all() for c in agent.learning_curves.values())
+
+
+def test_theorem1_holds_with_preconditioned_P_after_scales():
+    """The balanced preconditioner D is data-dependent; P = D(ÃᵀÃ + B̃ − B̃ᵀ)D keeps Theorem 1."""
+    from ni4c_learn.trainer import NI4CModel
+
+    env = _four_state_env((0.5, 0.35, 1e-3, 1e-3))
+    sys_ = env.unwrapped.system
+    agent = NI4C(env, seed=0)
+    sc = compute_scales(sys_, collect(env, 500, seed=0), agent.config)
+    m = NI4CModel(sys_, agent.config, sc).double()
+    assert float(m.p.d.max() / m.p.d.min()) > 5  # Q 1e-3 coordinates get a larger D
+    x = torch.as_tensor(sys_.sample(np.random.default_rng(1), 10_000, "X"))
+    with torch.no_grad():
+        e = m.emap.error(x)
+        v = m.fs.lyapunov(e)
+        vdot = (2.0 * e @ m.fs.Q * m.fs(x)).sum(-1)
+        p = m.p(x)
+    assert torch.all(vdot <= -sys_.alpha * v + 1e-9 * (1 + v))
+    sym = 0.5 * (p + p.transpose(-1, -2))
+    assert float(torch.linalg.eigvalsh(sym).min()) >= -1e-9
+
+
+def test_near_eq_box_is_v_balanced_and_inside_the_box():
+    from ni4c_learn.data import near_eq_box, sample_states
+
+    env = _four_state_env((0.5, 0.35, 1e-3, 1e-3))
+    sys_ = env.unwrapped.system
+    box = near_eq_box(sys_, "train", 1.0, "lyapunov")
+    h = box[1] - sys_.x_eq
+    corner_v = np.diag(sys_.Q) * h**2
+    assert np.allclose(corner_v, corner_v[0])  # equal V contribution per coordinate
+    assert np.all(box[0] >= sys_.train_region[0] - 1e-12)
+    assert np.all(box[1] <= sys_.train_region[1] + 1e-12)
+    x = sample_states(sys_, np.random.default_rng(0), 1000, "train", 0.3, 1.0, "lyapunov")
+    inside = np.all((x >= box[0]) & (x <= box[1]), axis=1)
+    assert 0.3 <= inside.mean() < 0.45  # 30% from the small box plus the few uniform ones in it
