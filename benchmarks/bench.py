@@ -746,6 +746,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             parser.error(str(exc))
         except ImportError as exc:
             parser.error(f"method {name!r} could not be imported: {exc}")
+    try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=args.out, prefix=".probe", delete=True)
+        probe.close()
+    except OSError as exc:
+        parser.error(f"--out {args.out!r} is not a writable folder: {exc}")
     seen: set[str] = set()
     for spec in args.envs:
         tag = env_tag(spec["id"], spec["kwargs"])

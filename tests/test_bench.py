@@ -222,12 +222,14 @@ def test_several_envs_with_their_kwargs(tmp_path):
 
 
 def test_usage_errors_exit_2(tmp_path):
+    (tmp_path / "file.txt").write_text("not a folder")
     for argv in (
         ["--env", "NoSuchEnv-v0", "--method", "bzero", "--out", str(tmp_path)],
         ["--env", ENV_ID, "--method", "nosuchmethod", "--out", str(tmp_path)],
         ["--env-kwargs", "n=2", "--env", ENV_ID, "--method", "bzero", "--out", str(tmp_path)],
         ["--env", ENV_ID, "--method", "bzero", "--seeds", "a,b", "--out", str(tmp_path)],
         ["--env", "NLinkPendulum-v0", "--env-kwargs", "n", "--method", "bzero"],
+        ["--env", ENV_ID, "--method", "bzero", "--out", str(tmp_path / "file.txt" / "sub")],
     ):
         with pytest.raises(SystemExit) as exc:
             bench.main(argv)
@@ -235,10 +237,10 @@ def test_usage_errors_exit_2(tmp_path):
     assert not (tmp_path / ENV_ID).exists()
 
 
-def test_env_kwargs_follow_their_env():
+def test_env_kwargs_follow_their_env(tmp_path):
     args = bench.parse_args([
         "--env", "NLinkPendulum-v0", "--env-kwargs", "n=3", "--env", "NLinkPendulum-v0",
-        "--method", "bzero,bgain", "--method", "bzero", "--quick", "--out", "unused",
+        "--method", "bzero,bgain", "--method", "bzero", "--quick", "--out", str(tmp_path),
     ])
     assert [e["kwargs"] for e in args.envs] == [{"n": 3}, {}]
     assert [e["tag"] for e in args.envs] == ["NLinkPendulum-v0_n=3", "NLinkPendulum-v0"]
@@ -246,7 +248,7 @@ def test_env_kwargs_follow_their_env():
     assert args.envs[0]["system"].state_dim == 6
     # the paper's slice: the last link's (theta, omega)
     assert bench.paper_slice("NLinkPendulum-v0", args.envs[0]["system"]) == (2, 5)
-    paper = bench.parse_args(["--env", ENV_ID, "--method", "bzero"])
+    paper = bench.parse_args(["--env", ENV_ID, "--method", "bzero", "--out", str(tmp_path)])
     assert paper.seeds == [0, 1, 2] and paper.n_eval == 10_000 and paper.grid == 101
 
 
