@@ -567,18 +567,14 @@ class NI4C:
 
     def _stage1(self, t, v, gen, writer) -> float:
         g = self.model.g
-
-        def loss_fn(x, u, gn, f0e):
-            return ((g.normalised(x, u) - gn) ** 2).sum(-1).mean()
-
         for p in g.parameters():
             p.requires_grad_(True)
         stage = _Stage(
             "stage1",
             g.parameters(),
-            loss_fn,
-            t,
-            v,
+            stage1_loss(self.model),
+            stage1_tensors(self.model, t),
+            stage1_tensors(self.model, v),
             self.config,
             self.config.epochs,
             gen,
@@ -593,26 +589,17 @@ class NI4C:
 
     def _stage2(self, t, v, gen, writer) -> float:
         m, cfg = self.model, self.config
+        m.g.eval()  # frozen ĝ: no dropout in stage 2
         for p in m.g.parameters():
             p.requires_grad_(False)
-        kind = cfg.weighting
-        c = float(cfg.weight_c)
-
-        def loss_fn(x, u, gn, f0e):
-            r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
-            if kind != "none":
-                # weight 1 at mean distance, (1 + c)/c at x_eq: relative errors near x_eq count
-                return (r2 * ((1.0 + c) / (m.weight_distance(x, kind) + c))).mean()
-            return r2.mean()
-
         params = list(m.p.parameters()) + list(m.pi.parameters())
         epochs = cfg.epochs_stage2 or cfg.epochs
         stage = _Stage(
             "stage2",
             params,
-            loss_fn,
-            t,
-            v,
+            stage2_loss(m),
+            stage2_tensors(m, t, cfg),
+            stage2_tensors(m, v, cfg),
             cfg,
             epochs,
             gen,
@@ -623,10 +610,11 @@ class NI4C:
             None if cfg.progress is None else not cfg.progress,
             [m.p, m.pi],
         )
-        best = stage.run()
-        for p in m.g.parameters():
-            p.requires_grad_(True)
-        return best
+        try:
+            return stage.run()
+        finally:
+            for p in m.g.parameters():
+                p.requires_grad_(True)
 
     # ------------------------------------------------------------------ Algorithm 2
     def fit_iterative(
@@ -889,6 +877,92 @@ def failure_probability(
 
 
 # ---------------------------------------------------------------------------------- helpers
+# ---------------------------------------------------------------------------------- fast losses
+# Training-time versions of the eq. 7 / eq. 11 losses on tensors precomputed once per stage:
+# everything that does not depend on trainable weights (normalised inputs, error coordinates,
+# ∇V, V, ‖∇V‖², loss weights, the frozen ĝ's h(x̃, 0̃) branch) is computed up front, so a step
+# only runs what the gradient needs. `NI4CModel.closed_loop_residual` is the reference; a test
+# checks both agree.
+
+
+def stage1_tensors(m: NI4CModel, t: list[torch.Tensor]) -> list[torch.Tensor]:
+    """[(N, 2, nx+nu) stacked inputs (x̃, ũ) and (x̃, 0̃), (N, nx) normalised targets]."""
+    x, u, gn, _ = t
+    g = m.g
+    with torch.no_grad():
+        xn = m.emap.normalise(x)
+        un = (u - g.u_center) / g.u_scale
+        u0 = (-g.u_center / g.u_scale).expand_as(un)
+        inp = torch.stack([torch.cat([xn, un], -1), torch.cat([xn, u0], -1)], 1).contiguous()
+    return [inp, gn]
+
+
+def stage1_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
+    """Eq. 7 in normalised output units: ``mean ‖(h(x̃,ũ) − h(x̃,0̃)) − (f(x,u) − f(x,0))/s‖²``."""
+    h = m.g.h
+
+    def loss(inp: torch.Tensor, gn: torch.Tensor) -> torch.Tensor:
+        b, _, k = inp.shape
+        out = h(inp.reshape(2 * b, k)).reshape(b, 2, -1)
+        return ((out[:, 0] - out[:, 1] - gn) ** 2).sum(-1).mean()
+
+    return loss
+
+
+def stage2_tensors(m: NI4CModel, t: list[torch.Tensor], cfg: NI4CConfig) -> list[torch.Tensor]:
+    """[x̃, ∇V, V, ‖∇V‖² (guarded), loss weight, f(x,0)_err / r, h(x̃, 0̃)_err] per sample."""
+    x, u, _, f0e = t
+    g, fs = m.g, m.fs
+    err = m.emap.err_idx
+    with torch.no_grad():
+        xn = m.emap.normalise(x)
+        e = m.emap.error(x)
+        grad = 2.0 * e @ fs.Q
+        v = (e * (e @ fs.Q)).sum(-1, keepdim=True)
+        g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
+        if cfg.weighting == "none":
+            w = torch.ones(len(x))
+        else:
+            c = float(cfg.weight_c)
+            w = (1.0 + c) / (m.weight_distance(x, cfg.weighting) + c)
+        u0 = (-g.u_center / g.u_scale).expand(len(x), -1)
+        was = g.h.training
+        g.h.eval()
+        h0 = g.h(torch.cat([xn, u0], -1)).index_select(-1, err)
+        g.h.train(was)
+    return [xn, grad, v, g2, w, f0e / m.res_scale, h0]
+
+
+def stage2_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
+    """Eq. 11 (weighted, row-normalised): ``mean w ‖(f0 + ĝ(x, π(x)) − f_s(x)) / r‖²``."""
+    pi, g, p, fs = m.pi, m.g, m.p, m.fs
+    err = m.emap.err_idx
+    xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
+    g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
+    inv_r = (1.0 / m.res_scale).detach()
+    ne, rank, alpha = p.ne, p.rank, fs.alpha
+    d = p.d
+
+    def loss(xn, grad, v, g2, w, f0r, h0):
+        b = xn.shape[0]
+        z_all = pi.m(torch.cat([xn, xn_eq], 0))
+        z = z_all[:b] - z_all[b:]
+        u = pi.u_eq + pi.span * (torch.sigmoid(z + pi.bias) - torch.sigmoid(pi.bias))
+        un = (u - g.u_center) / g.u_scale
+        gerr = (g.h(torch.cat([xn, un], -1)).index_select(-1, err) - h0) * g_fac
+        out = p.mlp(xn)
+        a = out[:, : rank * ne].reshape(b, rank, ne)
+        bb = out[:, rank * ne :].reshape(b, ne, ne)
+        core = a.transpose(1, 2) @ a + bb - bb.transpose(1, 2)
+        pg = d * (core @ (d * grad).unsqueeze(-1)).squeeze(-1)
+        wv = (grad * pg).sum(-1, keepdim=True)
+        f_s = -pg - torch.relu(alpha * v - wv) / g2 * grad
+        r = f0r + gerr - f_s * inv_r
+        return (w * (r * r).sum(-1)).mean()
+
+    return loss
+
+
 def _tensors(d: Dataset, m: NI4CModel) -> list[torch.Tensor]:
     """(x, u, normalised input effect (f(x,u) − f(x,0)) / s, f(x,0) error rows), float32."""
     x = torch.as_tensor(d.x, dtype=torch.float32)

@@ -224,3 +224,36 @@ def test_near_eq_box_is_v_balanced_and_inside_the_box():
     x = sample_states(sys_, np.random.default_rng(0), 1000, "train", 0.3, 1.0, "lyapunov")
     inside = np.all((x >= box[0]) & (x <= box[1]), axis=1)
     assert 0.3 <= inside.mean() < 0.45  # 30% from the small box plus the few uniform ones in it
+
+
+@pytest.mark.parametrize("weighting", ["none", "lyapunov", "distance"])
+def test_fast_training_losses_match_the_reference_modules(weighting):
+    from ni4c_learn.trainer import (
+        NI4CModel,
+        _tensors,
+        stage1_loss,
+        stage1_tensors,
+        stage2_loss,
+        stage2_tensors,
+    )
+
+    env = tracking_integrator()
+    sys_ = env.unwrapped.system
+    agent = NI4C(env, seed=0, weighting=weighting)
+    data = collect(env, 256, seed=0)
+    m = NI4CModel(sys_, agent.config, compute_scales(sys_, data, agent.config)).double()
+    m.eval()
+    t = [a.double() for a in _tensors(data, m)]
+    x, u, gn, f0e = t
+    with torch.no_grad():
+        ref1 = ((m.g.normalised(x, u) - gn) ** 2).sum(-1).mean()
+        fast1 = stage1_loss(m)(*[a.double() for a in stage1_tensors(m, t)])
+        r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
+        if weighting == "none":
+            ref2 = r2.mean()
+        else:
+            c = agent.config.weight_c
+            ref2 = (r2 * (1 + c) / (m.weight_distance(x, weighting) + c)).mean()
+        fast2 = stage2_loss(m)(*[a.double() for a in stage2_tensors(m, t, agent.config)])
+    assert float(fast1) == pytest.approx(float(ref1), rel=1e-9)
+    assert float(fast2) == pytest.approx(float(ref2), rel=1e-9)
