@@ -92,20 +92,22 @@ def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
         NI4C.load(tmp_path / "m", di_agent.env)
 
 
-def test_nan_loss_names_stage_and_epoch_and_keeps_checkpoint(tmp_path):
+def test_nan_loss_names_stage_and_epoch_and_keeps_checkpoint(tmp_path, monkeypatch):
+    import ni4c_learn.trainer as trainer
+
     env = double_integrator()
     data = collect(env, 300, seed=0)
     val = collect(env, 100, seed=1)
     agent = NI4C(env, seed=0, checkpoint_dir=str(tmp_path), progress=False)
-    orig = type(agent.model).closed_loop_residual
+    orig = trainer.stage2_loss
 
-    def poisoned(self, x, f0e):  # stage 2 diverges
-        return orig(self, x, f0e) * torch.tensor(float("nan"))
+    def poisoned(m):  # stage 2 diverges
+        loss = orig(m)
+        return lambda *batch: loss(*batch) * float("nan")
 
-    type(agent.model).closed_loop_residual = poisoned
-    with pytest.raises(TrainingDivergedError, match=r"stage2.*epoch 1/"):
+    monkeypatch.setattr(trainer, "stage2_loss", poisoned)
+    with pytest.raises(TrainingDivergedError, match=r"stage2.*epoch 1/2"):
         agent.fit(dataset=data, val_dataset=val, epochs=2)
-    type(agent.model).closed_loop_residual = orig
     assert (tmp_path / "stage1_best.pt").exists()
     state = torch.load(tmp_path / "stage1_best.pt", weights_only=True)
     assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
