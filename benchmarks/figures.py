@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
 __all__ = [
@@ -101,11 +102,12 @@ def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tupl
     items = [(m, r) for m, r in reps.items() if "map_success" in r[1]]
     if not items:
         return None
-    rows, cols = _grid_cols(len(items))
+    overlay = len(items) > 1
+    rows, cols = _grid_cols(len(items) + int(overlay))
     fig = Figure(figsize=(3.6 * cols, 3.3 * rows + 0.4), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     ni, nj = _names(system, sl)
-    for ax in axes.ravel()[len(items):]:
+    for ax in axes.ravel()[len(items) + int(overlay):]:
         ax.set_visible(False)
     for ax, (method, (rec, arrays, seed)) in zip(axes.ravel(), items, strict=False):
         ax.imshow(arrays["map_success"], origin="lower", extent=_extent(arrays), aspect="auto",
@@ -113,10 +115,29 @@ def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tupl
         ax.add_patch(_train_rect(system, sl))
         frac = (rec.get("roa_slice") or {}).get("fraction")
         full = (rec.get("roa") or {}).get("fraction")
-        sub = f"slice {frac:.2f}" if frac is not None else ""
+        sub = f"slice {frac:.3f}" if frac is not None else ""
         if full is not None:
-            sub += f", full box {full:.2f}"
+            sub += f", full box {full:.3f}"
         ax.set_title(f"{method} (seed {seed})\n{sub}", fontsize=9)
+        ax.set_xlabel(ni)
+        ax.set_ylabel(nj)
+    if overlay:  # the paper's view: every method's ROA boundary in one panel
+        ax = axes.ravel()[len(items)]
+        handles = []
+        for m_idx, (method, (_rec, arrays, _seed)) in enumerate(items):
+            grid = np.nan_to_num(arrays["map_success"], nan=0.0)
+            color = f"C{m_idx % 10}"
+            if 0.0 < grid.mean() < 1.0 and min(grid.shape) > 1:
+                ax.contour(arrays["map_xi"], arrays["map_xj"], grid, levels=[0.5], colors=color)
+            handles.append(Line2D([], [], color=color,
+                                  label=f"{method} ({100 * grid.mean():.1f}% of slice)"))
+        ax.add_patch(_train_rect(system, sl))
+        ax.patches[-1].set_edgecolor("k")
+        ext = _extent(items[0][1][1])
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
+        ax.legend(handles=handles, fontsize=7, loc="best")
+        ax.set_title("ROA boundaries (all methods)", fontsize=9)
         ax.set_xlabel(ni)
         ax.set_ylabel(nj)
     fig.suptitle(f"{title}: ROA on the ({ni}, {nj}) slice", fontsize=10)
