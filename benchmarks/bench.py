@@ -191,7 +191,8 @@ def versions() -> dict[str, Any]:
     """Versions of python and the numeric stack, and the ni4c git commit when available."""
     from importlib import metadata
 
-    out: dict[str, Any] = {"python": platform.python_version(), "platform": platform.platform()}
+    out: dict[str, Any] = {"python": platform.python_version(), "platform": platform.platform(),
+                           "cpus": default_jobs()}
     for dist in ("numpy", "torch", "gymnasium", "stable-baselines3", "control", "scipy", "ni4c"):
         try:
             out[dist] = metadata.version(dist)
