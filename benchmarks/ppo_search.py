@@ -27,6 +27,12 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "gamma995_std-1": {"gamma": 0.995, "gae_lambda": 0.98, "log_std_init": -1.0},
     "lr1e-4": {"learning_rate": 1e-4},
     "clip0.1": {"clip_range": 0.1},
+    "gamma999": {"gamma": 0.999, "gae_lambda": 0.98},
+    "gamma995_bs50": {"gamma": 0.995, "gae_lambda": 0.98, "batch_size": 50},
+    "gamma999_std-1": {"gamma": 0.999, "gae_lambda": 0.98, "log_std_init": -1.0},
+    "gamma995_std-1_lr1e-4": {
+        "gamma": 0.995, "gae_lambda": 0.98, "log_std_init": -1.0, "learning_rate": 1e-4,
+    },
 }
 
 OUT = Path(__file__).resolve().parent / "results" / "ppo_search.json"
@@ -40,9 +46,12 @@ def _write(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def run(env_id: str, name: str, timesteps: int, seed: int, n_eval: int) -> dict[str, Any]:
+def run(
+    env_id: str, name: str, timesteps: int, seed: int, n_eval: int, save_dir: str | None = None
+) -> dict[str, Any]:
     """Train one configuration and return its record."""
     import gymnasium as gym
+    import numpy as np
     import torch
 
     import ni4c_envs  # noqa: F401
@@ -54,6 +63,11 @@ def run(env_id: str, name: str, timesteps: int, seed: int, n_eval: int) -> dict[
     m = PPO(env, seed=seed, total_timesteps=timesteps, **CONFIGS[name])
     m.fit()
     res = estimate_roa(env, m.policy, n=n_eval, seed=1234, horizon=20.0)
+    # diagnostics: how close to the strict energy test the non-failing starts get
+    loose = estimate_roa(env, m.policy, x0=res.x0, horizon=20.0, v_threshold=5e-2)
+    finite_v = res.v_bar[np.isfinite(res.v_bar)]
+    if save_dir:
+        m.save(Path(save_dir) / f"{env_id}_{name}_{timesteps}")
     curve = m.learning_curves.get("rollout/ep_rew_mean", [])
     return {
         "env_id": env_id,
@@ -66,6 +80,8 @@ def run(env_id: str, name: str, timesteps: int, seed: int, n_eval: int) -> dict[
         "final_ep_rew_mean": curve[-1] if curve else None,
         "best_ep_rew_mean": max(curve) if curve else None,
         "roa": res.to_dict(),
+        "roa_v_threshold_5e-2": loose.to_dict()["fraction"],
+        "median_final_v_bar": float(np.median(finite_v)) if finite_v.size else None,
     }
 
 
@@ -77,11 +93,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--n-eval", type=int, default=2000)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--save-dir", default=None, help="save each trained model here")
     args = ap.parse_args(argv)
     out = Path(args.out)
     for name in args.configs.split(","):
         t0 = time.perf_counter()
-        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval)
+        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval, args.save_dir)
         rec["wall_seconds"] = time.perf_counter() - t0
         data = json.loads(out.read_text()) if out.exists() else []
         data.append(rec)
