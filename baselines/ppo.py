@@ -329,7 +329,9 @@ class PPO:
         if self.model is None:
             raise RuntimeError("call fit() (or load()) before policy()")
         xb, single = as_batch(x, self.system.state_dim, "x")
-        obs = xb.astype(np.float32)
+        # Converged closed-loop states reach ~1e-40: as float32 those are denormals, which make
+        # the network's first layer ~100x slower. Below 1e-30 the input is zero for the network.
+        obs = np.where(np.abs(xb) < 1e-30, 0.0, xb).astype(np.float32)
         a, _ = self.model.predict(obs, deterministic=True)
         a = np.clip(np.asarray(a, dtype=np.float64).reshape(xb.shape[0], -1), -1.0, 1.0)
         low, high = self.system.u_low, self.system.u_high
