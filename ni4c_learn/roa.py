@@ -6,8 +6,9 @@ classifies each start as inside or outside the ROA of ``policy``.
 
 The rule (paper sec. IV-A, "Verification of the learned controller"; the original code's check):
 
-1. Every step the policy is queried on the current states; its action is clipped to the actuator
-   bound ``[u_low, u_high]`` and held over the step (zero-order hold).
+1. Every step the policy is queried on the current states (coordinates below 1e-30 in magnitude
+   passed as 0, see `estimate_roa`); its action is clipped to the actuator bound
+   ``[u_low, u_high]`` and held over the step (zero-order hold).
 2. The state is advanced by one classical RK4 step of length ``system.dt`` (`ControlSystem.step`,
    which also wraps the angle coordinates to [-pi, pi)).
 3. A start **fails** on the step its state leaves X (``system.in_bounds``; angle coordinates are
@@ -39,6 +40,8 @@ from ni4c_envs.system import ControlSystem
 __all__ = ["ROAResult", "estimate_roa", "wilson_interval", "slice_grid", "get_system"]
 
 Policy = Callable[[np.ndarray], Any]
+
+TINY = 1e-30  # policy inputs below this magnitude are passed as exact zeros
 
 FAIL_REASONS = ("", "left_X", "non_finite", "non_finite_action", "not_converged")
 
@@ -276,7 +279,9 @@ def estimate_roa(
     policy : callable
         ``policy(x) -> u`` with ``x`` a float64 ``(B, nx)`` array (do not modify it) and ``u`` a
         ``(B, nu)`` array (or ``(B,)`` when ``nu == 1``; torch tensors are accepted) in physical
-        units.
+        units. Coordinates with ``|x_i| < 1e-30`` reach the policy as exact zeros: converged
+        states decay to ~1e-40, float32 networks would compute on denormals (two orders of
+        magnitude slower), and no policy can tell the difference. The integrated state is exact.
     n : int
         Number of uniform starts in ``system.region(region)`` (ignored with ``slice`` or ``x0``).
     seed : int
@@ -363,7 +368,9 @@ def estimate_roa(
         for k in range(1, n_steps + 1):
             if idx.size == 0:
                 break
-            u = _actions(policy, x, nu)
+            # |x_i| < 1e-30 -> 0 for the policy only (float32 nets slow ~100x on denormals)
+            tiny = np.abs(x) < TINY
+            u = _actions(policy, np.where(tiny, 0.0, x) if tiny.any() else x, nu)
             if not np.isfinite(u @ np.ones(nu)).all():
                 bad_u = ~np.isfinite(u).all(axis=1)
                 reason[idx[bad_u]] = 3
