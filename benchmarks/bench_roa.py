@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from baselines.lqr import LQR
 
     torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)  # states decay to ~1e-40: float32 denormals are 100x slower
+    # no torch.set_flush_denormal: estimate_roa itself keeps denormal inputs away from the policy
     env = gym.make("NLinkPendulum-v0")
     system = env.unwrapped.system
     lqr = LQR(env, R=1e-3).fit()
