@@ -51,8 +51,8 @@ class NI4CConfig:
     near_eq_fraction: float = 0.2
     """Fraction of the data drawn from `ni4c_learn.data.near_eq_box` (densifies samples near
     x_eq; 0 = the paper's uniform sampling). Part of the Hurwitz fix."""
-    near_eq_scale: float = 1.0
-    """Size of the near-x_eq box (relative; see ``near_eq_shape``)."""
+    near_eq_scale: float = 0.3
+    """Size of the near-x_eq box relative to the largest V-balanced box (see ``near_eq_shape``)."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
