@@ -645,8 +645,9 @@ class NI4C:
         Returns
         -------
         list of dict
-            Per round: ``round``, ``roa_fraction``, ``n_samples``, ``samples_used``, ``roa``
-            (the estimator's ``to_dict()`` where it has one).
+            Per round: ``round``, ``roa_fraction``, ``n_samples``, ``samples_used`` (data queries
+            plus the plant steps the ROA simulations took, ``roa_steps``), ``roa`` (the
+            estimator's ``to_dict()`` where it has one).
         """
         t0 = time.perf_counter()
         if int(rounds) < 1:
@@ -675,8 +676,18 @@ class NI4C:
                 horizon=roa_horizon,
                 **(roa_kwargs or {}),
             )
+            # the ROA simulation runs the plant: count its steps as samples spent on learning
+            full = int(round(roa_horizon / sys_.dt))
+            stf = getattr(res, "steps_to_fail", None)
+            if stf is not None:
+                stf = np.asarray(stf)
+                roa_steps = int(np.where(stf >= 0, stf, full).sum())
+            else:
+                roa_steps = int(len(np.asarray(res.success)) * full)
+            self.samples_used += roa_steps
             rec = {
                 "round": r + 1,
+                "roa_steps": roa_steps,
                 "roa_fraction": float(res.fraction),
                 "n_samples": len(data),
                 "samples_used": int(self.samples_used),

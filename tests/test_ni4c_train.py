@@ -216,6 +216,7 @@ def test_fit_iterative_with_pluggable_roa():
     assert hist[1]["n_samples"] == 600 and hist[0]["n_samples"] == 300
     assert all(0.0 <= h["roa_fraction"] <= 1.0 for h in hist)
     assert agent.samples_used > hist[0]["samples_used"]
+    assert hist[0]["roa_steps"] > 0  # the ROA simulations count as samples spent learning
 
 
 def test_mc_dropout_samples_and_failure_probability():
