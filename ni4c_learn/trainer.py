@@ -941,7 +941,9 @@ def stage2_tensors(m: NI4CModel, t: list[torch.Tensor], cfg: NI4CConfig) -> list
         g.h.eval()
         h0 = g.h(torch.cat([xn, u0], -1)).index_select(-1, err)
         g.h.train(was)
-    return [xn, grad, v, g2, w, f0e / m.res_scale, h0]
+        first = g.h.hidden[0]  # frozen: its state part is a constant per sample
+        hx = xn @ first.weight[:, : xn.shape[1]].T + first.bias
+    return [xn, grad, v, g2, w, f0e / m.res_scale, h0, hx]
 
 
 def stage2_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
@@ -954,13 +956,22 @@ def stage2_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
     ne, rank, alpha = p.ne, p.rank, fs.alpha
     d = p.d
 
-    def loss(xn, grad, v, g2, w, f0r, h0):
+    nx = xn_eq.shape[1]
+    h_rest = list(g.h.hidden)[1:]
+    w_out = g.h.out.weight.index_select(0, err).detach()
+    b_out = g.h.out.bias.index_select(0, err).detach()
+
+    def loss(xn, grad, v, g2, w, f0r, h0, hx):
         b = xn.shape[0]
         z_all = pi.m(torch.cat([xn, xn_eq], 0))
         z = z_all[:b] - z_all[b:]
         u = pi.u_eq + pi.span * (torch.sigmoid(z + pi.bias) - torch.sigmoid(pi.bias))
         un = (u - g.u_center) / g.u_scale
-        gerr = (g.h(torch.cat([xn, un], -1)).index_select(-1, err) - h0) * g_fac
+        # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
+        hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
+        for layer in h_rest:
+            hid = torch.relu(layer(hid))
+        gerr = (torch.addmm(b_out, hid, w_out.T) - h0) * g_fac
         out = p.mlp(xn)
         a = out[:, : rank * ne].reshape(b, rank, ne)
         bb = out[:, rank * ne :].reshape(b, ne, ne)
