@@ -38,6 +38,7 @@ FORMAT_VERSION = 1
 PAPER_EPISODES = 3000
 PAPER_EPISODE_STEPS = 200
 PAPER_TIMESTEPS = PAPER_EPISODES * PAPER_EPISODE_STEPS
+SELECT_SEED_OFFSET = 10_007
 
 # Fixed by the paper for every system.
 PPO_COMMON: dict[str, Any] = {
@@ -117,9 +118,10 @@ def _activation(name: str) -> Any:
 class _Curves(BaseCallback):
     """SB3 callback: stop after ``max_episodes`` episodes; record rollout statistics."""
 
-    def __init__(self, max_episodes: int | None) -> None:
+    def __init__(self, max_episodes: int | None, on_rollout: Any = None) -> None:
         super().__init__()
         self.max_episodes = max_episodes
+        self.on_rollout = on_rollout
         self.episodes = 0
         self.curves: dict[str, list[float]] = {
             "rollout/ep_rew_mean": [],
@@ -137,6 +139,68 @@ class _Curves(BaseCallback):
             self.curves["rollout/ep_rew_mean"].append(float(np.mean([e["r"] for e in buf])))
             self.curves["rollout/ep_len_mean"].append(float(np.mean([e["l"] for e in buf])))
             self.curves["rollout/timesteps"].append(float(self.model.num_timesteps))
+        if self.on_rollout is not None:
+            self.on_rollout(int(self.model.num_timesteps))
+
+
+class LinearSchedule:
+    """Learning rate decaying linearly from ``initial`` to 0 over training (SB3 schedule)."""
+
+    def __init__(self, initial: float) -> None:
+        self.initial = float(initial)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * progress_remaining
+
+
+class _Selector:
+    """Checkpoint choice by ROA: every ``select_every`` env steps (at rollout ends) and at the end
+    of training the deterministic policy is judged by `estimate_roa` on ``n_select`` starts in
+    ``roa_region`` drawn with seed ``seed + SELECT_SEED_OFFSET`` (not the evaluation's sample);
+    the best policy weights are kept. Score: ROA fraction, ties broken by the fraction with a
+    50x looser energy threshold (closer to converging), then by the later checkpoint."""
+
+    def __init__(self, owner: PPO) -> None:
+        self.owner = owner
+        self.next_at = int(owner.model.num_timesteps) + owner.select_every
+        self.best: tuple[float, float] | None = None
+        self.best_state: dict | None = None
+        self.best_at: int | None = None
+        self.curves: dict[str, list[float]] = {"select/roa": [], "select/timesteps": []}
+
+    def __call__(self, timesteps: int) -> None:
+        if timesteps >= self.next_at:
+            self.evaluate(timesteps)
+            while self.next_at <= timesteps:
+                self.next_at += self.owner.select_every
+
+    def evaluate(self, timesteps: int) -> None:
+        import copy
+
+        from ni4c_learn.roa import estimate_roa
+
+        o = self.owner
+        res = estimate_roa(
+            o.env, o.policy, n=o.n_select, seed=o.seed + SELECT_SEED_OFFSET,
+            horizon=o.select_horizon,
+        )
+        o.tuning_steps += int(
+            np.where(res.steps_to_fail >= 0, res.steps_to_fail, res.n_steps).sum()
+        )
+        loose = float(np.mean(np.nan_to_num(res.v_bar, nan=np.inf) <= 50 * 1e-3))
+        score = (res.fraction, loose)
+        self.curves["select/roa"].append(res.fraction)
+        self.curves["select/timesteps"].append(float(timesteps))
+        if self.best is None or score >= self.best:
+            self.best, self.best_at = score, timesteps
+            self.best_state = copy.deepcopy(o.model.policy.state_dict())
+
+    def finish(self, timesteps: int) -> None:
+        if not self.curves["select/timesteps"] or self.curves["select/timesteps"][-1] != timesteps:
+            self.evaluate(timesteps)
+        if self.best_state is not None:
+            self.owner.model.policy.load_state_dict(self.best_state)
+            self.owner.selected_timesteps = self.best_at
 
 
 class PPO:
@@ -161,6 +225,14 @@ class PPO:
         SB3 verbosity.
     torch_threads : int, optional
         ``torch.set_num_threads`` during `fit` (restored afterwards); default: leave as is.
+    select_every : int or None
+        Judge the deterministic policy by ROA every this many env steps (and at the end) and keep
+        the best checkpoint (see `_Selector`); None keeps the last policy. PPO's final policy is
+        often worse than an earlier one, and the strict energy test rewards precise convergence,
+        so this makes the baseline as strong as the budget allows (as R's choice does for LQR).
+        The simulated closed-loop steps are recorded as ``tuning_steps``, not ``samples_used``.
+    n_select, select_horizon : int, float
+        Starts and seconds per selection estimate.
     **ppo_kwargs
         Override `PPO_DEFAULTS` / `PPO_COMMON` entries (SB3 PPO keywords, plus ``net_arch``,
         ``activation_fn`` ("relu", "tanh", "elu") and ``log_std_init`` for the policy).
@@ -173,8 +245,13 @@ class PPO:
     queries_used : int
         Vector-field evaluations behind them (4 per RK4 step).
     episodes : int
+    tuning_steps : int
+        Closed-loop plant steps simulated by the checkpoint choice.
+    selected_timesteps : int or None
+        Env steps of the kept checkpoint.
     learning_curves : dict
-        ``"rollout/ep_rew_mean"``, ``"rollout/ep_len_mean"``, ``"rollout/timesteps"`` per rollout.
+        ``"rollout/ep_rew_mean"``, ``"rollout/ep_len_mean"``, ``"rollout/timesteps"`` per rollout,
+        and ``"select/roa"``, ``"select/timesteps"`` per selection estimate.
     fit_seconds : float
     """
 
@@ -188,6 +265,9 @@ class PPO:
         tensorboard_log: str | None = None,
         verbose: int = 0,
         torch_threads: int | None = None,
+        select_every: int | None = 25_000,
+        n_select: int = 500,
+        select_horizon: float = 20.0,
         **ppo_kwargs: Any,
     ) -> None:
         if isinstance(env_or_id, str):
@@ -217,6 +297,15 @@ class PPO:
         self.tensorboard_log = tensorboard_log
         self.verbose = int(verbose)
         self.torch_threads = torch_threads
+        if select_every is not None and int(select_every) < 1:
+            raise ValueError(f"select_every must be None or >= 1 env steps, got {select_every}")
+        if int(n_select) < 1:
+            raise ValueError(f"n_select must be >= 1, got {n_select}")
+        self.select_every = None if select_every is None else int(select_every)
+        self.n_select = int(n_select)
+        self.select_horizon = float(select_horizon)
+        self.tuning_steps = 0
+        self.selected_timesteps: int | None = None
         self.hyperparameters = ppo_settings(self.env_id, **ppo_kwargs)
         self.model: Any = None
         self.samples_used = 0
@@ -245,6 +334,11 @@ class PPO:
         for key in list(hp):
             if key in _POLICY_KEYS:
                 policy_kwargs[key] = hp.pop(key)
+        schedule = hp.pop("lr_schedule", "constant")
+        if schedule == "linear":
+            hp["learning_rate"] = LinearSchedule(hp["learning_rate"])
+        elif schedule != "constant":
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {schedule!r}")
         return SB3PPO(
             "MlpPolicy",
             self._train_env(),
@@ -305,7 +399,8 @@ class PPO:
                     self.model.tensorboard_log = self.tensorboard_log
             q0 = int(getattr(self.env.unwrapped, "query_count", 0))
             steps0 = int(self.model.num_timesteps)
-            cb = _Curves(self.max_episodes)
+            selector = _Selector(self) if self.select_every else None
+            cb = _Curves(self.max_episodes, selector)
             self.model.learn(
                 total_timesteps=self.total_timesteps,
                 callback=cb,
@@ -313,6 +408,9 @@ class PPO:
                 tb_log_name="ppo",
                 reset_num_timesteps=steps0 == 0,
             )
+            if selector is not None:
+                selector.finish(int(self.model.num_timesteps))
+                cb.curves.update(selector.curves)
         finally:
             torch.set_num_threads(old_threads)
         self.samples_used += int(self.model.num_timesteps) - steps0
@@ -367,6 +465,11 @@ class PPO:
             "samples_used": int(self.samples_used),
             "queries_used": int(self.queries_used),
             "episodes": int(self.episodes),
+            "select_every": self.select_every,
+            "n_select": self.n_select,
+            "select_horizon": self.select_horizon,
+            "tuning_steps": int(self.tuning_steps),
+            "selected_timesteps": self.selected_timesteps,
             "fit_seconds": float(self.fit_seconds),
             "learning_curves": self.learning_curves,
         }
@@ -401,6 +504,9 @@ class PPO:
             total_timesteps=meta.get("total_timesteps"),
             max_episodes=meta.get("max_episodes"),
             env_kwargs=env_kwargs,
+            select_every=meta.get("select_every"),
+            n_select=meta.get("n_select", 500),
+            select_horizon=meta.get("select_horizon", 20.0),
             **hp,
         )
         if (obj.system.state_dim, obj.system.action_dim) != (
@@ -420,6 +526,8 @@ class PPO:
         obj.samples_used = int(meta.get("samples_used", 0))
         obj.queries_used = int(meta.get("queries_used", 0))
         obj.episodes = int(meta.get("episodes", 0))
+        obj.tuning_steps = int(meta.get("tuning_steps", 0))
+        obj.selected_timesteps = meta.get("selected_timesteps")
         obj.fit_seconds = float(meta.get("fit_seconds", 0.0))
         obj.learning_curves = {k: list(v) for k, v in (meta.get("learning_curves") or {}).items()}
         return obj

@@ -29,6 +29,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "clip0.1": {"clip_range": 0.1},
     "gamma999": {"gamma": 0.999, "gae_lambda": 0.98},
     "gamma995_bs50": {"gamma": 0.995, "gae_lambda": 0.98, "batch_size": 50},
+    "gamma995_select": {"gamma": 0.995, "gae_lambda": 0.98},
+    "gamma995_select_linlr": {"gamma": 0.995, "gae_lambda": 0.98, "lr_schedule": "linear"},
     "gamma999_std-1": {"gamma": 0.999, "gae_lambda": 0.98, "log_std_init": -1.0},
     "gamma995_std-1_lr1e-4": {
         "gamma": 0.995, "gae_lambda": 0.98, "log_std_init": -1.0, "learning_rate": 1e-4,
@@ -60,7 +62,8 @@ def run(
 
     torch.set_num_threads(1)
     env = gym.make(env_id)
-    m = PPO(env, seed=seed, total_timesteps=timesteps, **CONFIGS[name])
+    select = {} if name.endswith(("_select", "_linlr")) else {"select_every": None}
+    m = PPO(env, seed=seed, total_timesteps=timesteps, **select, **CONFIGS[name])
     m.fit()
     res = estimate_roa(env, m.policy, n=n_eval, seed=1234, horizon=20.0)
     # diagnostics: how close to the strict energy test the non-failing starts get
@@ -75,6 +78,9 @@ def run(
         "overrides": CONFIGS[name],
         "seed": seed,
         "timesteps": m.samples_used,
+        "select_every": m.select_every,
+        "selected_timesteps": m.selected_timesteps,
+        "select_curve": m.learning_curves.get("select/roa"),
         "episodes": m.episodes,
         "fit_seconds": m.fit_seconds,
         "final_ep_rew_mean": curve[-1] if curve else None,
