@@ -175,7 +175,10 @@ def test_registry_returns_baselines():
 
 # ---------------------------------------------------------------------------------------- PPO
 def test_ppo_smoke_fit_policy_save_load(tmp_path, pendulum):
-    m = PPO(pendulum, seed=0, total_timesteps=2000, tensorboard_log=str(tmp_path / "tb"))
+    m = PPO(
+        pendulum, seed=0, total_timesteps=2000, tensorboard_log=str(tmp_path / "tb"),
+        select_every=1000, n_select=20, select_horizon=1.0,
+    )
     m.fit()
     assert m.samples_used == 2000
     assert m.queries_used == 4 * 2000  # one RK4 step = 4 vector-field evaluations
@@ -183,6 +186,9 @@ def test_ppo_smoke_fit_policy_save_load(tmp_path, pendulum):
     curve = m.learning_curves["rollout/ep_rew_mean"]
     assert len(curve) == 2 and all(np.isfinite(curve)) and all(c < 0 for c in curve)
     assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
+    # checkpoint choice ran at 1000 and 2000 steps and kept one of them
+    assert m.learning_curves["select/timesteps"] == [1000.0, 2000.0]
+    assert m.selected_timesteps in (1000, 2000) and m.tuning_steps > 0
     hp = m.hyperparameters
     assert hp["n_steps"] == 1000 and hp["net_arch"] == {"pi": [64] * 3, "vf": [64] * 3}
     assert m.model.policy.activation_fn is torch.nn.ReLU
@@ -222,13 +228,14 @@ def test_ppo_episode_cap_and_roa_starts():
         u_high=[1.0],
     )
     env = gym.wrappers.TimeLimit(ControlEnv(sysm), 200)
-    m = PPO(env, seed=1, total_timesteps=5000, max_episodes=4)
+    m = PPO(env, seed=1, total_timesteps=5000, max_episodes=4, select_every=None)
     train_env = m._train_env()
     starts = [train_env.reset(seed=i)[1]["state"][0] for i in range(20)]
     assert max(abs(s) for s in starts) > 0.5  # not from train_region
     assert train_env.action_space.low[0] == -1.0 and train_env.action_space.high[0] == 1.0
     m.fit()
     assert m.episodes == 4 and m.samples_used < 5000
+    assert m.selected_timesteps is None and "select/roa" not in m.learning_curves
     # an explicit state still wins over the injected region
     obs, info = RegionReset(env).reset(options={"state": [0.05]})
     assert info["state"][0] == pytest.approx(0.05)
@@ -245,3 +252,7 @@ def test_ppo_defaults_and_bad_input():
         PPO("NLinkPendulum-v0", total_timesteps=0)
     with pytest.raises(RuntimeError, match="fit"):
         PPO("NLinkPendulum-v0").policy(np.zeros(4))
+    with pytest.raises(ValueError, match="select_every"):
+        PPO("NLinkPendulum-v0", select_every=0)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        PPO("NLinkPendulum-v0", lr_schedule="cosine").fit(total_timesteps=10)
