@@ -24,8 +24,10 @@ def open_loop_survival(env_id: str, episodes: int, seed: int) -> tuple[float, fl
             env.reset(seed=seed + ep)
             steps, done = 0, False
             while not done:
-                u = np.zeros(env.action_space.shape) if mode == "zero" else rng.uniform(
-                    env.action_space.low, env.action_space.high
+                u = (
+                    np.zeros(env.action_space.shape)
+                    if mode == "zero"
+                    else rng.uniform(env.action_space.low, env.action_space.high)
                 )
                 _, _, terminated, truncated, _ = env.step(u.astype(np.float32))
                 done = terminated or truncated
@@ -39,13 +41,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    print(f"{'env':24s} {'nx':>3s} {'nu':>3s} {'|f(x_eq,u_eq)|':>15s} {'steps u=0':>10s} {'steps rand':>10s}")
+    print(
+        f"{'env':24s} {'nx':>3s} {'nu':>3s} {'|f(x_eq,u_eq)|':>15s} "
+        f"{'steps u=0':>10s} {'steps rand':>10s}"
+    )
     for env_id in ni4c_envs.ENV_IDS:
         system = gym.make(env_id).unwrapped.system
         residual = np.abs(system.dynamics(system.x_eq, system.u_eq)).max()
         zero, rand = open_loop_survival(env_id, args.episodes, args.seed)
-        print(f"{env_id:24s} {system.state_dim:3d} {system.action_dim:3d} {residual:15.2e} "
-              f"{zero:10.1f} {rand:10.1f}")
+        print(
+            f"{env_id:24s} {system.state_dim:3d} {system.action_dim:3d} {residual:15.2e} "
+            f"{zero:10.1f} {rand:10.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -83,7 +83,7 @@ class _ControlCore:
         return -cost * sys.dt
 
     def _observe(self, x: np.ndarray) -> np.ndarray:
-        """Observation: the state as float32, clipped to the Box (only a terminal state needs it)."""
+        """The state as float32, clipped to the Box (only a terminal state ever needs the clip)."""
         obs_space = getattr(self, "single_observation_space", None) or self.observation_space
         return np.clip(x, obs_space.low, obs_space.high).astype(np.float32)
 
@@ -91,19 +91,20 @@ class _ControlCore:
         u = np.asarray(action, dtype=np.float64).reshape(batch, -1) if np.ndim(action) else None
         if u is None or u.shape[1] != self.system.action_dim:
             raise ValueError(
-                f"action must have shape ({self.system.action_dim},) per env, got {np.shape(action)}"
+                f"action must have shape ({self.system.action_dim},) per env, "
+                f"got {np.shape(action)}"
             )
         if not np.isfinite(u).all():
             raise ValueError("action contains NaN or inf")
         return self.system.clip_action(u)
 
-    def _initial_states(
-        self, rng: np.random.Generator, n: int, options: dict | None
-    ) -> np.ndarray:
+    def _initial_states(self, rng: np.random.Generator, n: int, options: dict | None) -> np.ndarray:
         options = options or {}
         unknown = set(options) - {"state", "region"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; expected 'state' or 'region'")
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; expected 'state' or 'region'"
+            )
         if "state" in options:
             x0, _ = as_batch(options["state"], self.system.state_dim, "options['state']")
             if x0.shape[0] not in (1, n):
@@ -274,7 +275,9 @@ class ControlVectorEnv(_ControlCore, VectorEnv):
 
         done = self.prev_done
         if done.any():
-            x_next[done] = self._initial_states(self.np_random, int(done.sum()), self._reset_options)
+            x_next[done] = self._initial_states(
+                self.np_random, int(done.sum()), self._reset_options
+            )
             self.steps[done] = 0
             reward[done] = 0.0
             terminated[done] = False

@@ -210,7 +210,9 @@ class ControlSystem:
         if not np.isfinite(mat).all() or not np.allclose(mat, mat.T):
             raise ValueError(f"{name} must be a finite symmetric matrix")
         if np.linalg.eigvalsh(mat).min() <= 0:
-            raise ValueError(f"{name} must be positive definite, eigenvalues {np.linalg.eigvalsh(mat)}")
+            raise ValueError(
+                f"{name} must be positive definite, eigenvalues {np.linalg.eigvalsh(mat)}"
+            )
         return mat
 
     # ------------------------------------------------------------------ black-box helpers
@@ -224,7 +226,8 @@ class ControlSystem:
             else:
                 raise ValueError(
                     f"x and u batch sizes differ: x {xb.shape}, u {ub.shape} "
-                    f"(expected u of shape ({xb.shape[0]}, {self.action_dim}) or ({self.action_dim},))"
+                    f"(expected u of shape ({xb.shape[0]}, {self.action_dim}) "
+                    f"or ({self.action_dim},))"
                 )
         out = self.f(xb, ub)
         return out[0] if (single and single_u) else out
@@ -290,7 +293,9 @@ class ControlSystem:
             elif not (np.isfinite(low[i]) and np.isfinite(high[i])):
                 span = 10.0 * np.abs(self.train_region[:, i] - self.x_eq[i]).max()
                 low[i], high[i] = self.x_eq[i] - span, self.x_eq[i] + span
-        ext_e = np.maximum(np.abs(low - self.x_eq), np.abs(high - self.x_eq))[list(self.error_indices)]
+        ext_e = np.maximum(np.abs(low - self.x_eq), np.abs(high - self.x_eq))[
+            list(self.error_indices)
+        ]
         ext_u = np.maximum(np.abs(self.u_low - self.u_eq), np.abs(self.u_high - self.u_eq))
         return _max_quadratic_on_box(self.Q, ext_e) + _max_quadratic_on_box(self.R, ext_u)
 

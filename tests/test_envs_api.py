@@ -96,7 +96,9 @@ def test_pendulum_state_dimension_follows_n():
     assert gym.make("NLinkPendulum-v0").observation_space.shape == (4,)
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:]
+)
 def test_seeded_reset_is_reproducible_and_inside_regions(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     system = env.unwrapped.system
@@ -116,7 +118,9 @@ def test_seeded_reset_is_reproducible_and_inside_regions(env_id, kwargs):
         assert not inside.all()
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:]
+)
 def test_step_is_rk4_of_the_black_box_and_info_state_is_float64(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     base = env.unwrapped
@@ -135,8 +139,11 @@ def test_step_is_rk4_of_the_black_box_and_info_state_is_float64(env_id, kwargs):
     k4 = f(x0 + h * k3)
     expected = x0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     idx = list(system.angle_indices)
-    expected[idx] = np.where(np.abs(expected[idx]) < np.pi, expected[idx],
-                             np.mod(expected[idx] + np.pi, 2 * np.pi) - np.pi)
+    expected[idx] = np.where(
+        np.abs(expected[idx]) < np.pi,
+        expected[idx],
+        np.mod(expected[idx] + np.pi, 2 * np.pi) - np.pi,
+    )
     obs, reward, terminated, truncated, info = env.step(u.astype(np.float32))
     np.testing.assert_allclose(info["state"], expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(obs, expected.astype(np.float32))
@@ -146,7 +153,9 @@ def test_step_is_rk4_of_the_black_box_and_info_state_is_float64(env_id, kwargs):
     assert not terminated and not truncated
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:1] + CASES[4:], ids=CASE_IDS[:1] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:1] + CASES[4:], ids=CASE_IDS[:1] + CASE_IDS[4:]
+)
 def test_actions_outside_the_bound_are_clipped(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     system = env.unwrapped.system
@@ -158,7 +167,9 @@ def test_actions_outside_the_bound_are_clipped(env_id, kwargs):
     np.testing.assert_array_equal(big, at_bound)
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:1] + CASES[4:], ids=CASE_IDS[:1] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:1] + CASES[4:], ids=CASE_IDS[:1] + CASE_IDS[4:]
+)
 def test_leaving_x_terminates_with_a_penalty_that_never_pays(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     system = env.unwrapped.system
@@ -195,7 +206,9 @@ def test_terminal_penalty_on_a_user_plant_and_observation_clip():
     assert r < -worst * system.dt * 200 + 1e-12
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:]
+)
 def test_batched_black_box_counts_queries_and_f0_is_zero_input(env_id, kwargs):
     env = ZeroInputQuery(gym.make(env_id, **kwargs))
     base = env.unwrapped
@@ -218,7 +231,9 @@ def test_batched_black_box_counts_queries_and_f0_is_zero_input(env_id, kwargs):
     assert base.f(x[0], np.zeros(system.action_dim)).shape == (system.state_dim,)
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:]
+)
 def test_bad_inputs_raise_clear_errors(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     base = env.unwrapped
@@ -248,9 +263,17 @@ def test_bad_inputs_raise_clear_errors(env_id, kwargs):
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"Q": [1.0, -1.0]}, {"Q": [[1.0, 2.0], [2.0, 1.0]]}, {"alpha": 0.0}, {"alpha": -1.0},
-     {"dt": 0.0}, {"u_low": [1.0], "u_high": [-1.0]}, {"train_region": [[1.0, 1.0], [-1.0, -1.0]]},
-     {"Q": [1.0, 1.0, 1.0]}, {"u_eq": [2.0]}],
+    [
+        {"Q": [1.0, -1.0]},
+        {"Q": [[1.0, 2.0], [2.0, 1.0]]},
+        {"alpha": 0.0},
+        {"alpha": -1.0},
+        {"dt": 0.0},
+        {"u_low": [1.0], "u_high": [-1.0]},
+        {"train_region": [[1.0, 1.0], [-1.0, -1.0]]},
+        {"Q": [1.0, 1.0, 1.0]},
+        {"u_eq": [2.0]},
+    ],
 )
 def test_control_system_validates_its_description(overrides):
     with pytest.raises(ValueError):
@@ -259,16 +282,22 @@ def test_control_system_validates_its_description(overrides):
 
 @pytest.mark.parametrize(
     ("env_id", "kwargs"),
-    [("NLinkPendulum-v0", {"n": 0}), ("NLinkPendulum-v0", {"Q": np.diag([1.0, -1.0, 1.0, 1.0])}),
-     ("NLinkPendulum-v0", {"alpha": 0.0}), ("CartPole-NI4C-v0", {"alpha": -0.5}),
-     ("VehiclePath-v0", {"Q": [[1.0, 0.0], [0.0, 0.0]]})],
+    [
+        ("NLinkPendulum-v0", {"n": 0}),
+        ("NLinkPendulum-v0", {"Q": np.diag([1.0, -1.0, 1.0, 1.0])}),
+        ("NLinkPendulum-v0", {"alpha": 0.0}),
+        ("CartPole-NI4C-v0", {"alpha": -0.5}),
+        ("VehiclePath-v0", {"Q": [[1.0, 0.0], [0.0, 0.0]]}),
+    ],
 )
 def test_invalid_kwargs_raise_at_make(env_id, kwargs):
     with pytest.raises(ValueError):
         gym.make(env_id, **kwargs)
 
 
-@pytest.mark.parametrize(("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:])
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[:2] + CASES[4:], ids=CASE_IDS[:2] + CASE_IDS[4:]
+)
 def test_vector_env_equals_single_envs(env_id, kwargs):
     n_envs = 4
     venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **kwargs)
@@ -278,7 +307,7 @@ def test_vector_env_equals_single_envs(env_id, kwargs):
     x0 = system.sample(rng, n_envs, "train")
     venv.reset(seed=0, options={"state": x0})
     singles = [gym.make(env_id, **kwargs) for _ in range(n_envs)]
-    for env, x in zip(singles, x0):
+    for env, x in zip(singles, x0, strict=True):
         env.reset(options={"state": x})
     for _ in range(25):
         u = rng.uniform(system.u_low, system.u_high, size=(n_envs, system.action_dim))
@@ -298,7 +327,7 @@ def test_vector_env_equals_single_envs(env_id, kwargs):
 def test_vector_env_truncates_at_the_limit_and_autoresets_next_step():
     venv = ControlVectorEnv(double_integrator(), num_envs=3, max_episode_steps=5)
     venv.reset(seed=0, options={"state": np.zeros((3, 2))})
-    for t in range(5):
+    for _ in range(5):
         _, rew, term, trunc, _ = venv.step(np.zeros((3, 1), dtype=np.float32))
     assert trunc.all() and not term.any()
     obs, rew, term, trunc, info = venv.step(np.zeros((3, 1), dtype=np.float32))

@@ -25,9 +25,16 @@ def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
     assert "test-command" in ci
     extracted = subprocess.run(
-        ["bash", "-c", "sed -n '/<!-- test-command -->/,/<!-- \\/test-command -->/p' README.md "
-         "| grep -v -e '^<!--' -e '^```'"],
-        capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parents[1],
+        [
+            "bash",
+            "-c",
+            "sed -n '/<!-- test-command -->/,/<!-- \\/test-command -->/p' README.md "
+            "| grep -v -e '^<!--' -e '^```'",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
     ).stdout.strip()
     assert extracted == test
 
