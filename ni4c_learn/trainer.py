@@ -2,6 +2,23 @@
 
 Only ``env.unwrapped.system`` facts (dims, boxes, bounds, x_eq, u_eq, Q, alpha, dt, error and angle
 indices) and black-box queries (``env.unwrapped.f``, `ZeroInputQuery.f0`, ``env.step``) are used.
+
+Stage 1 fits ĝ (eq. 7) on ``f(x, u) − f(x, 0)`` in per-row normalised units. Stage 2 fits NN_P and
+π (eq. 11) on the error rows, ``f(x, 0) + ĝ(x, π(x)) − f_s(x)``, with ĝ frozen.
+
+Hurwitz fix (all options of `NI4CConfig`; Theorem 1 is untouched because only the data, the loss
+weights and a fixed diagonal factor inside P's ``AᵀA + B − Bᵀ`` form change):
+
+* ``weighting="lyapunov"``: residual² · (1 + c)/(V/mean V + c), so *relative* errors near x_eq
+  count (a plain MSE gives them almost no weight);
+* ``near_eq_fraction`` / ``near_eq_shape="lyapunov"``: part of the data from the V-balanced box
+  around x_eq, where coordinates with tiny Q weights (3-link velocities, cart position) dominate V;
+* ``p_precondition="balanced"``: ``P = D(ÃᵀÃ + B̃ − B̃ᵀ)D`` so order-1 network outputs reach the
+  order-1/Q entries P needs for those coordinates.
+
+Measured with ``python -m benchmarks.bench_ni4c_fix`` (2000 samples, 20 epochs): the 3-link
+closed loop goes from unstable to Hurwitz (ROA 0.00 → 0.68 for seed 0), 2-link and vehicle stay
+Hurwitz. The cart-pole stays non-Hurwitz (see `tests/test_ni4c_envs.py` for why).
 """
 
 from __future__ import annotations
