@@ -133,14 +133,17 @@ class _Curves(BaseCallback):
         self.episodes += int(np.sum(self.locals.get("dones", 0)))
         return self.max_episodes is None or self.episodes < self.max_episodes
 
+    def _on_rollout_start(self) -> None:
+        # called after the previous rollout's policy update: judge the updated policy
+        if self.on_rollout is not None and self.model.num_timesteps > 0:
+            self.on_rollout(int(self.model.num_timesteps))
+
     def _on_rollout_end(self) -> None:
         buf = self.model.ep_info_buffer
         if buf:
             self.curves["rollout/ep_rew_mean"].append(float(np.mean([e["r"] for e in buf])))
             self.curves["rollout/ep_len_mean"].append(float(np.mean([e["l"] for e in buf])))
             self.curves["rollout/timesteps"].append(float(self.model.num_timesteps))
-        if self.on_rollout is not None:
-            self.on_rollout(int(self.model.num_timesteps))
 
 
 class LinearSchedule:
@@ -154,11 +157,12 @@ class LinearSchedule:
 
 
 class _Selector:
-    """Checkpoint choice by ROA: every ``select_every`` env steps (at rollout ends) and at the end
-    of training the deterministic policy is judged by `estimate_roa` on ``n_select`` starts in
-    ``roa_region`` drawn with seed ``seed + SELECT_SEED_OFFSET`` (not the evaluation's sample);
-    the best policy weights are kept. Score: ROA fraction, ties broken by the fraction with a
-    50x looser energy threshold (closer to converging), then by the later checkpoint."""
+    """Checkpoint choice by ROA, every ``select_every`` env steps (right after a policy update)
+    and at the end of training: the deterministic policy is judged by `estimate_roa` on
+    ``n_select`` starts in ``roa_region`` drawn with seed ``seed + SELECT_SEED_OFFSET`` (not the
+    evaluation's sample); the best policy weights are kept. Score: ROA fraction, ties broken by
+    the fraction with a 50x looser energy threshold (closer to converging), then by the later
+    checkpoint."""
 
     def __init__(self, owner: PPO) -> None:
         self.owner = owner
@@ -265,8 +269,8 @@ class PPO:
         tensorboard_log: str | None = None,
         verbose: int = 0,
         torch_threads: int | None = None,
-        select_every: int | None = 25_000,
-        n_select: int = 500,
+        select_every: int | None = 10_000,
+        n_select: int = 300,
         select_horizon: float = 20.0,
         **ppo_kwargs: Any,
     ) -> None:
@@ -505,7 +509,7 @@ class PPO:
             max_episodes=meta.get("max_episodes"),
             env_kwargs=env_kwargs,
             select_every=meta.get("select_every"),
-            n_select=meta.get("n_select", 500),
+            n_select=meta.get("n_select", 300),
             select_horizon=meta.get("select_horizon", 20.0),
             **hp,
         )
