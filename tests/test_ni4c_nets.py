@@ -257,3 +257,27 @@ def test_fast_training_losses_match_the_reference_modules(weighting):
         fast2 = stage2_loss(m)(*[a.double() for a in stage2_tensors(m, t, agent.config)])
     assert float(fast1) == pytest.approx(float(ref1), rel=1e-9)
     assert float(fast2) == pytest.approx(float(ref2), rel=1e-9)
+
+
+def test_lean_adam_matches_torch_fused_adam():
+    from ni4c_learn.trainer import LeanAdam
+
+    torch.manual_seed(0)
+    nets = [
+        torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+        for _ in range(2)
+    ]
+    nets[1].load_state_dict(nets[0].state_dict())
+    ref = torch.optim.Adam(nets[0].parameters(), lr=1e-2, weight_decay=1e-3, fused=True)
+    lean = LeanAdam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3)
+    x = torch.randn(32, 3)
+    for k in range(20):
+        for net, opt in zip(nets, (ref, lean), strict=True):
+            for g in opt.param_groups:
+                g["lr"] = 1e-2 * 0.9**k
+            loss = (net(x) ** 2).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(a, b)
