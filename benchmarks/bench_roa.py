@@ -177,7 +177,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--n-ref", type=int, default=100, help="starts for the reference comparison")
     ap.add_argument("--n", type=int, default=10_000, help="starts for the large runs")
     ap.add_argument("--horizon", type=float, default=20.0)
-    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument(
+        "--threads", type=int, default=1,
+        help="torch threads for the MLP policy (2 is faster on an idle 2-core machine, but "
+        "pathologically slow when the cores are shared: spinning intra-op threads)",
+    )
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
 
