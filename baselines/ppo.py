@@ -14,6 +14,9 @@ Setup (paper sec. IV-A, "Baselines for comparisons")
 * Actor and critic: separate MLPs, 3 hidden layers of 64, ReLU.
 * The remaining hyper-parameters per env id are `PPO_DEFAULTS` (any of them can be overridden by
   keyword); the search behind them is documented in `PPO_SEARCH`.
+* Checkpoint choice: every ``select_every`` (10K) env steps the deterministic policy is judged by
+  the ROA estimator on a separate seeded sample and the best weights are kept (the LQR
+  baseline's R is chosen the same way). Pass ``select_every=None`` for the last policy.
 """
 
 from __future__ import annotations
@@ -67,8 +70,36 @@ PPO_DEFAULTS: dict[str, dict[str, Any]] = {
     "VehiclePath-v0": dict(_BASE),
 }
 
-# What was tried, on which budget, with what ROA (filled from benchmarks/results/ppo_search.json).
-PPO_SEARCH: dict[str, Any] = {}
+# What was tried (``python -m benchmarks.ppo_search``; raw records in
+# benchmarks/results/ppo_search.json). NLinkPendulum-v0 (n=2), seed 0, one run per row; ROA by
+# estimate_roa on 2000 uniform roa_region starts, seed 1234, 20 s; "loose" = fraction with the
+# energy threshold 5e-2 instead of 1e-3. Base = _BASE with gamma 0.99, gae_lambda 0.95.
+# Only gamma 0.995 ever passed the strict test; a longer horizon (0.999) made early episodes
+# fail so fast that the 3000-episode cap ended training after 69K steps. The verdict is very
+# sensitive: the same gamma-0.995 run is at ROA 0.66 after its 150th update and at 0.002 one
+# update earlier, and its final paper-budget policy parks near the upright (median Vbar 3e-3,
+# 92% loose) without passing. Hence the checkpoint choice by ROA (select_every).
+# Other systems use the 2-link values untuned (no time for their searches).
+PPO_SEARCH: list[dict[str, Any]] = [
+    {"config": "base", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -7.65},
+    {"config": "lr 1e-3", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -9.59},
+    {"config": "gamma 0.995, gae 0.98", "steps": 150_000, "roa": 0.663,
+     "final_ep_rew_mean": -7.36},
+    {"config": "log_std_init -1", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -13.85},
+    {"config": "batch 250, 20 epochs", "steps": 150_000, "roa": 0.000,
+     "final_ep_rew_mean": -8.42},
+    {"config": "gamma 0.995, gae 0.98, log_std_init -1", "steps": 150_000, "roa": 0.000,
+     "final_ep_rew_mean": -12.89},
+    {"config": "gamma 0.999, gae 0.98", "steps": 68_752, "roa": 0.000,
+     "note": "3000-episode cap reached (episodes of ~23 steps)", "final_ep_rew_mean": -34.97},
+    {"config": "gamma 0.995, gae 0.98, batch 50", "steps": 150_000, "roa": 0.000, "loose": 0.834},
+    {"config": "gamma 0.995, gae 0.98 (paper budget, last policy)", "steps": 524_459,
+     "episodes": 3000, "roa": 0.000, "loose": 0.916, "median_vbar": 2.9e-3},
+    {"config": "gamma 0.995, gae 0.98, select every 25K (judged before the update)",
+     "steps": 524_459, "roa": 0.003, "selected_at": 150_000},
+    {"config": "gamma 0.995, gae 0.98, linear lr, select every 25K", "steps": 531_596,
+     "roa": 0.000, "loose": 0.939},
+]
 
 _POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
 
