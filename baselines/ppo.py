@@ -258,8 +258,10 @@ class PPO:
         Folder for SB3's TensorBoard logs.
     verbose : int
         SB3 verbosity.
-    torch_threads : int, optional
-        ``torch.set_num_threads`` during `fit` (restored afterwards); default: leave as is.
+    torch_threads : int or None
+        ``torch.set_num_threads`` during `fit` (restored afterwards). Default 1: the 64-wide
+        networks on batches <= 1000 gain nothing from more, and spinning intra-op threads are
+        an order of magnitude slower when the cores are shared. None leaves torch's setting.
     select_every : int or None
         Judge the deterministic policy by ROA every this many env steps (and at the end) and keep
         the best checkpoint (see `_Selector`); None keeps the last policy. PPO's final policy is
@@ -299,7 +301,7 @@ class PPO:
         env_kwargs: dict | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
-        torch_threads: int | None = None,
+        torch_threads: int | None = 1,
         select_every: int | None = 10_000,
         n_select: int = 300,
         select_horizon: float = 20.0,
