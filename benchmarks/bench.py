@@ -54,7 +54,7 @@ import numpy as np
 
 from benchmarks import budgets as _budgets
 
-__all__ = ["main", "run_bench", "run_cell", "parse_args", "env_tag", "paper_slice", "wilson"]
+__all__ = ["main", "run_bench", "run_cell", "parse_args", "env_tag", "paper_slice"]
 
 SCHEMA = 1
 DEFAULT_EVAL_SEED = 12345
@@ -65,17 +65,6 @@ QUIET_ARGS = {"progress": False, "progress_bar": False, "verbose": 0}
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion (``(nan, nan)`` when ``n == 0``)."""
-    if n <= 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
 def env_tag(env_id: str, env_kwargs: dict[str, Any]) -> str:
     """File-system-safe folder name for an env and its kwargs, e.g. ``NLinkPendulum-v0_n=3``."""
     parts = [env_id] + [f"{k}={env_kwargs[k]!r}".replace("'", "") for k in sorted(env_kwargs)]
@@ -320,47 +309,21 @@ def _cell_key(task: dict[str, Any]) -> str:
 
 def _roa_summary(res: Any, system: Any) -> dict[str, Any]:
     """The numbers of an `estimate_roa` result that go into the tables (the estimator's own)."""
-    success = np.asarray(res.success, dtype=bool)
-    x0 = np.asarray(res.x0, dtype=np.float64)
-    n = int(success.size)
-    inside = getattr(res, "inside_train", None)
-    if inside is None:
-        low, high = system.train_region
-        inside = np.all((x0 >= low) & (x0 <= high), axis=1)
-    inside = np.asarray(inside, dtype=bool)
-    n_in, n_out = int(inside.sum()), int((~inside).sum())
-    k_in, k_out = int(success[inside].sum()), int(success[~inside].sum())
-
-    def attr(name: str, default: Any) -> Any:
-        v = getattr(res, name, None)
-        return default if v is None else v
-
-    reasons: dict[str, int] = {}
-    fr = getattr(res, "fail_reason", None)
-    if fr is not None:
-        vals, counts = np.unique(np.asarray(fr).astype(str), return_counts=True)
-        reasons = {(str(v) or "success"): int(c) for v, c in zip(vals, counts, strict=True)}
-    to_dict: dict[str, Any] = {}
-    if hasattr(res, "to_dict"):
-        try:
-            to_dict = res.to_dict()
-        except Exception as exc:  # noqa: BLE001 - a summary is optional
-            to_dict = {"to_dict_error": repr(exc)}
+    vals, counts = np.unique(np.asarray(res.fail_reason).astype(str), return_counts=True)
+    reasons = {(str(v) or "success"): int(c) for v, c in zip(vals, counts, strict=True)}
     return {
         "fraction": float(res.fraction),
         "ci95": [float(c) for c in res.ci95],
-        "n": n,
-        "successes": int(success.sum()),
-        "fraction_inside_train": float(attr("fraction_inside_train",
-                                            k_in / n_in if n_in else math.nan)),
-        "ci95_inside_train": [float(c) for c in attr("ci95_inside_train", wilson(k_in, n_in))],
-        "n_inside_train": int(attr("n_inside_train", n_in)),
-        "fraction_outside_train": float(attr("fraction_outside_train",
-                                             k_out / n_out if n_out else math.nan)),
-        "ci95_outside_train": [float(c) for c in attr("ci95_outside_train", wilson(k_out, n_out))],
-        "n_outside_train": int(attr("n_outside_train", n_out)),
+        "n": int(res.n),
+        "successes": int(res.n_success),
+        "fraction_inside_train": float(res.fraction_inside_train),
+        "ci95_inside_train": [float(c) for c in res.ci95_inside_train],
+        "n_inside_train": int(res.n_inside_train),
+        "fraction_outside_train": float(res.fraction_outside_train),
+        "ci95_outside_train": [float(c) for c in res.ci95_outside_train],
+        "n_outside_train": int(res.n_outside_train),
         "fail_reasons": reasons,
-        "estimator": to_dict,
+        "estimator": res.to_dict(),
     }
 
 

@@ -252,19 +252,8 @@ def test_env_kwargs_follow_their_env(tmp_path):
     assert paper.seeds == [0, 1, 2] and paper.n_eval == 10_000 and paper.grid == 101
 
 
-def test_wilson_interval():
-    lo, hi = bench.wilson(50, 100)
-    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
-    assert bench.wilson(0, 10)[0] == 0.0 and bench.wilson(10, 10)[1] == pytest.approx(1.0)
-
-
 def test_real_methods_end_to_end(tmp_path):
     """The real ni4c, ppo and lqr through the whole bench on the 2-link (tiny budget)."""
-    for name in ("ni4c", "ppo", "lqr"):
-        try:
-            get_method(name)
-        except ImportError as exc:  # pragma: no cover - a method not landed yet
-            pytest.skip(f"method {name} not importable: {exc}")
     out = tmp_path / "res"
     argv = ["--env", "NLinkPendulum-v0", "--env-kwargs", "n=2", "--method", "ni4c,ppo,lqr",
             "--budget", "tiny", "--jobs", "2", "--out", str(out)]
