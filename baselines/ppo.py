@@ -78,7 +78,8 @@ PPO_DEFAULTS: dict[str, dict[str, Any]] = {
 # fail so fast that the 3000-episode cap ended training after 69K steps. The verdict is very
 # sensitive: the same gamma-0.995 run is at ROA 0.66 after its 150th update and at 0.002 one
 # update earlier, and its final paper-budget policy parks near the upright (median Vbar 3e-3,
-# 92% loose) without passing. Hence the checkpoint choice by ROA (select_every).
+# 92% loose) without passing. Hence the checkpoint choice by ROA (select_every): with it the
+# paper-budget run reaches ROA 0.94 on the held-out sample (last row).
 # Other systems use the 2-link values untuned (no time for their searches).
 PPO_SEARCH: list[dict[str, Any]] = [
     {"config": "base", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -7.65},
@@ -99,6 +100,10 @@ PPO_SEARCH: list[dict[str, Any]] = [
      "steps": 524_459, "roa": 0.003, "selected_at": 150_000},
     {"config": "gamma 0.995, gae 0.98, linear lr, select every 25K", "steps": 531_596,
      "roa": 0.000, "loose": 0.939},
+    {"config": "PPO_DEFAULTS: gamma 0.995, gae 0.98, select every 10K after the update (300 starts)",
+     "steps": 524_459, "episodes": 3000, "roa": 0.9385, "ci95": [0.927, 0.948],
+     "selected_at": 280_000, "note": "2 of 53 checkpoints pass on the selection sample (0.637 at "
+     "150K, 0.943 at 280K); the held-out 2000-start ROA confirms the choice"},
 ]
 
 _POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
