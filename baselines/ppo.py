@@ -100,7 +100,7 @@ PPO_SEARCH: list[dict[str, Any]] = [
      "steps": 524_459, "roa": 0.003, "selected_at": 150_000},
     {"config": "gamma 0.995, gae 0.98, linear lr, select every 25K", "steps": 531_596,
      "roa": 0.000, "loose": 0.939},
-    {"config": "PPO_DEFAULTS: gamma 0.995, gae 0.98, select every 10K after the update (300 starts)",
+    {"config": "PPO_DEFAULTS: gamma 0.995, gae 0.98, select every 10K after updates (300 starts)",
      "steps": 524_459, "episodes": 3000, "roa": 0.9385, "ci95": [0.927, 0.948],
      "selected_at": 280_000, "note": "2 of 53 checkpoints pass on the selection sample (0.637 at "
      "150K, 0.943 at 280K); the held-out 2000-start ROA confirms the choice"},
