@@ -270,27 +270,57 @@ class LeanAdam:
     """Adam (torch's fused CPU kernel) without `torch.optim.Optimizer`'s per-step Python work.
 
     Same update as ``torch.optim.Adam(params, lr, betas, eps, weight_decay, fused=True)`` (a test
-    checks bit-equality); the state lists are built once, so a batch-32 step saves ~130 µs of
-    bookkeeping. Falls back to ``torch.optim.Adam(foreach=True)`` where the fused kernel is missing.
-    ``param_groups`` mirrors the torch API for setting ``lr``.
+    checks bit-equality); the state lists are built once and all parameters share one step
+    counter, so a batch-32 step saves ~130 µs of bookkeeping. Falls back to
+    ``torch.optim.Adam(foreach=True)`` where the fused kernel is missing. ``param_groups``
+    mirrors the torch API for setting ``lr``.
+
+    With ``flat=True`` the parameters' storage is moved into one contiguous buffer (each
+    parameter becomes a view of it, values unchanged) and their ``.grad`` into a second one that
+    stays allocated; one fused kernel call then updates everything. The gradients must be
+    written in place (as `stage1_step` / `stage2_step` do); `zero_grad` is then a no-op.
     """
 
-    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0):
+    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0, flat=False):
         self.params = [p for p in params if p.requires_grad]
         self.param_groups = [{"lr": float(lr)}]
         self.betas, self.eps, self.weight_decay = betas, float(eps), float(weight_decay)
+        self.flat = bool(flat)
+        if self.flat:
+            self._flatten()
         self._fused = hasattr(torch, "_fused_adam_")
+        targets = [self._flat] if self.flat else self.params
         if self._fused:
-            self.m = [torch.zeros_like(p) for p in self.params]
-            self.v = [torch.zeros_like(p) for p in self.params]
-            self.steps = [torch.zeros((), dtype=torch.float32) for _ in self.params]
+            self.m = [torch.zeros_like(p) for p in targets]
+            self.v = [torch.zeros_like(p) for p in targets]
+            self._step = torch.zeros((), dtype=torch.float32)
+            self.steps = [self._step] * len(targets)
         else:  # pragma: no cover - torch without the fused CPU kernel
             self._opt = torch.optim.Adam(
-                self.params, lr=lr, betas=betas, eps=eps, weight_decay=weight_decay, foreach=True
+                targets, lr=lr, betas=betas, eps=eps, weight_decay=weight_decay, foreach=True
             )
             self.param_groups = self._opt.param_groups
 
+    def _flatten(self) -> None:
+        total = sum(p.numel() for p in self.params)
+        flat = torch.empty(total, dtype=torch.float32)
+        grad = torch.zeros(total, dtype=torch.float32)
+        off = 0
+        with torch.no_grad():
+            for p in self.params:
+                if p.dtype != torch.float32:
+                    raise ValueError(f"flat LeanAdam needs float32 parameters, got {p.dtype}")
+                n = p.numel()
+                flat[off : off + n].copy_(p.reshape(-1))
+                p.data = flat[off : off + n].view_as(p)
+                p.grad = grad[off : off + n].view_as(p)
+                off += n
+        self._flat = nn.Parameter(flat, requires_grad=False)
+        self._flat.grad = grad
+
     def zero_grad(self, set_to_none: bool = True) -> None:
+        if self.flat:
+            return
         for p in self.params:
             p.grad = None
 
@@ -299,10 +329,14 @@ class LeanAdam:
         if not self._fused:  # pragma: no cover
             self._opt.step()
             return
-        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
-        torch._foreach_add_(self.steps, 1)
+        if self.flat:
+            params, grads = [self._flat], [self._flat.grad]
+        else:
+            params = self.params
+            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        self._step += 1
         torch._fused_adam_(
-            self.params,
+            params,
             grads,
             self.m,
             self.v,
@@ -318,6 +352,11 @@ class LeanAdam:
             grad_scale=None,
             found_inf=None,
         )
+
+
+def _denormals_flushed() -> bool:
+    """Whether this thread currently flushes subnormal float32 values to zero."""
+    return bool(torch.tensor(1e-40, dtype=torch.float32).mul(1.0).item() == 0.0)
 
 
 class _Stage:
@@ -339,8 +378,10 @@ class _Stage:
         curves,
         progress,
         trained,
+        step_fn=None,
     ):
         self.trained = trained
+        self.step_fn = step_fn
         self.step_offset = len(curves.get("stage1/val_loss", [])) if name == "stage2" else 0
         self.name, self.params, self.loss_fn = name, list(params), loss_fn
         self.train, self.val, self.cfg, self.epochs = train, val, cfg, epochs
@@ -349,9 +390,15 @@ class _Stage:
 
     def run(self) -> float:
         cfg = self.cfg
+        # manual gradients (no autograd graph) unless dropout needs the generic path
+        manual = self.step_fn is not None and cfg.dropout == 0.0
         opt = LeanAdam(
-            self.params, lr=cfg.lr, weight_decay=cfg.weight_decay if self.name == "stage1" else 0.0
+            self.params,
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay if self.name == "stage1" else 0.0,
+            flat=manual,
         )
+        step_fn = self.step_fn(self.module) if manual else None
         n = self.train[0].shape[0]
         bs = min(cfg.batch_size, n)
         best, best_state = math.inf, None
@@ -378,15 +425,19 @@ class _Stage:
             n_batches = 0
             for k in range(0, n - bs + 1, bs):
                 batch = [t[k : k + bs] for t in tensors]
-                loss = self.loss_fn(*batch)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
+                if step_fn is not None:
+                    loss = step_fn(*batch)
+                else:
+                    loss = self.loss_fn(*batch)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    loss = loss.detach()
                 opt.step()
-                total += loss.detach()
+                total += loss
                 n_batches += 1
             train_loss = float(total) / max(n_batches, 1)
             self.module.eval()
-            with torch.no_grad():
+            with torch.inference_mode():
                 val_loss = float(self.loss_fn(*self.val))
             if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
                 if best_state is not None:
@@ -593,6 +644,10 @@ class NI4C:
         threads_before = torch.get_num_threads()
         if cfg.threads:
             torch.set_num_threads(int(cfg.threads))
+        # subnormal floats (Adam's second moments of rarely-used weights decay into them) make
+        # every kernel touching them ~100x slower; flush them to zero while training
+        flushed_before = _denormals_flushed()
+        torch.set_flush_denormal(True)
         writer = None
         if cfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -628,6 +683,7 @@ class NI4C:
                 writer.close()
             if cfg.threads:
                 torch.set_num_threads(threads_before)
+            torch.set_flush_denormal(flushed_before)
         self.model.eval()
 
     def _stage1(self, t, v, gen, writer) -> float:
@@ -649,6 +705,7 @@ class NI4C:
             self.learning_curves,
             None if self.config.progress is None else not self.config.progress,
             [g],
+            stage1_step,
         )
         return stage.run()
 
@@ -674,6 +731,7 @@ class NI4C:
             self.learning_curves,
             None if cfg.progress is None else not cfg.progress,
             [m.p, m.pi],
+            stage2_step,
         )
         try:
             return stage.run()
@@ -1048,6 +1106,161 @@ def stage2_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
         return (w * (r * r).sum(-1)).mean()
 
     return loss
+
+
+# ------------------------------------------------------------------------------ manual gradients
+# Batch-32 steps are overhead-bound: autograd's graph and the per-node engine work cost more than
+# the arithmetic. The two functions below compute the eq. 7 / eq. 11 losses *and* their gradients
+# with explicit tensor ops (no autograd graph), writing the gradients into the parameters' ``.grad``
+# buffers with ``out=``. They are used when no dropout is active (dropout masks need autograd's
+# generic path); a test checks they match autograd on `stage1_loss` / `stage2_loss`.
+
+
+_linear = torch.nn.functional.linear
+# ReLU's backward as one kernel: ``grad`` where ``out > 0``, else 0 (``grad * (out > 0)`` costs
+# a comparison, a dtype conversion and a multiply)
+_threshold_backward = torch.ops.aten.threshold_backward.default
+
+
+def _relu_back(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return _threshold_backward(grad, out, 0.0)
+
+
+def _linears(mlp) -> list[nn.Linear]:
+    return [*mlp.hidden, mlp.out]
+
+
+def _mlp_forward(layers: list[nn.Linear], x: torch.Tensor) -> list[torch.Tensor]:
+    """Activations ``[x, relu(z1), ..., relu(z_L), out]`` of a ReLU MLP (no dropout)."""
+    acts = [x]
+    for lin in layers[:-1]:
+        x = torch.relu(_linear(x, lin.weight, lin.bias))
+        acts.append(x)
+    acts.append(_linear(x, layers[-1].weight, layers[-1].bias))
+    return acts
+
+
+def _mlp_backward(
+    layers: list[nn.Linear], acts: list[torch.Tensor], dout: torch.Tensor, weights: bool = True
+) -> torch.Tensor | None:
+    """Back-propagate ``dout`` (gradient of the MLP's output) through ``layers``.
+
+    With ``weights`` the parameter gradients are written into ``lin.weight.grad`` /
+    ``lin.bias.grad`` (preallocated); returns the gradient of the input (None when not needed,
+    i.e. when ``weights`` is set: the inputs are data)."""
+    dz = dout
+    for k in range(len(layers) - 1, -1, -1):
+        lin = layers[k]
+        h = acts[k]
+        if weights:
+            torch.mm(dz.t(), h, out=lin.weight.grad)
+            torch.sum(dz, 0, out=lin.bias.grad)
+            if k == 0:
+                return None
+        dh = dz @ lin.weight
+        if k == 0:
+            return dh
+        dz = _relu_back(dh, h)
+    return None  # pragma: no cover
+
+
+def stage1_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
+    """Eq. 7 loss (as `stage1_loss`) and its gradients into ``m.g``'s ``.grad`` buffers."""
+    layers = _linears(m.g.h)
+
+    @torch.no_grad()
+    def step(inp: torch.Tensor, gn: torch.Tensor) -> torch.Tensor:
+        b, _, k = inp.shape
+        acts = _mlp_forward(layers, inp.reshape(2 * b, k))
+        out = acts[-1].reshape(b, 2, -1)
+        diff = out[:, 0] - out[:, 1] - gn
+        loss = (diff * diff).sum(-1).mean()
+        dd = diff.mul_(2.0 / b)
+        dout = torch.stack([dd, -dd], 1).reshape(2 * b, -1)
+        _mlp_backward(layers, acts, dout)
+        return loss
+
+    return step
+
+
+def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
+    """Eq. 11 loss (as `stage2_loss`) and its gradients into NN_P's and π's ``.grad`` buffers.
+
+    Uses ``W = ∇Vᵀ P ∇V = ‖A D∇V‖²`` (the skew part of P cancels exactly), so the forward
+    is the same function as `stage2_loss` up to float rounding."""
+    pi, g, p, fs = m.pi, m.g, m.p, m.fs
+    err = m.emap.err_idx
+    with torch.no_grad():
+        xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
+        g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).clone()
+        inv_r = (1.0 / m.res_scale).clone()
+        # un = ku ⊙ σ(z + b) + cu: π's output mapped straight to ĝ's normalised input
+        ku = (pi.span / g.u_scale).clone()
+        cu = ((pi.u_eq - pi.span * torch.sigmoid(pi.bias) - g.u_center) / g.u_scale).clone()
+        d = p.d.clone()
+        nx = xn_eq.shape[1]
+        first = g.h.hidden[0]
+        w1u = first.weight[:, nx:].detach().clone()
+        w1u_t = w1u.t().contiguous()
+        g_rest = list(g.h.hidden)[1:]
+        w_out = g.h.out.weight.index_select(0, err).detach().clone()
+        b_out = g.h.out.bias.index_select(0, err).detach().clone()
+    pi_layers, p_layers = _linears(pi.m), _linears(p.mlp)
+    ne, rank, alpha = p.ne, p.rank, fs.alpha
+    pib = pi.bias
+
+    @torch.no_grad()
+    def step(xn, grad, v, g2, w, f0r, h0, hx):
+        b = xn.shape[0]
+        # π
+        pa = _mlp_forward(pi_layers, torch.cat([xn, xn_eq], 0))
+        o = pa[-1]
+        s = torch.sigmoid(o[:b] - o[b:] + pib)
+        un = torch.addcmul(cu, s, ku)
+        # frozen ĝ on the error rows
+        qa = [torch.relu(torch.addmm(hx, un, w1u_t))]
+        for lin in g_rest:
+            qa.append(torch.relu(_linear(qa[-1], lin.weight, lin.bias)))
+        gerr = (_linear(qa[-1], w_out, b_out) - h0) * g_fac
+        # NN_P and f_s
+        ppa = _mlp_forward(p_layers, xn)
+        out = ppa[-1]
+        a = out[:, : rank * ne].reshape(b, rank, ne)
+        bb = out[:, rank * ne :].reshape(b, ne, ne)
+        dg = (d * grad).unsqueeze(-1)  # (b, ne, 1)
+        sa = torch.bmm(a, dg)  # (b, rank, 1)
+        skew = bb - bb.transpose(1, 2)
+        core = torch.baddbmm(torch.bmm(skew, dg), a.transpose(1, 2), sa).squeeze(-1)
+        wv = (sa * sa).sum(1)  # (b, 1)
+        gap = torch.relu(alpha * v - wv)
+        coef = gap / g2
+        # r = f0 + g − f_s/r_s with f_s = −d⊙core − coef ∇V
+        r = f0r + gerr + (d * core + coef * grad) * inv_r
+        r2 = (r * r).sum(-1)
+        loss = (w * r2).mean()
+        # ---- backward
+        dr = r.mul_((2.0 / b) * w.unsqueeze(-1))
+        dri = dr * inv_r
+        dcore = (dri * d).unsqueeze(-1)  # (b, ne, 1)
+        dcoef = (dri * grad).sum(-1, keepdim=True)
+        dwv = (dcoef / g2).mul_(gap > 0).neg_()  # (b, 1)
+        ds_ = torch.bmm(dcore, dg.transpose(1, 2))  # d skew (b, ne, ne)
+        dbb = ds_ - ds_.transpose(1, 2)
+        dsa = torch.bmm(a, dcore).addcmul_(sa, dwv.unsqueeze(-1), value=2.0)
+        da = torch.baddbmm(torch.bmm(sa, dcore.transpose(1, 2)), dsa, dg.transpose(1, 2))
+        dout = torch.cat([da.reshape(b, rank * ne), dbb.reshape(b, ne * ne)], 1)
+        _mlp_backward(p_layers, ppa, dout)
+        # through frozen ĝ to π's output
+        dq = (dr * g_fac) @ w_out
+        for k in range(len(g_rest) - 1, -1, -1):
+            dq = _relu_back(dq, qa[k + 1]) @ g_rest[k].weight
+        dun = _relu_back(dq, qa[0]) @ w1u
+        dz = dun.mul_(ku).mul_(s * (1.0 - s))
+        do = torch.cat([dz, -dz.sum(0, keepdim=True)], 0)
+        _mlp_backward(pi_layers, pa, do)
+        return loss
+
+    return step
 
 
 def _tensors(d: Dataset, m: NI4CModel) -> list[torch.Tensor]:

@@ -281,3 +281,94 @@ def test_lean_adam_matches_torch_fused_adam():
             opt.step()
     for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize(
+    "make, kw, p_gain",
+    [
+        (tracking_integrator, {"weighting": "lyapunov"}, 20.0),
+        (_four_state_env, {"weighting": "none", "p_rank": 2, "depth": 2, "hidden": 16}, 3.0),
+        (_four_state_env, {"weighting": "distance", "p_precondition": "none"}, 20.0),
+    ],
+)
+def test_manual_gradients_match_autograd(make, kw, p_gain):
+    """`stage1_step` / `stage2_step` (hand-written backward) equal autograd on the fast losses."""
+    from ni4c_learn.trainer import (
+        NI4CModel,
+        _tensors,
+        stage1_loss,
+        stage1_step,
+        stage1_tensors,
+        stage2_loss,
+        stage2_step,
+        stage2_tensors,
+    )
+
+    env = make()
+    sys_ = env.unwrapped.system
+    agent = NI4C(env, seed=0, **kw)
+    data = collect(env, 64, seed=0)
+    torch.manual_seed(3)
+    m = NI4CModel(sys_, agent.config, compute_scales(sys_, data, agent.config)).double()
+    m.eval()
+    with torch.no_grad():  # a larger P: both branches of the ReLU correction occur
+        m.p.mlp.out.weight.mul_(p_gain)
+    t = [a.double() for a in _tensors(data, m)]
+    for stage in (1, 2):
+        if stage == 1:
+            params = list(m.g.parameters())
+            batch = stage1_tensors(m, t)
+            loss_fn, step_fn = stage1_loss(m), stage1_step(m)
+        else:
+            for p in m.g.parameters():
+                p.requires_grad_(False)
+            params = list(m.p.parameters()) + list(m.pi.parameters())
+            batch = stage2_tensors(m, t, agent.config)
+            loss_fn, step_fn = stage2_loss(m), stage2_step(m)
+            # both branches of Theorem 1's ReLU correction occur in the batch
+            _, grad, v, *_ = batch
+            with torch.no_grad():
+                gap = (grad * m.fs(t[0])).sum(-1) + m.fs.alpha * v.squeeze(-1)
+            assert (gap < -1e-6 * v.squeeze(-1)).any()  # correction inactive
+            assert (gap.abs() <= 1e-9 * v.squeeze(-1)).any()  # correction active
+        ref_loss = loss_fn(*batch)
+        ref = torch.autograd.grad(ref_loss, params)
+        for p in params:
+            p.grad = torch.full_like(p, 7.0)  # overwritten, not accumulated
+        loss = step_fn(*batch)
+        assert float(loss) == pytest.approx(float(ref_loss.detach()), rel=1e-10)
+        scale = max(float(r.abs().max()) for r in ref)
+        for (name, p), r in zip(
+            [(n, q) for n, q in m.named_parameters() if any(q is x for x in params)],
+            ref,
+            strict=True,
+        ):
+            assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
+
+
+def test_flat_lean_adam_matches_per_parameter_adam():
+    from ni4c_learn.trainer import LeanAdam
+
+    torch.manual_seed(0)
+    nets = [
+        torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+        for _ in range(2)
+    ]
+    nets[1].load_state_dict(nets[0].state_dict())
+    ref = LeanAdam(nets[0].parameters(), lr=1e-2, weight_decay=1e-3)
+    flat = LeanAdam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3, flat=True)
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(a, b)  # flattening keeps the values
+    x = torch.randn(32, 3)
+    for _ in range(20):
+        loss = (nets[0](x) ** 2).sum()
+        ref.zero_grad()
+        loss.backward()
+        ref.step()
+        grads = torch.autograd.grad((nets[1](x) ** 2).sum(), list(nets[1].parameters()))
+        for p, g in zip(nets[1].parameters(), grads, strict=True):
+            p.grad.copy_(g)  # in place, into the flat gradient buffer
+        flat.step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.allclose(a, b, rtol=1e-6, atol=1e-7)
+        assert not torch.equal(a, torch.zeros_like(a))
