@@ -56,7 +56,7 @@ def _dataloader_fit(agent, data, val, epochs: int, batch_size: int, lr: float, d
 
     out = {}
     steps = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for name, params, loss_fn in (
         ("stage1", list(m.g.parameters()), loss1),
         ("stage2", list(m.p.parameters()) + list(m.pi.parameters()), loss2),
@@ -80,8 +80,10 @@ def _dataloader_fit(agent, data, val, epochs: int, batch_size: int, lr: float, d
                 best = min(best, float(loss_fn(*v)))
         out[f"{name}_best_val"] = best
     out["seconds"] = time.perf_counter() - t0
+    out["cpu_seconds"] = time.process_time() - c0
     out["steps"] = steps
     out["us_per_step"] = out["seconds"] / steps * 1e6
+    out["cpu_us_per_step"] = out["cpu_seconds"] / steps * 1e6
     return out
 
 
@@ -117,9 +119,9 @@ def main(argv: list[str] | None = None) -> dict:
     t_data = time.perf_counter() - t0
 
     threads_default = torch.get_num_threads()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     agent.fit(dataset=data, val_dataset=val, epochs=args.epochs)
-    t_fit = time.perf_counter() - t0
+    t_fit, c_fit = time.perf_counter() - t0, time.process_time() - c0
     steps = 2 * args.epochs * (len(data) // agent.config.batch_size)
     res = {
         "config": {
@@ -142,6 +144,8 @@ def main(argv: list[str] | None = None) -> dict:
             "seconds": t_fit,
             "steps": steps,
             "us_per_step": t_fit / steps * 1e6,
+            "cpu_seconds": c_fit,
+            "cpu_us_per_step": c_fit / steps * 1e6,
             "stage1_best_val": min(agent.learning_curves["stage1/val_loss"]),
             "stage2_best_val": min(agent.learning_curves["stage2/val_loss"]),
             "threads": agent.config.threads,
@@ -156,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
         torch.set_num_threads(threads_default)
         b, n = res["dataloader"], res["ni4c"]
         res["speedup"] = b["seconds"] / n["seconds"]
+        res["speedup_cpu"] = b["cpu_seconds"] / n["cpu_seconds"]
         res["val_ratio_stage1"] = n["stage1_best_val"] / b["stage1_best_val"]
         res["val_ratio_stage2"] = n["stage2_best_val"] / b["stage2_best_val"]
     res["machine"]["load_avg_end"] = os.getloadavg()

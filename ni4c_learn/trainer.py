@@ -303,13 +303,14 @@ class LeanAdam:
 
     def _flatten(self) -> None:
         total = sum(p.numel() for p in self.params)
-        flat = torch.empty(total, dtype=torch.float32)
-        grad = torch.zeros(total, dtype=torch.float32)
+        dtype = self.params[0].dtype if self.params else torch.float32
+        flat = torch.empty(total, dtype=dtype)
+        grad = torch.zeros(total, dtype=dtype)
         off = 0
         with torch.no_grad():
             for p in self.params:
-                if p.dtype != torch.float32:
-                    raise ValueError(f"flat LeanAdam needs float32 parameters, got {p.dtype}")
+                if p.dtype != dtype:
+                    raise ValueError(f"flat LeanAdam needs one dtype, got {dtype} and {p.dtype}")
                 n = p.numel()
                 flat[off : off + n].copy_(p.reshape(-1))
                 p.data = flat[off : off + n].view_as(p)
@@ -401,6 +402,7 @@ class _Stage:
         step_fn = self.step_fn(self.module) if manual else None
         n = self.train[0].shape[0]
         bs = min(cfg.batch_size, n)
+        train = step_fn.prepare(self.train, bs) if manual else self.train
         best, best_state = math.inf, None
         from tqdm.auto import tqdm
 
@@ -420,7 +422,7 @@ class _Stage:
             for mod in self.trained:
                 mod.train()
             perm = torch.randperm(n, generator=self.gen)
-            tensors = [t[perm] for t in self.train]
+            tensors = [t[perm] for t in train]
             total = torch.zeros(())
             n_batches = 0
             for k in range(0, n - bs + 1, bs):
@@ -715,6 +717,9 @@ class NI4C:
         for p in m.g.parameters():
             p.requires_grad_(False)
         params = list(m.p.parameters()) + list(m.pi.parameters())
+        paired = pair_order(m.p.mlp, m.pi.m)
+        if len(paired) == len(params) and {id(q) for q in paired} == {id(q) for q in params}:
+            params = paired  # flat layout with the hidden layers side by side (`_PairMLP`)
         epochs = cfg.epochs_stage2 or cfg.epochs
         stage = _Stage(
             "stage2",
@@ -1164,6 +1169,89 @@ def _mlp_backward(
     return None  # pragma: no cover
 
 
+def _stacked(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
+    """A (2, *shape) view over ``a`` and ``b`` if ``b`` directly follows ``a`` in memory."""
+    if a.shape != b.shape or not (a.is_contiguous() and b.is_contiguous()):
+        return None
+    if a.untyped_storage().data_ptr() != b.untyped_storage().data_ptr():
+        return None
+    if b.storage_offset() != a.storage_offset() + a.numel():
+        return None
+    return a.as_strided((2, *a.shape), (a.numel(), *a.stride()), a.storage_offset())
+
+
+def pair_order(first: nn.Module, second: nn.Module) -> list[nn.Parameter]:
+    """Parameters of two equally shaped MLPs, hidden layers interleaved (first's, then second's
+    weight; then both biases; ...), output layers last: with `LeanAdam` ``flat=True`` the two
+    nets' hidden layers then lie side by side and `stage2_step` runs them as one batched MLP."""
+    order = []
+    for la, lb in zip(first.hidden, second.hidden, strict=False):
+        order += [la.weight, lb.weight, la.bias, lb.bias]
+    order += [first.out.weight, first.out.bias, second.out.weight, second.out.bias]
+    return order
+
+
+class _PairMLP:
+    """Two MLPs with equal hidden shapes whose hidden layers are stacked views (see `pair_order`):
+    forward and backward as one batched (bmm) MLP on a shared input; None-like when the
+    parameters are not laid out that way (``ok`` False)."""
+
+    def __init__(self, first, second):
+        self.first, self.second = first, second
+        self.ok = len(first.hidden) == len(second.hidden)
+        self.w, self.wt, self.b, self.gw, self.gb = [], [], [], [], []
+        for la, lb in zip(first.hidden, second.hidden, strict=False):
+            if not self.ok:
+                break
+            w = _stacked(la.weight.detach(), lb.weight.detach())
+            bias = _stacked(la.bias.detach(), lb.bias.detach())
+            grads = (la.weight.grad, lb.weight.grad, la.bias.grad, lb.bias.grad)
+            if w is None or bias is None or any(g is None for g in grads):
+                self.ok = False
+                break
+            gw, gb = _stacked(grads[0], grads[1]), _stacked(grads[2], grads[3])
+            if gw is None or gb is None:
+                self.ok = False
+                break
+            self.w.append(w)
+            self.wt.append(w.transpose(1, 2))
+            self.b.append(bias.unsqueeze(1))
+            self.gw.append(gw)
+            self.gb.append(gb)
+        self._dh: dict[int, torch.Tensor] = {}
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Hidden activations ``[x (2, n, k) expanded, h1, ..., h_L]``, each (2, n, H)."""
+        h = x.unsqueeze(0).expand(2, -1, -1)
+        acts = [h]
+        for w, bias in zip(self.wt, self.b, strict=True):
+            h = torch.relu(torch.baddbmm(bias, h, w))
+            acts.append(h)
+        return acts
+
+    def backward(self, acts, h_first: torch.Tensor, d_first, d_second) -> None:
+        """Gradients of both nets given their output gradients; ``d_first`` covers the first
+        ``len(d_first)`` rows of the first net (the rest of its rows do not count)."""
+        hl = acts[-1]
+        n, nf = hl.shape[1], d_first.shape[0]
+        fo, so = self.first.out, self.second.out
+        torch.mm(d_first.t(), h_first, out=fo.weight.grad)
+        torch.sum(d_first, 0, out=fo.bias.grad)
+        torch.mm(d_second.t(), hl[1], out=so.weight.grad)
+        torch.sum(d_second, 0, out=so.bias.grad)
+        dh = self._dh.get(n)
+        if dh is None or dh.dtype != hl.dtype:
+            dh = self._dh[n] = torch.zeros(2, n, hl.shape[2], dtype=hl.dtype)
+        torch.mm(d_first, fo.weight, out=dh[0, :nf])
+        torch.mm(d_second, so.weight, out=dh[1])
+        for k in range(len(self.w) - 1, -1, -1):
+            dz = _relu_back(dh, acts[k + 1])
+            torch.bmm(dz.transpose(1, 2), acts[k], out=self.gw[k])
+            torch.sum(dz, 1, out=self.gb[k])
+            if k:
+                dh = torch.bmm(dz, self.w[k])
+
+
 def stage1_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
     """Eq. 7 loss (as `stage1_loss`) and its gradients into ``m.g``'s ``.grad`` buffers."""
     layers = _linears(m.g.h)
@@ -1180,86 +1268,118 @@ def stage1_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
         _mlp_backward(layers, acts, dout)
         return loss
 
+    step.prepare = lambda tensors, batch_size: tensors
     return step
 
 
 def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
     """Eq. 11 loss (as `stage2_loss`) and its gradients into NN_P's and π's ``.grad`` buffers.
 
-    Uses ``W = ∇Vᵀ P ∇V = ‖A D∇V‖²`` (the skew part of P cancels exactly), so the forward
-    is the same function as `stage2_loss` up to float rounding."""
+    The returned ``step`` takes the per-sample tensors of ``step.prepare(stage2_tensors(...),
+    batch_size)``: besides `stage2_tensors`' constants it folds everything that does not depend
+    on trained weights (``D∇V``, ``αV``, ``1/‖∇V‖²``, ``f(x,0) − h(x̃,0̃)`` in residual units, the
+    zero-input offset of ĝ's first layer, the batch mean's ``w/B``) so a step runs only what the
+    gradient needs. Uses ``W = ∇Vᵀ P ∇V = ‖A D∇V‖²`` (the skew part of P cancels exactly), so
+    the loss is the same function as `stage2_loss` up to float rounding."""
     pi, g, p, fs = m.pi, m.g, m.p, m.fs
     err = m.emap.err_idx
     with torch.no_grad():
         xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
-        g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).clone()
-        inv_r = (1.0 / m.res_scale).clone()
-        # un = ku ⊙ σ(z + b) + cu: π's output mapped straight to ĝ's normalised input
-        ku = (pi.span / g.u_scale).clone()
-        cu = ((pi.u_eq - pi.span * torch.sigmoid(pi.bias) - g.u_center) / g.u_scale).clone()
+        g_fac = g.out_scale.index_select(-1, err) / m.res_scale
+        inv_r = 1.0 / m.res_scale
         d = p.d.clone()
+        dinv = d * inv_r  # r ∋ (d ⊙ core) / r_s
+        # ĝ's normalised input un = ku ⊙ σ(z + b) + cu, folded into its first layer
+        ku = pi.span / g.u_scale
+        cu = (pi.u_eq - pi.span * torch.sigmoid(pi.bias) - g.u_center) / g.u_scale
         nx = xn_eq.shape[1]
-        first = g.h.hidden[0]
-        w1u = first.weight[:, nx:].detach().clone()
-        w1u_t = w1u.t().contiguous()
+        w1u_t = g.h.hidden[0].weight[:, nx:].t()
+        w1s = (ku.unsqueeze(-1) * w1u_t).contiguous()  # s @ w1s == (un − cu) @ W1uᵀ
+        w1s_t = w1s.t().contiguous()
+        h_off = cu @ w1u_t  # (H,)
         g_rest = list(g.h.hidden)[1:]
-        w_out = g.h.out.weight.index_select(0, err).detach().clone()
-        b_out = g.h.out.bias.index_select(0, err).detach().clone()
+        # output rows of ĝ on the error coordinates, in residual units
+        w_out = (g.h.out.weight.index_select(0, err) * g_fac.unsqueeze(-1)).contiguous()
+        b_out = g.h.out.bias.index_select(0, err) * g_fac
+        w_out2 = 2.0 * w_out  # the loss' factor 2 folded into the backward constants
+        dinv2 = 2.0 * dinv
+        pib = pi.bias.clone()
     pi_layers, p_layers = _linears(pi.m), _linears(p.mlp)
     ne, rank, alpha = p.ne, p.rank, fs.alpha
-    pib = pi.bias
+    rn = rank * ne
+    pair = _PairMLP(p.mlp, pi.m)  # NN_P and π as one batched MLP where laid out for it
+    p_out, pi_out = p.mlp.out, pi.m.out
+    sig_back = torch.ops.aten.sigmoid_backward.default
+
+    def prepare(tensors: list[torch.Tensor], batch_size: int) -> list[torch.Tensor]:
+        xn, grad, v, g2, w, f0r, h0, hx = tensors
+        with torch.no_grad():
+            dg = (d * grad).unsqueeze(-1)  # (N, ne, 1)
+            return [
+                xn,
+                dg,
+                dg.transpose(1, 2).contiguous(),
+                grad * inv_r,
+                2.0 * grad * inv_r,
+                alpha * v,
+                1.0 / g2,
+                (w / float(batch_size)).unsqueeze(-1),
+                f0r - h0 * g_fac,
+                hx + h_off,
+            ]
 
     @torch.no_grad()
-    def step(xn, grad, v, g2, w, f0r, h0, hx):
+    def step(xn, dg, dg_t, gi, gi2, av, ig2, wb, c0, hx):
         b = xn.shape[0]
-        # π
-        pa = _mlp_forward(pi_layers, torch.cat([xn, xn_eq], 0))
-        o = pa[-1]
-        s = torch.sigmoid(o[:b] - o[b:] + pib)
-        un = torch.addcmul(cu, s, ku)
-        # frozen ĝ on the error rows
-        qa = [torch.relu(torch.addmm(hx, un, w1u_t))]
+        xx = torch.cat([xn, xn_eq], 0)
+        if pair.ok:  # rows: NN_P on [x̃; x̃_eq] (the last row unused), π on [x̃; x̃_eq]
+            acts = pair.forward(xx)
+            hp = acts[-1][0, :b]
+            o = _linear(acts[-1][1], pi_out.weight, pi_out.bias)
+            out = _linear(hp, p_out.weight, p_out.bias)
+        else:
+            pa = _mlp_forward(pi_layers, xx)
+            o = pa[-1]
+            ppa = _mlp_forward(p_layers, xn)
+            out = ppa[-1]
+        s = torch.sigmoid(o[:b] - (o[b:] - pib))
+        # frozen ĝ on the error rows (residual units)
+        qa = [torch.relu(torch.addmm(hx, s, w1s))]
         for lin in g_rest:
             qa.append(torch.relu(_linear(qa[-1], lin.weight, lin.bias)))
-        gerr = (_linear(qa[-1], w_out, b_out) - h0) * g_fac
-        # NN_P and f_s
-        ppa = _mlp_forward(p_layers, xn)
-        out = ppa[-1]
-        a = out[:, : rank * ne].reshape(b, rank, ne)
-        bb = out[:, rank * ne :].reshape(b, ne, ne)
-        dg = (d * grad).unsqueeze(-1)  # (b, ne, 1)
+        gerr = _linear(qa[-1], w_out, b_out)
+        # NN_P and f_s: core = (AᵀA + B − Bᵀ) D∇V, W = ‖A D∇V‖²
+        a = out[:, :rn].reshape(b, rank, ne)
+        bb = out[:, rn:].reshape(b, ne, ne)
         sa = torch.bmm(a, dg)  # (b, rank, 1)
-        skew = bb - bb.transpose(1, 2)
-        core = torch.baddbmm(torch.bmm(skew, dg), a.transpose(1, 2), sa).squeeze(-1)
-        wv = (sa * sa).sum(1)  # (b, 1)
-        gap = torch.relu(alpha * v - wv)
-        coef = gap / g2
-        # r = f0 + g − f_s/r_s with f_s = −d⊙core − coef ∇V
-        r = f0r + gerr + (d * core + coef * grad) * inv_r
-        r2 = (r * r).sum(-1)
-        loss = (w * r2).mean()
-        # ---- backward
-        dr = r.mul_((2.0 / b) * w.unsqueeze(-1))
-        dri = dr * inv_r
-        dcore = (dri * d).unsqueeze(-1)  # (b, ne, 1)
-        dcoef = (dri * grad).sum(-1, keepdim=True)
-        dwv = (dcoef / g2).mul_(gap > 0).neg_()  # (b, 1)
-        ds_ = torch.bmm(dcore, dg.transpose(1, 2))  # d skew (b, ne, ne)
-        dbb = ds_ - ds_.transpose(1, 2)
-        dsa = torch.bmm(a, dcore).addcmul_(sa, dwv.unsqueeze(-1), value=2.0)
-        da = torch.baddbmm(torch.bmm(sa, dcore.transpose(1, 2)), dsa, dg.transpose(1, 2))
-        dout = torch.cat([da.reshape(b, rank * ne), dbb.reshape(b, ne * ne)], 1)
-        _mlp_backward(p_layers, ppa, dout)
+        core = torch.baddbmm(torch.bmm(bb - bb.transpose(1, 2), dg), a.transpose(1, 2), sa)
+        gap = torch.relu(av - (sa * sa).sum(1))  # (b, 1)
+        # r = f0 + ĝ − f_s (residual units), f_s = −d ⊙ core − gap/‖∇V‖² ∇V
+        r = torch.addcmul(torch.addcmul(c0, core.squeeze(-1), dinv), gap * ig2, gi).add_(gerr)
+        tmp = r * wb  # (w/B) r: loss = Σ tmp ⊙ r, dloss/dr = 2 tmp
+        loss = (tmp * r).sum()
+        # ---- backward (the factor 2 is folded into dinv2, gi2, w_out2)
+        dcore = (tmp * dinv2).unsqueeze(-1)  # (b, ne, 1)
+        dgap = _threshold_backward((tmp * gi2).sum(-1, keepdim=True).mul_(ig2), gap, 0.0)
+        dskew = torch.bmm(dcore, dg_t)
+        dbb = dskew - dskew.transpose(1, 2)
+        dsa = torch.bmm(a, dcore).addcmul_(sa, dgap.unsqueeze(-1), value=-2.0)
+        da = torch.baddbmm(torch.bmm(sa, dcore.transpose(1, 2)), dsa, dg_t)
+        dout = torch.cat([da.reshape(b, rn), dbb.reshape(b, ne * ne)], 1)
         # through frozen ĝ to π's output
-        dq = (dr * g_fac) @ w_out
+        dq = tmp @ w_out2
         for k in range(len(g_rest) - 1, -1, -1):
             dq = _relu_back(dq, qa[k + 1]) @ g_rest[k].weight
-        dun = _relu_back(dq, qa[0]) @ w1u
-        dz = dun.mul_(ku).mul_(s * (1.0 - s))
-        do = torch.cat([dz, -dz.sum(0, keepdim=True)], 0)
-        _mlp_backward(pi_layers, pa, do)
+        dz = sig_back(_relu_back(dq, qa[0]) @ w1s_t, s)
+        do = torch.cat([dz, dz.sum(0, keepdim=True).neg_()], 0)
+        if pair.ok:
+            pair.backward(acts, hp, dout, do)
+        else:
+            _mlp_backward(p_layers, ppa, dout)
+            _mlp_backward(pi_layers, pa, do)
         return loss
 
+    step.prepare = prepare
     return step
 
 

@@ -294,8 +294,10 @@ def test_lean_adam_matches_torch_fused_adam():
 def test_manual_gradients_match_autograd(make, kw, p_gain):
     """`stage1_step` / `stage2_step` (hand-written backward) equal autograd on the fast losses."""
     from ni4c_learn.trainer import (
+        LeanAdam,
         NI4CModel,
         _tensors,
+        pair_order,
         stage1_loss,
         stage1_step,
         stage1_tensors,
@@ -333,17 +335,24 @@ def test_manual_gradients_match_autograd(make, kw, p_gain):
             assert (gap.abs() <= 1e-9 * v.squeeze(-1)).any()  # correction active
         ref_loss = loss_fn(*batch)
         ref = torch.autograd.grad(ref_loss, params)
+        named = [(n, q) for n, q in m.named_parameters() if any(q is x for x in params)]
         for p in params:
             p.grad = torch.full_like(p, 7.0)  # overwritten, not accumulated
-        loss = step_fn(*batch)
+        loss = step_fn(*step_fn.prepare(batch, len(batch[0])))
         assert float(loss) == pytest.approx(float(ref_loss.detach()), rel=1e-10)
         scale = max(float(r.abs().max()) for r in ref)
-        for (name, p), r in zip(
-            [(n, q) for n, q in m.named_parameters() if any(q is x for x in params)],
-            ref,
-            strict=True,
-        ):
+        for (name, p), r in zip(named, ref, strict=True):
             assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
+        if stage == 2:  # again with NN_P and π run as one batched MLP (flat, paired layout)
+            LeanAdam(pair_order(m.p.mlp, m.pi.m), flat=True)
+            fused = stage2_step(m)
+            for p in params:
+                p.grad.fill_(7.0)
+            assert float(fused(*fused.prepare(batch, len(batch[0])))) == pytest.approx(
+                float(ref_loss.detach()), rel=1e-10
+            )
+            for (name, p), r in zip(named, ref, strict=True):
+                assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
 
 
 def test_flat_lean_adam_matches_per_parameter_adam():
