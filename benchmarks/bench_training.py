@@ -3,8 +3,11 @@
 Paper config: 2-link pendulum, 10K train / 5K validation samples, 300 epochs per stage, batch 32,
 Adam lr 1e-3 × 0.99 per epoch. Measures, in the same process and on the same data:
 
-* ``ni4c``: `NI4C.fit` (pre-built tensors, randperm + contiguous slicing, fused Adam,
-  ``torch.set_num_threads(1)``), both stages, wall time and µs per optimiser step;
+* ``ni4c``: `NI4C.fit` (pre-built tensors, randperm + contiguous slicing, hand-written
+  backward in TorchScript with NN_P and π as one batched MLP, one fused Adam call on a flat
+  parameter buffer, subnormals flushed, ``torch.set_num_threads(1)``), both stages, wall and
+  process-CPU time and µs per optimiser step (CPU time is what other jobs on a shared machine
+  cannot inflate);
 * ``dataloader``: the same model, losses and schedule driven by a plain
   ``torch.utils.data.DataLoader(TensorDataset(...), batch_size=32, shuffle=True)`` loop with the
   default (for-each) Adam, at ``--baseline-threads`` torch threads (default 1, the fair

@@ -91,6 +91,10 @@ class NI4CConfig:
     """``torch.set_num_threads`` during training (restored afterwards); None = leave torch's
     setting. Default 1: batch-32 steps are overhead-bound and intra-op threads only add
     synchronisation (30x slower on a busy 2-core machine)."""
+    torchscript: bool = True
+    """Run the hand-written training steps as TorchScript (~10% faster per batch-32 step than
+    Python; same arithmetic up to float rounding); falls back to Python where TorchScript is
+    unavailable."""
     progress: bool | None = None
     """tqdm bars: True / False, or None = only when stderr is a terminal."""
     tensorboard: str | None = None

@@ -19,6 +19,12 @@ weights and a fixed diagonal factor inside P's ``AᵀA + B − Bᵀ`` form chang
 Measured with ``python -m benchmarks.bench_ni4c_fix`` (2000 samples, 20 epochs): the 3-link
 closed loop goes from unstable to Hurwitz (ROA 0.00 → 0.68 for seed 0), 2-link and vehicle stay
 Hurwitz. The cart-pole stays non-Hurwitz (see `tests/test_ni4c_envs.py` for why).
+
+Training speed (`benchmarks.bench_training`, issue 3): batch-32 steps on a CPU are bound by
+per-op overhead, so the default path (no dropout) skips autograd: `stage1_step` / `stage2_step`
+compute each loss and its gradients with explicit tensor ops in TorchScript, NN_P and π run as
+one batched MLP, and one fused Adam call updates a flat parameter buffer (`LeanAdam`
+``flat=True``). Dropout falls back to autograd on `stage1_loss` / `stage2_loss`.
 """
 
 from __future__ import annotations
@@ -399,7 +405,7 @@ class _Stage:
             weight_decay=cfg.weight_decay if self.name == "stage1" else 0.0,
             flat=manual,
         )
-        step_fn = self.step_fn(self.module) if manual else None
+        step_fn = self.step_fn(self.module, cfg.torchscript) if manual else None
         n = self.train[0].shape[0]
         bs = min(cfg.batch_size, n)
         train = step_fn.prepare(self.train, bs) if manual else self.train
@@ -1169,6 +1175,138 @@ def _mlp_backward(
     return None  # pragma: no cover
 
 
+# The arithmetic of the two manual steps, written so TorchScript can compile it (the same
+# functions also run as plain Python; equal up to float rounding, a test checks both against
+# autograd). Scripting removes Python's per-op dispatch (~10% of a batch-32 step); `_script`
+# falls back to plain Python where TorchScript is unavailable.
+def _stage1_core(
+    inp: torch.Tensor,
+    gn: torch.Tensor,
+    ws: list[torch.Tensor],
+    bs: list[torch.Tensor],
+    gws: list[torch.Tensor],
+    gbs: list[torch.Tensor],
+) -> torch.Tensor:
+    b = inp.shape[0]
+    x = inp.reshape(2 * b, inp.shape[2])
+    acts = [x]
+    n_layers = len(ws)
+    for i in range(n_layers - 1):
+        x = torch.relu(torch.nn.functional.linear(x, ws[i], bs[i]))
+        acts.append(x)
+    out = torch.nn.functional.linear(x, ws[n_layers - 1], bs[n_layers - 1]).reshape(b, 2, -1)
+    diff = out[:, 0] - out[:, 1] - gn
+    loss = (diff * diff).sum(-1).mean()
+    dd = diff.mul_(2.0 / b)
+    dz = torch.stack([dd, -dd], 1).reshape(2 * b, -1)
+    for k in range(n_layers - 1, -1, -1):
+        h = acts[k]
+        torch.mm(dz.t(), h, out=gws[k])
+        torch.sum(dz, 0, out=gbs[k])
+        if k > 0:
+            dz = torch.ops.aten.threshold_backward(torch.mm(dz, ws[k]), h, 0.0)
+    return loss
+
+
+def _stage2_core(
+    xn: torch.Tensor,
+    dg: torch.Tensor,
+    dg_t: torch.Tensor,
+    gi: torch.Tensor,
+    gi2: torch.Tensor,
+    av: torch.Tensor,
+    ig2: torch.Tensor,
+    wb: torch.Tensor,
+    c0: torch.Tensor,
+    hx: torch.Tensor,
+    consts: list[torch.Tensor],
+    pw: list[torch.Tensor],
+    pwt: list[torch.Tensor],
+    pb: list[torch.Tensor],
+    pgw: list[torch.Tensor],
+    pgb: list[torch.Tensor],
+    gw: list[torch.Tensor],
+    gb: list[torch.Tensor],
+    outs: list[torch.Tensor],
+    dh: torch.Tensor,
+    rank: int,
+    ne: int,
+) -> torch.Tensor:
+    xn_eq, pib, w1s, w1s_t, w_out, b_out, w_out2, dinv, dinv2 = consts[:9]
+    po_w, po_b, po_gw, po_gb, qo_w, qo_b, qo_gw, qo_gb = outs[:8]
+    b = xn.shape[0]
+    rn = rank * ne
+    # NN_P (index 0) and π (index 1) as one batched MLP on [x̃; x̃_eq]
+    h = torch.cat([xn, xn_eq], 0).unsqueeze(0).expand(2, -1, -1)
+    acts = [h]
+    for i in range(len(pw)):
+        h = torch.relu(torch.baddbmm(pb[i], h, pwt[i]))
+        acts.append(h)
+    hp = h[0, :b]
+    o = torch.nn.functional.linear(h[1], qo_w, qo_b)
+    out = torch.nn.functional.linear(hp, po_w, po_b)
+    s = torch.sigmoid(o[:b] - (o[b:] - pib))
+    # frozen ĝ on the error rows (residual units)
+    qa = [torch.relu(torch.addmm(hx, s, w1s))]
+    for i in range(len(gw)):
+        qa.append(torch.relu(torch.nn.functional.linear(qa[-1], gw[i], gb[i])))
+    gerr = torch.nn.functional.linear(qa[-1], w_out, b_out)
+    a = out[:, :rn].reshape(b, rank, ne)
+    bb = out[:, rn:].reshape(b, ne, ne)
+    sa = torch.bmm(a, dg)
+    core = torch.baddbmm(torch.bmm(bb - bb.transpose(1, 2), dg), a.transpose(1, 2), sa)
+    gap = torch.relu(av - (sa * sa).sum(1))
+    r = torch.addcmul(torch.addcmul(c0, core.squeeze(-1), dinv), gap * ig2, gi).add_(gerr)
+    tmp = r * wb
+    loss = (tmp * r).sum()
+    # backward
+    dcore = (tmp * dinv2).unsqueeze(-1)
+    dgap = torch.ops.aten.threshold_backward((tmp * gi2).sum(-1, keepdim=True).mul_(ig2), gap, 0.0)
+    dskew = torch.bmm(dcore, dg_t)
+    dbb = dskew - dskew.transpose(1, 2)
+    dsa = torch.bmm(a, dcore).addcmul_(sa, dgap.unsqueeze(-1), value=-2.0)
+    da = torch.baddbmm(torch.bmm(sa, dcore.transpose(1, 2)), dsa, dg_t)
+    dout = torch.cat([da.reshape(b, rn), dbb.reshape(b, ne * ne)], 1)
+    dq = torch.mm(tmp, w_out2)
+    for k in range(len(gw) - 1, -1, -1):
+        dq = torch.mm(torch.ops.aten.threshold_backward(dq, qa[k + 1], 0.0), gw[k])
+    dz = torch.ops.aten.sigmoid_backward(
+        torch.mm(torch.ops.aten.threshold_backward(dq, qa[0], 0.0), w1s_t), s
+    )
+    do = torch.cat([dz, dz.sum(0, keepdim=True).neg_()], 0)
+    # both nets' backward
+    torch.mm(dout.t(), hp, out=po_gw)
+    torch.sum(dout, 0, out=po_gb)
+    torch.mm(do.t(), h[1], out=qo_gw)
+    torch.sum(do, 0, out=qo_gb)
+    torch.mm(dout, po_w, out=dh[0, :b])
+    torch.mm(do, qo_w, out=dh[1])
+    dhk = dh
+    for k in range(len(pw) - 1, -1, -1):
+        dzk = torch.ops.aten.threshold_backward(dhk, acts[k + 1], 0.0)
+        torch.bmm(dzk.transpose(1, 2), acts[k], out=pgw[k])
+        torch.sum(dzk, 1, out=pgb[k])
+        if k > 0:
+            dhk = torch.bmm(dzk, pw[k])
+    return loss
+
+
+_SCRIPTED: dict[str, Callable] = {}
+
+
+def _script(fn: Callable) -> Callable:
+    """``torch.jit.script(fn)`` (cached), or ``fn`` itself where scripting is unavailable."""
+    name = fn.__name__
+    if name not in _SCRIPTED:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                _SCRIPTED[name] = torch.jit.script(fn)
+        except Exception:  # pragma: no cover - torch without a working TorchScript
+            _SCRIPTED[name] = fn
+    return _SCRIPTED[name]
+
+
 def _stacked(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
     """A (2, *shape) view over ``a`` and ``b`` if ``b`` directly follows ``a`` in memory."""
     if a.shape != b.shape or not (a.is_contiguous() and b.is_contiguous()):
@@ -1252,27 +1390,37 @@ class _PairMLP:
                 dh = torch.bmm(dz, self.w[k])
 
 
-def stage1_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
-    """Eq. 7 loss (as `stage1_loss`) and its gradients into ``m.g``'s ``.grad`` buffers."""
+def _grad_buffers(params) -> list[torch.Tensor]:
+    """The ``.grad`` tensors of ``params`` (allocated as zeros where missing): the manual steps
+    write into these very tensors."""
+    out = []
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        out.append(p.grad)
+    return out
+
+
+def stage1_step(m: NI4CModel, script: bool = True) -> Callable[..., torch.Tensor]:
+    """Eq. 7 loss (as `stage1_loss`) and its gradients into ``m.g``'s ``.grad`` buffers.
+
+    ``script``: run the TorchScript version of the arithmetic (`_stage1_core`), else Python."""
     layers = _linears(m.g.h)
+    ws = [lin.weight.detach() for lin in layers]
+    bs = [lin.bias.detach() for lin in layers]
+    gws = _grad_buffers(lin.weight for lin in layers)
+    gbs = _grad_buffers(lin.bias for lin in layers)
+    core = _script(_stage1_core) if script else _stage1_core
 
     @torch.no_grad()
     def step(inp: torch.Tensor, gn: torch.Tensor) -> torch.Tensor:
-        b, _, k = inp.shape
-        acts = _mlp_forward(layers, inp.reshape(2 * b, k))
-        out = acts[-1].reshape(b, 2, -1)
-        diff = out[:, 0] - out[:, 1] - gn
-        loss = (diff * diff).sum(-1).mean()
-        dd = diff.mul_(2.0 / b)
-        dout = torch.stack([dd, -dd], 1).reshape(2 * b, -1)
-        _mlp_backward(layers, acts, dout)
-        return loss
+        return core(inp, gn, ws, bs, gws, gbs)
 
     step.prepare = lambda tensors, batch_size: tensors
     return step
 
 
-def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
+def stage2_step(m: NI4CModel, script: bool = True) -> Callable[..., torch.Tensor]:
     """Eq. 11 loss (as `stage2_loss`) and its gradients into NN_P's and π's ``.grad`` buffers.
 
     The returned ``step`` takes the per-sample tensors of ``step.prepare(stage2_tensors(...),
@@ -1280,7 +1428,9 @@ def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
     on trained weights (``D∇V``, ``αV``, ``1/‖∇V‖²``, ``f(x,0) − h(x̃,0̃)`` in residual units, the
     zero-input offset of ĝ's first layer, the batch mean's ``w/B``) so a step runs only what the
     gradient needs. Uses ``W = ∇Vᵀ P ∇V = ‖A D∇V‖²`` (the skew part of P cancels exactly), so
-    the loss is the same function as `stage2_loss` up to float rounding."""
+    the loss is the same function as `stage2_loss` up to float rounding. Where NN_P and π are
+    laid out side by side (`pair_order` + flat `LeanAdam`) they run as one batched MLP, in
+    TorchScript with ``script`` (`_stage2_core`)."""
     pi, g, p, fs = m.pi, m.g, m.p, m.fs
     err = m.emap.err_idx
     with torch.no_grad():
@@ -1307,6 +1457,7 @@ def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
     pi_layers, p_layers = _linears(pi.m), _linears(p.mlp)
     ne, rank, alpha = p.ne, p.rank, fs.alpha
     rn = rank * ne
+    _grad_buffers([*p.mlp.parameters(), *pi.m.parameters()])
     pair = _PairMLP(p.mlp, pi.m)  # NN_P and π as one batched MLP where laid out for it
     p_out, pi_out = p.mlp.out, pi.m.out
     sig_back = torch.ops.aten.sigmoid_backward.default
@@ -1379,6 +1530,34 @@ def stage2_step(m: NI4CModel) -> Callable[..., torch.Tensor]:
             _mlp_backward(pi_layers, pa, do)
         return loss
 
+    if pair.ok:
+        consts = [t.detach() for t in (xn_eq, pib, w1s, w1s_t, w_out, b_out, w_out2, dinv, dinv2)]
+        gw = [lin.weight.detach() for lin in g_rest]
+        gb = [lin.bias.detach() for lin in g_rest]
+        outs = [
+            p_out.weight.detach(),
+            p_out.bias.detach(),
+            *_grad_buffers([p_out.weight, p_out.bias]),
+            pi_out.weight.detach(),
+            pi_out.bias.detach(),
+            *_grad_buffers([pi_out.weight, pi_out.bias]),
+        ]
+        core = _script(_stage2_core) if script else _stage2_core
+        dhs: dict[int, torch.Tensor] = {}
+
+        @torch.no_grad()
+        def paired(xn, dg, dg_t, gi, gi2, av, ig2, wb, c0, hx):
+            b = xn.shape[0]
+            dh = dhs.get(b)
+            if dh is None:  # row b of NN_P's part stays zero: x̃_eq is no NN_P sample
+                dh = dhs[b] = torch.zeros(2, b + 1, pair.w[0].shape[1], dtype=xn.dtype)
+            return core(
+                xn, dg, dg_t, gi, gi2, av, ig2, wb, c0, hx, consts,
+                pair.w, pair.wt, pair.b, pair.gw, pair.gb, gw, gb, outs, dh, rank, ne,
+            )  # fmt: skip
+
+        paired.prepare = prepare
+        return paired
     step.prepare = prepare
     return step
 

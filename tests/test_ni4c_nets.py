@@ -337,7 +337,7 @@ def test_manual_gradients_match_autograd(make, kw, p_gain):
         ref = torch.autograd.grad(ref_loss, params)
         named = [(n, q) for n, q in m.named_parameters() if any(q is x for x in params)]
         for p in params:
-            p.grad = torch.full_like(p, 7.0)  # overwritten, not accumulated
+            p.grad.fill_(7.0)  # overwritten, not accumulated
         loss = step_fn(*step_fn.prepare(batch, len(batch[0])))
         assert float(loss) == pytest.approx(float(ref_loss.detach()), rel=1e-10)
         scale = max(float(r.abs().max()) for r in ref)
@@ -351,6 +351,13 @@ def test_manual_gradients_match_autograd(make, kw, p_gain):
             assert float(fused(*fused.prepare(batch, len(batch[0])))) == pytest.approx(
                 float(ref_loss.detach()), rel=1e-10
             )
+            for (name, p), r in zip(named, ref, strict=True):
+                assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
+            # the Python version of the step (no TorchScript) computes the same
+            plain = stage2_step(m, script=False)
+            for p in params:
+                p.grad.fill_(7.0)
+            plain(*plain.prepare(batch, len(batch[0])))
             for (name, p), r in zip(named, ref, strict=True):
                 assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
 
