@@ -652,8 +652,9 @@ class NI4C:
         threads_before = torch.get_num_threads()
         if cfg.threads:
             torch.set_num_threads(int(cfg.threads))
-        # subnormal floats (Adam's second moments of rarely-used weights decay into them) make
-        # every kernel touching them ~100x slower; flush them to zero while training
+        # subnormal floats (Adam's moments of rarely-used weights decay into them) make the
+        # kernels touching them several times slower (the stage-1 Adam call: ~45 → ~13 µs);
+        # flush them to zero while training
         flushed_before = _denormals_flushed()
         torch.set_flush_denormal(True)
         writer = None
