@@ -234,3 +234,17 @@ def test_mc_dropout_samples_and_failure_probability():
     assert failure_probability(agent, far, n_mc=5, horizon=3.0)[0] == 1.0
     with pytest.raises(ValueError, match="dropout"):
         NI4C(env, seed=0).policy_samples(x)
+
+
+def test_fit_restores_thread_and_subnormal_settings(di_agent):
+    from ni4c_learn.trainer import _denormals_flushed
+
+    # fit flushes subnormals while training (speed) and must leave the process as it found it
+    assert not _denormals_flushed()
+    torch.set_flush_denormal(True)
+    try:
+        NI4C(di_agent.env, seed=0).fit(n_train=64, n_val=32, epochs=1, progress=False)
+        assert _denormals_flushed()
+    finally:
+        torch.set_flush_denormal(False)
+    assert torch.get_num_threads() == 1
