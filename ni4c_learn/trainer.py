@@ -1296,16 +1296,19 @@ _SCRIPTED: dict[str, Callable] = {}
 
 
 def _script(fn: Callable) -> Callable:
-    """``torch.jit.script(fn)`` (cached), or ``fn`` itself where scripting is unavailable."""
-    name = fn.__name__
-    if name not in _SCRIPTED:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                _SCRIPTED[name] = torch.jit.script(fn)
-        except Exception:  # pragma: no cover - torch without a working TorchScript
-            _SCRIPTED[name] = fn
-    return _SCRIPTED[name]
+    """``torch.jit.script(fn)`` (cached), or ``fn`` itself where scripting is unavailable.
+
+    Both cores are scripted together on first use: TorchScript reads the source from disk, so
+    this keeps the window in which an edited file could be read small."""
+    if not _SCRIPTED:
+        for core in (_stage1_core, _stage2_core):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    _SCRIPTED[core.__name__] = torch.jit.script(core)
+            except Exception:  # pragma: no cover - torch without a working TorchScript
+                _SCRIPTED[core.__name__] = core
+    return _SCRIPTED.get(fn.__name__, fn)
 
 
 def _stacked(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
