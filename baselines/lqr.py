@@ -33,9 +33,9 @@ Design
 
 from __future__ import annotations
 
+import io
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs.system import ControlSystem, as_batch
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 
 __all__ = ["LQR", "linearize", "R_GRID", "SELECT_SEED_OFFSET"]
 
@@ -399,14 +400,10 @@ class LQR:
         }
         if self.ff_u is not None:
             arrays["ff_u"] = self.ff_u
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, d / "lqr.npz")
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(self._meta(), fh, indent=2)
-        os.replace(tmp, d / "lqr.json")
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write_bytes(d / "lqr.npz", buf.getvalue())
+        atomic_write_json(d / "lqr.json", self._meta(), sort_keys=False)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: Any) -> LQR:

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import budgets as _budgets
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json, atomic_write_text, to_jsonable
 
 __all__ = ["main", "run_bench", "run_cell", "parse_args", "env_tag", "paper_slice"]
 
@@ -118,62 +119,8 @@ def _split_top_level(text: str) -> list[str]:
     return [p for p in (s.strip() for s in parts) if p]
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays, tuples, paths and non-finite floats into plain JSON values."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        if np.iscomplexobj(obj):
-            if np.allclose(obj.imag, 0.0):
-                return _jsonable(obj.real.tolist())
-            return {"real": _jsonable(obj.real.tolist()), "imag": _jsonable(obj.imag.tolist())}
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (complex, np.complexfloating)):
-        return [float(obj.real), float(obj.imag)]
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    if obj is None or isinstance(obj, (str, int)):
-        return obj
-    return repr(obj)
-
-
 def _write_json(path: Path, obj: Any) -> None:
-    _atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=False) + "\n")
+    atomic_write_json(path, obj, sort_keys=False)
 
 
 def versions() -> dict[str, Any]:
@@ -303,7 +250,7 @@ def make_env(env_id: str, env_kwargs: dict[str, Any]) -> Any:
 # ------------------------------------------------------------------------------------- the cell
 def _cell_key(task: dict[str, Any]) -> str:
     payload = {k: task[k] for k in ("env_id", "env_kwargs", "method", "seed", "budget", "eval")}
-    text = json.dumps(_jsonable(payload), sort_keys=True)
+    text = json.dumps(to_jsonable(payload), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -507,7 +454,7 @@ def run_cell(task: dict[str, Any]) -> dict[str, Any]:
             str(k): [None if v is None else float(v) for v in vals] for k, vals in curves.items()
         }
         rec["tensorboard"] = {"dir": tb_dir, "passed_as": tb_used}
-        rec["extras"] = {k: _jsonable(getattr(method, k)) for k in EXTRA_ATTRS
+        rec["extras"] = {k: to_jsonable(getattr(method, k)) for k in EXTRA_ATTRS
                          if getattr(method, k, None) is not None}
 
         phase = "save"
@@ -560,7 +507,7 @@ def run_cell(task: dict[str, Any]) -> dict[str, Any]:
         arrays.update(resp_t=np.arange(steps + 1) * system.dt, resp_x=xs, resp_u=us)
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
-        _atomic_write_bytes(Path(task["cell_npz"]), buf.getvalue())
+        atomic_write_bytes(Path(task["cell_npz"]), buf.getvalue())
         rec["arrays"] = Path(task["cell_npz"]).name
         rec["status"] = "ok"
         env.close()
@@ -569,7 +516,7 @@ def run_cell(task: dict[str, Any]) -> dict[str, Any]:
         rec["error"] = _error_record(exc, phase)
     rec["cell_seconds"] = time.time() - t_start
     _write_json(cell_json, rec)
-    return _jsonable(rec)
+    return to_jsonable(rec)
 
 
 # ------------------------------------------------------------------------------------ arguments
@@ -1097,8 +1044,8 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], tasks: list[dict[str, 
             notes.append(f"{m}: besides `samples used`, its tuning simulated "
                          f"{int(np.mean(steps))} closed-loop plant steps per seed (mean).")
     table = format_table(spec, rows, summary, cfg, notes)
-    _atomic_write_text(env_dir / "table.md", table)
-    _atomic_write_text(env_dir / "table.csv", _csv_text(CSV_FIELDS, rows))
+    atomic_write_text(env_dir / "table.md", table)
+    atomic_write_text(env_dir / "table.csv", _csv_text(CSV_FIELDS, rows))
     srows = []
     for m, s in summary.items():
         for key, _ in _METRICS:
@@ -1107,7 +1054,7 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], tasks: list[dict[str, 
                           "method": m, "seeds": " ".join(map(str, s["seeds"])),
                           "seeds_ok": " ".join(map(str, s["seeds_ok"])), "metric": key,
                           "mean": s[key]["mean"], "std": s[key]["std"]})
-    _atomic_write_text(env_dir / "summary.csv", _csv_text(SUMMARY_FIELDS, srows))
+    atomic_write_text(env_dir / "summary.csv", _csv_text(SUMMARY_FIELDS, srows))
     results = {
         "schema": SCHEMA,
         "env": {"id": spec["id"], "kwargs": spec["kwargs"], "tag": spec["tag"]},

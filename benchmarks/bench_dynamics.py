@@ -15,17 +15,17 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ni4c_learn.io import atomic_write_json
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "dynamics.json"
 BATCHES = (1, 1_000, 100_000)
@@ -152,20 +152,6 @@ def derivation_seconds(ns: tuple[int, ...] = (1, 2, 3, 4)) -> dict[str, float]:
         _kane.compile_dynamics(n)
         out[f"n={n}"] = time.perf_counter() - t0
     return out
-
-
-def atomic_write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(payload, fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _fmt(v: float) -> str:

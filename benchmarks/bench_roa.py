@@ -23,25 +23,17 @@ Writes ``benchmarks/results/roa.json`` atomically::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ni4c_learn.io import atomic_write_json
+
 OUT = Path(__file__).resolve().parent / "results" / "roa.json"
-
-
-def _write(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2)
-    os.replace(tmp, path)
 
 
 def make_mlp_policy(nx: int, nu: int, u_max: float, seed: int = 0, scale: float = 1.0) -> Any:
@@ -226,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"[{name}] ref {rec['reference_seconds_per_start'] * 1e3:.1f} ms/start, batched "
               f"{rec['batched_seconds_per_start'] * 1e3:.2f} ms/start, ratio "
               f"{rec['speed_ratio']:.0f}x, agreement {rec['verdict_agreement']:.3f}", flush=True)
-        _write(out, report)
+        atomic_write_json(out, report)
     x_small = system.sample(np.random.default_rng(1), args.n, "train") * 0.3
     for name, pol, x0 in (
         ("lqr", lqr.policy, None),
@@ -238,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"[{name}] {rec['n_starts']} x {rec['n_steps']}: {rec['seconds']:.2f} s, "
               f"{rec['start_steps_per_second']:.3g} start-steps/s, ROA {rec['fraction']:.3f}",
               flush=True)
-        _write(out, report)
+        atomic_write_json(out, report)
     return report
 
 

@@ -27,6 +27,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
+from ni4c_learn.io import atomic_write_bytes
+
 __all__ = [
     "make_figures",
     "plot_roa_maps",
@@ -37,11 +39,9 @@ __all__ = [
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    from benchmarks.bench import _atomic_write_bytes
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs.system import ControlSystem
+from ni4c_learn.io import to_jsonable
 
 __all__ = ["ROAResult", "estimate_roa", "wilson_interval", "slice_grid", "get_system"]
 
@@ -210,22 +211,8 @@ class ROAResult:
             "n_steps": int(self.n_steps),
             "grid_shape": None if self.grid_shape is None else list(self.grid_shape),
             "seconds": float(self.seconds),
-            "settings": _jsonable(self.settings),
+            "settings": to_jsonable(self.settings),
         }
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        return None if not math.isfinite(float(obj)) else float(obj)
-    return obj
 
 
 def _actions(policy: Policy, x: np.ndarray, nu: int) -> np.ndarray:
