@@ -31,6 +31,14 @@ the brief's constraints since it replaces the system's Q) checks that a V that *
 function of a stabilising loop (Q from a Riccati solution of a black-box finite-difference
 linearisation) removes the failure.
 
+Result (3 seeds, trainer at f4747f7; full table in ``benchmarks/results/cartpole_study.json``):
+no variant that keeps the system's Q and α makes the cart-pole Hurwitz on more than 1 of 3
+seeds, and the lucky seeds have margins of ≤ 0.02 and ROA ≤ 0.1; a π warm-started at a
+stabilising LQR gain is driven back to unstable gains by stage 2 on 3/3 seeds. Only ``lqr_q``
+(a non-diagonal Q, i.e. a different V) is Hurwitz on 3/3 (ROA ≈ 0.43), but it lowers the 2-link's
+ROA from ≈ 0.80 to ≈ 0.55, so it is no general default. ``max_re`` (float32 policy, h = 1e-5)
+and ``max_re64`` differ by up to 0.15, several times the cart-pole margins.
+
 Usage::
 
     python -m benchmarks.cartpole_study [--seeds 0 1 2] [--variants default rows_kin0 ...]
@@ -393,7 +401,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--horizon", type=float, default=10.0)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
-    from ni4c_learn.data import atomic_write_json
+    try:
+        from ni4c_learn.io import atomic_write_json
+    except ImportError:  # older tree
+        from ni4c_learn.data import atomic_write_json
 
     torch.set_num_threads(1)
     rows = []
