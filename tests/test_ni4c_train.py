@@ -248,3 +248,19 @@ def test_fit_restores_thread_and_subnormal_settings(di_agent):
     finally:
         torch.set_flush_denormal(False)
     assert torch.get_num_threads() == 1
+
+
+def test_python_fallback_of_the_manual_steps_trains_the_same(di_agent):
+    """``torchscript=False`` (the plain-Python steps) follows the TorchScript run closely."""
+    env = di_agent.env
+    data = collect(env, 256, seed=0)
+    val = collect(env, 128, seed=1)
+    runs = [
+        NI4C(env, seed=0, torchscript=ts, progress=False).fit(
+            dataset=data, val_dataset=val, epochs=3
+        )
+        for ts in (True, False)
+    ]
+    for key in ("stage1/val_loss", "stage2/val_loss"):
+        a, b = (np.array(r.learning_curves[key]) for r in runs)
+        assert np.allclose(a, b, rtol=1e-3), key
