@@ -254,9 +254,12 @@ def _default_roa_fn():
     return estimate_roa
 
 
-def closed_loop_jacobian(env, policy, x: np.ndarray | None = None, h: float = 1e-5) -> np.ndarray:
+def closed_loop_jacobian(env, policy, x: np.ndarray | None = None, h: float = 1e-3) -> np.ndarray:
     """Central finite-difference Jacobian of the *true* closed loop ``x ↦ f(x, π(x))`` at ``x``
-    (default x_eq), over the error coordinates' rows and columns (exogenous coordinates held)."""
+    (default x_eq), over the error coordinates' rows and columns (exogenous coordinates held).
+
+    ``h = 1e-3``: a float32 policy resolves inputs to ~1e-7, so ``h = 1e-5`` puts ~0.1 of
+    rounding noise on the gains (enough to flip the sign of a small eigenvalue)."""
     base, system = _env_system(env)
     x = system.x_eq.copy() if x is None else np.asarray(x, dtype=np.float64)
     err = list(system.error_indices)

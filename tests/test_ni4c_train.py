@@ -159,12 +159,6 @@ def test_cli_smoke(tmp_path, capsys):
     from ni4c_learn.cli import main
 
     env_id = ni4c_envs.ENV_IDS[0]
-    try:
-        import gymnasium as gym
-
-        gym.make(env_id, n=2)
-    except Exception:  # pragma: no cover - env helper not landed yet
-        pytest.skip(f"{env_id} not importable yet")
     out = tmp_path / "run"
     argv = [
         "--env",
