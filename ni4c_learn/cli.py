@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import ni4c_envs  # noqa: F401  (registers the ids)
-    from ni4c_learn.data import Dataset, atomic_write_json
+    from ni4c_learn.data import Dataset
+    from ni4c_learn.io import atomic_write_json
     from ni4c_learn.trainer import NI4C
 
     try:
@@ -165,7 +166,7 @@ def _fit_with_stage1_marker(agent, data, val, skip_stage1, dirs, fit_kw) -> None
 
     import torch
 
-    from ni4c_learn.data import atomic_write_bytes
+    from ni4c_learn.io import atomic_write_bytes
 
     orig = agent._stage1
 

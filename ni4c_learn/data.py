@@ -31,8 +31,6 @@ __all__ = [
     "collect",
     "sample_states",
     "near_eq_box",
-    "atomic_write_bytes",
-    "atomic_write_json",
 ]
 
 

@@ -44,7 +44,8 @@ import torch
 from torch import nn
 
 from ni4c_learn.config import NI4CConfig
-from ni4c_learn.data import Dataset, atomic_write_bytes, atomic_write_json, collect, sample_states
+from ni4c_learn.data import Dataset, collect, sample_states
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json, to_jsonable
 from ni4c_learn.nets import BoundedPolicy, ErrorMap, InputEffectNet, PNet, StableHypothesis
 
 __all__ = [
@@ -563,7 +564,7 @@ class NI4C:
             seed=seed,
             source=cfg.data,
             obs_noise=cfg.obs_noise,
-            meta=_jsonable(meta),
+            meta=to_jsonable(meta),
             **kw,
         )
         self.samples_used += int(data.meta.get("queries", 0)) + int(data.meta.get("env_steps", 0))
@@ -831,7 +832,7 @@ class NI4C:
                 "samples_used": int(self.samples_used),
             }
             if hasattr(res, "to_dict"):
-                rec["roa"] = _jsonable(res.to_dict())
+                rec["roa"] = to_jsonable(res.to_dict())
             self.history.append(rec)
             if r == int(rounds) - 1:
                 break
@@ -923,12 +924,12 @@ class NI4C:
                 "format_version": FORMAT_VERSION,
                 "method": "ni4c",
                 "seed": self.seed,
-                "config": _jsonable(self.config.to_dict()),
+                "config": to_jsonable(self.config.to_dict()),
                 "system": _system_signature(self.system),
                 "samples_used": int(self.samples_used),
                 "fit_seconds": float(self.fit_seconds),
                 "learning_curves": self.learning_curves,
-                "history": _jsonable(self.history),
+                "history": to_jsonable(self.history),
             },
         )
         return path
@@ -1591,7 +1592,7 @@ def _concat(a: Dataset, b: Dataset) -> Dataset:
 
 
 def _system_signature(system) -> dict[str, Any]:
-    return _jsonable(
+    return to_jsonable(
         {
             "name": system.name,
             "state_dim": system.state_dim,
@@ -1604,15 +1605,3 @@ def _system_signature(system) -> dict[str, Any]:
             "u_high": np.round(system.u_high, 12).tolist(),
         }
     )
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
