@@ -286,3 +286,23 @@ def test_real_methods_end_to_end(tmp_path):
     # LQR on the 2-link is a known stabiliser near upright: it must hold the training region
     lqr = next(r for r in rows if r["method"] == "lqr")
     assert float(lqr["roa_inside_train"]) > 0.5
+
+
+def test_readme_quick_command_runs_all_three_methods(tmp_path):
+    """`ni4c-bench --env NLinkPendulum-v0 --method ni4c,ppo,lqr --quick` (the README's first
+    command) finishes every cell and writes every output."""
+    out = tmp_path / "quick"
+    argv = ["--env", "NLinkPendulum-v0", "--method", "ni4c,ppo,lqr", "--quick", "--out", str(out)]
+    assert bench.main(argv) == 0
+    env_dir = out / "NLinkPendulum-v0"
+    rows = _read_csv(env_dir / "table.csv")
+    assert sorted(r["method"] for r in rows) == ["lqr", "ni4c", "ppo"]
+    assert all(r["status"] == "ok" for r in rows), rows
+    assert {int(r["n_eval"]) for r in rows} == {1000}
+    for name in ("table.md", "summary.csv", "results.json", "config.json", "roa_maps.png",
+                 "responses.png", "phase_portrait.png", "learning_curves.png"):
+        assert (env_dir / name).is_file(), name
+    # both learned controllers hold the training region on the true plant
+    by_method = {r["method"]: r for r in rows}
+    assert float(by_method["lqr"]["roa_inside_train"]) > 0.9
+    assert float(by_method["ni4c"]["roa_inside_train"]) > 0.9
