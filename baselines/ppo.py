@@ -65,46 +65,119 @@ _BASE: dict[str, Any] = {
 }
 PPO_DEFAULTS: dict[str, dict[str, Any]] = {
     "NLinkPendulum-v0": dict(_BASE),
-    "NLinkPendulumTrack-v0": dict(_BASE),
-    "CartPole-NI4C-v0": dict(_BASE),
-    "VehiclePath-v0": dict(_BASE),
+    "NLinkPendulumTrack-v0": {**_BASE, "gamma": 0.99, "gae_lambda": 0.95},
+    "CartPole-NI4C-v0": {**_BASE, "gamma": 0.99, "gae_lambda": 0.95},
+    "VehiclePath-v0": {**_BASE, "log_std_init": -0.5},
 }
 
-# What was tried (``python -m benchmarks.ppo_search``; raw records in
-# benchmarks/results/ppo_search.json). NLinkPendulum-v0 (n=2), seed 0, one run per row; ROA by
-# estimate_roa on 2000 uniform roa_region starts, seed 1234, 20 s; "loose" = fraction with the
-# energy threshold 5e-2 instead of 1e-3. Base = _BASE with gamma 0.99, gae_lambda 0.95.
-# Only gamma 0.995 ever passed the strict test; a longer horizon (0.999) made early episodes
-# fail so fast that the 3000-episode cap ended training after 69K steps. The verdict is very
-# sensitive: the same gamma-0.995 run is at ROA 0.66 after its 150th update and at 0.002 one
-# update earlier, and its final paper-budget policy parks near the upright (median Vbar 3e-3,
-# 92% loose) without passing. Hence the checkpoint choice by ROA (select_every): with it the
-# paper-budget run reaches ROA 0.94 on the held-out sample (last row).
-# Other systems use the 2-link values untuned (no time for their searches).
-PPO_SEARCH: list[dict[str, Any]] = [
-    {"config": "base", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -7.65},
-    {"config": "lr 1e-3", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -9.59},
-    {"config": "gamma 0.995, gae 0.98", "steps": 150_000, "roa": 0.663,
-     "final_ep_rew_mean": -7.36},
-    {"config": "log_std_init -1", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -13.85},
-    {"config": "batch 250, 20 epochs", "steps": 150_000, "roa": 0.000,
-     "final_ep_rew_mean": -8.42},
-    {"config": "gamma 0.995, gae 0.98, log_std_init -1", "steps": 150_000, "roa": 0.000,
-     "final_ep_rew_mean": -12.89},
-    {"config": "gamma 0.999, gae 0.98", "steps": 68_752, "roa": 0.000,
-     "note": "3000-episode cap reached (episodes of ~23 steps)", "final_ep_rew_mean": -34.97},
-    {"config": "gamma 0.995, gae 0.98, batch 50", "steps": 150_000, "roa": 0.000, "loose": 0.834},
-    {"config": "gamma 0.995, gae 0.98 (paper budget, last policy)", "steps": 524_459,
-     "episodes": 3000, "roa": 0.000, "loose": 0.916, "median_vbar": 2.9e-3},
-    {"config": "gamma 0.995, gae 0.98, select every 25K (judged before the update)",
-     "steps": 524_459, "roa": 0.003, "selected_at": 150_000},
-    {"config": "gamma 0.995, gae 0.98, linear lr, select every 25K", "steps": 531_596,
-     "roa": 0.000, "loose": 0.939},
-    {"config": "PPO_DEFAULTS: gamma 0.995, gae 0.98, select every 10K after updates (300 starts)",
-     "steps": 524_459, "episodes": 3000, "roa": 0.9385, "ci95": [0.927, 0.948],
-     "selected_at": 280_000, "note": "2 of 53 checkpoints pass on the selection sample (0.637 at "
-     "150K, 0.943 at 280K); the held-out 2000-start ROA confirms the choice"},
-]
+# What was tried (``python -m benchmarks.ppo_search``; raw records, one per run, in
+# benchmarks/results/ppo_search.json). Every row is ONE run with ONE seed (0), so differences of
+# a few points are within seed noise. ROA by estimate_roa on 2000 uniform roa_region starts,
+# seed 1234 (not the bench's evaluation seed), 20 s; "loose" = fraction with the energy threshold
+# 5e-2 instead of 1e-3.
+# NLinkPendulum-v0 (n=2): base = _BASE with gamma 0.99, gae_lambda 0.95. Only gamma 0.995
+# ever passed the strict test; a longer horizon (0.999) made early episodes fail so fast that the
+# 3000-episode cap ended training after 69K steps. The verdict is very sensitive: the same
+# gamma-0.995 run is at ROA 0.66 after its 150th update and at 0.002 one update earlier, and its
+# final paper-budget policy parks near the upright (median Vbar 3e-3, 92% loose) without passing.
+# Hence the checkpoint choice by ROA (select_every): with it the paper-budget run reaches ROA
+# 0.94 on the held-out sample (last row).
+# CartPole-NI4C-v0, VehiclePath-v0, NLinkPendulumTrack-v0: all runs with the checkpoint choice on
+# (select_every 10K, 300 selection starts); "base" = the 2-link values (_BASE, gamma 0.995, gae
+# 0.98); 100K env steps per run, 200K / 300K where nothing passed at 100K (far below the paper's
+# 600K, for time); wall_s on 2 shared CPU cores, including the selection and the evaluation.
+# Not tried on these three: lr 1e-4, other batch sizes / epochs / clip ranges, entropy bonus,
+# the full 600K budget, more seeds.
+# * CartPole: nothing passes at 100K (base: 1973 of 2000 starts drive the cart out of X;
+#   gamma 0.99 keeps it inside, 17% loose; gamma 0.999 and lr 1e-3 are worse). At 200K gamma
+#   0.99 reaches 0.893 [0.879, 0.906] and the base 0.003 [0.001, 0.006] -> gamma 0.99, gae 0.95.
+# * Vehicle: every config reaches 0.93-0.96 at 100K; log_std_init -0.5 (the initial policy's
+#   std is 0.61 of the steering half-range instead of 1) gives 0.957 [0.947, 0.965] against the
+#   base's 0.932 [0.920, 0.942]; gamma 0.99 changes nothing (0.935; 0.956 with std -0.5)
+#   -> base with log_std_init -0.5.
+# * Track: nothing passes at 100K or 200K; gamma 0.99 gets closer at 200K (23% loose vs 7%,
+#   ep_rew_mean -5.9 vs -7.7); at 300K it is at 68% loose (median Vbar 0.011) but still 0
+#   strict, so PPO on the track likely needs the full budget -> gamma 0.99, gae 0.95.
+PPO_SEARCH: dict[str, list[dict[str, Any]]] = {
+    "NLinkPendulum-v0": [
+        {"config": "base", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -7.65},
+        {"config": "lr 1e-3", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -9.59},
+        {"config": "gamma 0.995, gae 0.98", "steps": 150_000, "roa": 0.663,
+         "final_ep_rew_mean": -7.36},
+        {"config": "log_std_init -1", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -13.85},
+        {"config": "batch 250, 20 epochs", "steps": 150_000, "roa": 0.000,
+         "final_ep_rew_mean": -8.42},
+        {"config": "gamma 0.995, gae 0.98, log_std_init -1", "steps": 150_000, "roa": 0.000,
+         "final_ep_rew_mean": -12.89},
+        {"config": "gamma 0.999, gae 0.98", "steps": 68_752, "roa": 0.000,
+         "note": "3000-episode cap reached (episodes of ~23 steps)", "final_ep_rew_mean": -34.97},
+        {"config": "gamma 0.995, gae 0.98, batch 50", "steps": 150_000, "roa": 0.000,
+         "loose": 0.834},
+        {"config": "gamma 0.995, gae 0.98 (paper budget, last policy)", "steps": 524_459,
+         "episodes": 3000, "roa": 0.000, "loose": 0.916, "median_vbar": 2.9e-3},
+        {"config": "gamma 0.995, gae 0.98, select every 25K (judged before the update)",
+         "steps": 524_459, "roa": 0.003, "selected_at": 150_000},
+        {"config": "gamma 0.995, gae 0.98, linear lr, select every 25K", "steps": 531_596,
+         "roa": 0.000, "loose": 0.939},
+        {"config": "PPO_DEFAULTS: gamma 0.995, gae 0.98, select every 10K after updates "
+         "(300 starts)", "steps": 524_459, "episodes": 3000, "roa": 0.9385,
+         "ci95": [0.927, 0.948], "selected_at": 280_000,
+         "note": "2 of 53 checkpoints pass on the selection sample (0.637 at 150K, 0.943 at "
+         "280K); the held-out 2000-start ROA confirms the choice"},
+    ],
+    "CartPole-NI4C-v0": [
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 100_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.0005,
+         "final_ep_rew_mean": -5.18, "selected_at": 100_000, "wall_s": 138},
+        {"config": "gamma 0.99, gae 0.95", "steps": 100_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.169,
+         "final_ep_rew_mean": -6.19, "selected_at": 90_000, "wall_s": 136},
+        {"config": "gamma 0.999, gae 0.98", "steps": 100_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0,
+         "final_ep_rew_mean": -14.47, "selected_at": 100_000, "wall_s": 90},
+        {"config": "gamma 0.99, gae 0.95, lr 1e-3", "steps": 100_000,
+         "roa": 0.0005, "ci95": [0.0, 0.003], "loose": 0.055,
+         "final_ep_rew_mean": -5.89, "selected_at": 40_000, "wall_s": 81},
+        {"config": "gamma 0.99, gae 0.95", "steps": 200_000,
+         "roa": 0.893, "ci95": [0.879, 0.906], "loose": 0.893,
+         "final_ep_rew_mean": -5.01, "selected_at": 200_000, "wall_s": 162},
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 200_000,
+         "roa": 0.0025, "ci95": [0.001, 0.006], "loose": 0.065,
+         "final_ep_rew_mean": -5.04, "selected_at": 180_000, "wall_s": 154},
+    ],
+    "VehiclePath-v0": [
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 100_000,
+         "roa": 0.932, "ci95": [0.92, 0.942], "loose": 0.932,
+         "final_ep_rew_mean": -3.20, "selected_at": 80_000, "wall_s": 88},
+        {"config": "gamma 0.99, gae 0.95", "steps": 100_000,
+         "roa": 0.935, "ci95": [0.923, 0.945], "loose": 0.935,
+         "final_ep_rew_mean": -3.22, "selected_at": 50_000, "wall_s": 74},
+        {"config": "log_std_init -0.5", "steps": 100_000,
+         "roa": 0.9565, "ci95": [0.947, 0.965], "loose": 0.957,
+         "final_ep_rew_mean": -3.29, "selected_at": 30_000, "wall_s": 73},
+        {"config": "gamma 0.99, gae 0.95, log_std_init -0.5", "steps": 100_000,
+         "roa": 0.9555, "ci95": [0.946, 0.964], "loose": 0.956,
+         "final_ep_rew_mean": -3.05, "selected_at": 30_000, "wall_s": 71},
+    ],
+    "NLinkPendulumTrack-v0": [
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 100_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0,
+         "final_ep_rew_mean": -9.78, "selected_at": 100_000, "wall_s": 140},
+        {"config": "gamma 0.99, gae 0.95", "steps": 100_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.001,
+         "final_ep_rew_mean": -9.26, "selected_at": 100_000, "wall_s": 131},
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 200_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.0685,
+         "final_ep_rew_mean": -7.70, "selected_at": 170_000, "wall_s": 182},
+        {"config": "gamma 0.99, gae 0.95", "steps": 200_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.234,
+         "final_ep_rew_mean": -5.94, "selected_at": 180_000, "wall_s": 173},
+        {"config": "gamma 0.99, gae 0.95", "steps": 300_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.684,
+         "final_ep_rew_mean": -4.50, "selected_at": 290_000, "wall_s": 265},
+    ],
+
+}
 
 _POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
 

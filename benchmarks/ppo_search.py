@@ -6,6 +6,11 @@ in ``roa_region`` drawn with seed 1234 (not the bench's evaluation seed 0). Resu
 ``benchmarks/results/ppo_search.json`` (atomic rewrite after every configuration).
 
     python -m benchmarks.ppo_search --env NLinkPendulum-v0 --timesteps 150000 --configs base,lr1e-3
+    python -m benchmarks.ppo_search --env CartPole-NI4C-v0 --timesteps 100000 --select-every 10000 \
+        --configs base,gamma99
+
+``--select-every N`` turns PPO's checkpoint choice by ROA on (every N env steps; 0 turns it off);
+without it the old rule applies (on only for configurations named ``*_select`` / ``*_linlr``).
 """
 
 from __future__ import annotations
@@ -35,6 +40,15 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "gamma995_std-1_lr1e-4": {
         "gamma": 0.995, "gae_lambda": 0.98, "log_std_init": -1.0, "learning_rate": 1e-4,
     },
+    # "base" is whatever PPO_DEFAULTS holds for the env when the search runs (each record keeps
+    # the full "hyperparameters"); the per-env searches (CartPole, vehicle, track) began with the
+    # 2-link values (gamma 0.995, gae 0.98) as the base, and their later 2-link-value runs name
+    # them explicitly ("gamma995").
+    "gamma99": {"gamma": 0.99, "gae_lambda": 0.95},
+    "std-0.5": {"log_std_init": -0.5},
+    "std0.5": {"log_std_init": 0.5},
+    "gamma99_lr1e-3": {"gamma": 0.99, "gae_lambda": 0.95, "learning_rate": 1e-3},
+    "gamma99_std-0.5": {"gamma": 0.99, "gae_lambda": 0.95, "log_std_init": -0.5},
 }
 
 OUT = Path(__file__).resolve().parent / "results" / "ppo_search.json"
@@ -49,7 +63,13 @@ def _write(path: Path, data: Any) -> None:
 
 
 def run(
-    env_id: str, name: str, timesteps: int, seed: int, n_eval: int, save_dir: str | None = None
+    env_id: str,
+    name: str,
+    timesteps: int,
+    seed: int,
+    n_eval: int,
+    save_dir: str | None = None,
+    select_every: int | None = -1,
 ) -> dict[str, Any]:
     """Train one configuration and return its record."""
     import gymnasium as gym
@@ -62,7 +82,10 @@ def run(
 
     torch.set_num_threads(1)
     env = gym.make(env_id)
-    select = {} if name.endswith(("_select", "_linlr")) else {"select_every": None}
+    if select_every is not None and select_every < 0:  # legacy rule: by configuration name
+        select = {} if name.endswith(("_select", "_linlr")) else {"select_every": None}
+    else:
+        select = {"select_every": select_every or None}
     m = PPO(env, seed=seed, total_timesteps=timesteps, **select, **CONFIGS[name])
     m.fit()
     res = estimate_roa(env, m.policy, n=n_eval, seed=1234, horizon=20.0)
@@ -76,6 +99,7 @@ def run(
         "env_id": env_id,
         "config": name,
         "overrides": CONFIGS[name],
+        "hyperparameters": m.hyperparameters,
         "seed": seed,
         "timesteps": m.samples_used,
         "select_every": m.select_every,
@@ -100,11 +124,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--n-eval", type=int, default=2000)
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--save-dir", default=None, help="save each trained model here")
+    ap.add_argument("--select-every", type=int, default=-1,
+                    help="checkpoint choice by ROA every N env steps (0: off; default: by name)")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    for name in args.configs.split(","):
+    names = args.configs.split(",")
+    for name in names:
+        if name not in CONFIGS:
+            raise ValueError(f"unknown configuration {name!r}; expected one of {sorted(CONFIGS)}")
+    for name in names:
         t0 = time.perf_counter()
-        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval, args.save_dir)
+        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval, args.save_dir,
+                  args.select_every)
         rec["wall_seconds"] = time.perf_counter() - t0
         data = json.loads(out.read_text()) if out.exists() else []
         data.append(rec)
