@@ -96,8 +96,9 @@ PPO_DEFAULTS: dict[str, dict[str, Any]] = {
 #   base's 0.932 [0.920, 0.942]; gamma 0.99 changes nothing (0.935; 0.956 with std -0.5)
 #   -> base with log_std_init -0.5.
 # * Track: nothing passes at 100K or 200K; gamma 0.99 gets closer at 200K (23% loose vs 7%,
-#   ep_rew_mean -5.9 vs -7.7); at 300K it is at 68% loose (median Vbar 0.011) but still 0
-#   strict, so PPO on the track likely needs the full budget -> gamma 0.99, gae 0.95.
+#   ep_rew_mean -5.9 vs -7.7); at 300K it is at 68% loose (median Vbar 0.011; base 18%) but
+#   still 0 strict, so PPO on the track likely needs the full budget -> gamma 0.99, gae 0.95
+#   (chosen on the loose fraction, since no run passes the strict test).
 PPO_SEARCH: dict[str, list[dict[str, Any]]] = {
     "NLinkPendulum-v0": [
         {"config": "base", "steps": 150_000, "roa": 0.000, "final_ep_rew_mean": -7.65},
@@ -175,6 +176,9 @@ PPO_SEARCH: dict[str, list[dict[str, Any]]] = {
         {"config": "gamma 0.99, gae 0.95", "steps": 300_000,
          "roa": 0, "ci95": [0.0, 0.002], "loose": 0.684,
          "final_ep_rew_mean": -4.50, "selected_at": 290_000, "wall_s": 265},
+        {"config": "base (gamma 0.995, gae 0.98)", "steps": 300_000,
+         "roa": 0, "ci95": [0.0, 0.002], "loose": 0.176,
+         "final_ep_rew_mean": -6.48, "selected_at": 220_000, "wall_s": 269},
     ],
 
 }
