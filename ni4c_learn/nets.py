@@ -246,13 +246,14 @@ class BoundedPolicy(nn.Module):
 
     def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
         xn = self.emap.normalise(x)
-        xn_eq = self.emap.normalise(self.emap.x_eq).expand(*x.shape[:-1], -1)
+        xn_eq = self.emap.normalise(self.emap.x_eq)
         if masks is not None:
-            z = self.m(xn, masks) - self.m(xn_eq, masks)
+            z = self.m(xn, masks) - self.m(xn_eq.expand(*x.shape[:-1], -1), masks)
         else:
-            b = x.shape[0] if x.dim() > 1 else 1
-            out = self.m(torch.cat([xn.reshape(-1, xn.shape[-1]), xn_eq.reshape(-1, xn.shape[-1])]))
-            z = (out[:b] - out[b:]).reshape(*x.shape[:-1], -1)
+            # one pass over the batch plus a single x_eq row (not a copy of x_eq per state)
+            flat = xn.reshape(-1, xn.shape[-1])
+            out = self.m(torch.cat([flat, xn_eq[None]]))
+            z = (out[:-1] - out[-1:]).reshape(*x.shape[:-1], -1)
         at_eq = (x == self.emap.x_eq).all(-1, keepdim=True)
         z = torch.where(at_eq, torch.zeros_like(z), z)
         u = self.u_eq + self.span * (torch.sigmoid(z + self.bias) - torch.sigmoid(self.bias))
