@@ -21,9 +21,9 @@ Setup (paper sec. IV-A, "Baselines for comparisons")
 
 from __future__ import annotations
 
+import io
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +34,7 @@ from gymnasium.wrappers import RescaleAction, TimeLimit
 from stable_baselines3.common.callbacks import BaseCallback
 
 from ni4c_envs.system import ControlSystem, as_batch
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 
 __all__ = ["PPO", "PPO_DEFAULTS", "PPO_COMMON", "PPO_SEARCH", "RegionReset", "ppo_settings"]
 
@@ -565,10 +566,9 @@ class PPO:
             raise RuntimeError("call fit() before save()")
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".zip")
-        os.close(fd)
-        self.model.save(tmp)
-        os.replace(tmp, d / "ppo.zip")
+        buf = io.BytesIO()
+        self.model.save(buf)
+        atomic_write_bytes(d / "ppo.zip", buf.getvalue())
         meta = {
             "method": "ppo",
             "format_version": FORMAT_VERSION,
@@ -592,10 +592,7 @@ class PPO:
             "fit_seconds": float(self.fit_seconds),
             "learning_curves": self.learning_curves,
         }
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(meta, fh, indent=2)
-        os.replace(tmp, d / "ppo.json")
+        atomic_write_json(d / "ppo.json", meta, sort_keys=False)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: Any) -> PPO:
