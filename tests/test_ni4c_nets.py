@@ -100,26 +100,7 @@ def test_plain_mlp_hypothesis_is_not_stable():
 @pytest.mark.parametrize("bounds", [(-1.0, 1.0, 0.0), (-1.0, 3.0, 0.5), (-2.0, 0.5, 0.0)])
 def test_policy_bounded_everywhere_and_exact_at_eq(bounds):
     lo, hi, ueq = bounds
-
-    def f(x, u):
-        return np.stack([x[:, 1], u[:, 0] - ueq], axis=1)
-
-    env = ControlEnv(
-        ControlSystem(
-            name="di",
-            state_dim=2,
-            action_dim=1,
-            dt=0.05,
-            f=f,
-            state_bounds=[[-5, -5], [5, 5]],
-            train_region=[[-1, -1], [1, 1]],
-            Q=[1, 1],
-            alpha=0.5,
-            u_low=lo,
-            u_high=hi,
-            u_eq=ueq,
-        )
-    )
+    env = double_integrator(u_low=lo, u_high=hi, u_eq=ueq)
     agent = NI4C(env, seed=0)
     # scale the last layer up so that the tanh saturates on both sides
     with torch.no_grad():

@@ -9,10 +9,10 @@ from ni4c_envs import ControlEnv, ControlSystem
 
 
 def double_integrator(u_low=-1.0, u_high=1.0, u_eq=0.0) -> ControlEnv:
-    """x = (p, v), p' = v, v' = u."""
+    """x = (p, v), p' = v, v' = u - u_eq (so that u_eq is the equilibrium input)."""
 
     def f(x, u):
-        return np.stack([x[:, 1], u[:, 0]], axis=1)
+        return np.stack([x[:, 1], u[:, 0] - u_eq], axis=1)
 
     return ControlEnv(
         ControlSystem(
