@@ -299,15 +299,20 @@ def _emit_expr(prog: _Program, e: sp.Expr, env: dict, memo: dict) -> tuple:
     return res
 
 
-def _emit_solve(prog: _Program, M_upper: list, F: list, n: int) -> list:
-    """Emit Gaussian elimination (no pivoting, SPD) of ``M a = F`` on operands."""
-    A: list[list[Any]] = []
+def _upper_rows(M_upper: list, n: int) -> list[list[Any]]:
+    """Rows ``A[i][j]`` (``j >= i``; ``None`` below the diagonal) of a row-major upper triangle."""
+    A: list[list[Any]] = [[None] * n for _ in range(n)]
     idx = 0
     for i in range(n):
-        A.append([None] * n)
         for j in range(i, n):
             A[i][j] = M_upper[idx]
             idx += 1
+    return A
+
+
+def _emit_solve(prog: _Program, M_upper: list, F: list, n: int) -> list:
+    """Emit Gaussian elimination (no pivoting, SPD) of ``M a = F`` on operands."""
+    A = _upper_rows(M_upper, n)
     b = list(F)
     inv: list[Any] = [None] * n
     for k in range(n):
@@ -554,14 +559,7 @@ def solve_spd(M_upper: Sequence[Any], F: Sequence[Any], n: int) -> list:
     list
         ``n`` solution arrays ``a_i``.
     """
-    # A[i][j] for j >= i
-    A: list[list[Any]] = []
-    idx = 0
-    for i in range(n):
-        A.append([None] * n)
-        for j in range(i, n):
-            A[i][j] = M_upper[idx]
-            idx += 1
+    A = _upper_rows(M_upper, n)  # A[i][j] for j >= i
     b = list(F)
     inv = [None] * n
     for k in range(n):
