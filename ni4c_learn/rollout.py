@@ -1,0 +1,249 @@
+"""The one batched closed-loop simulator: every ROA estimate, MC-dropout study and response uses it.
+
+``rollout(system, policy, x0, n_steps)`` advances all starts at once with `ControlSystem.step`
+(classical RK4 over ``system.dt``, the policy's action clipped to the bound and held over the
+step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.roa` documents the rule):
+
+* a row **fails** the step its state leaves X (``"left_X"``) or becomes NaN/inf
+  (``"non_finite"``), or when the policy returns a NaN/inf action for it
+  (``"non_finite_action"``); a failed row is frozen and dropped from the integrated batch;
+* for the others ``V̄ ← s·V̄ + (1 − s)·V(x)`` after every step (``V̄`` starts at ``v_init``);
+  after ``n_steps`` a row with ``V̄ > v_threshold`` fails as ``"not_converged"``.
+
+The policy is called as ``policy(x)`` on the active rows, or as ``policy(x, rows)`` with
+``rows_arg=True`` (``rows`` = the original indices of those rows), which is how a policy with one
+dropout mask per row (`ni4c_learn.studies.failure_probability`) knows which mask each row uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ni4c_envs.system import ControlSystem
+
+__all__ = ["Rollout", "rollout", "FAIL_REASONS", "TINY"]
+
+TINY = 1e-30  # policy inputs below this magnitude are passed as exact zeros
+
+FAIL_REASONS = ("", "left_X", "non_finite", "non_finite_action", "not_converged")
+
+
+@dataclass
+class Rollout:
+    """Outcome of `rollout`, one entry per start.
+
+    Attributes
+    ----------
+    reason : numpy.ndarray of int8, shape (N,)
+        Index into `FAIL_REASONS` (0: success).
+    steps_to_fail : numpy.ndarray of int, shape (N,)
+        Step on which a row failed mid-run (1-based; 0: the start was outside X or its first
+        action was non-finite); -1 if it never failed mid-run.
+    v_bar : numpy.ndarray, shape (N,)
+        Final running-average energy (NaN for rows that failed mid-run).
+    x_final : numpy.ndarray, shape (N, nx)
+        Last state integrated (the state that left X for ``"left_X"`` rows).
+    n_steps : int
+    plant_steps : int
+        Closed-loop steps integrated over all rows (simulated true-plant samples).
+    states, actions : numpy.ndarray or None
+        With ``record=True``: ``(n_steps + 1, N, nx)`` states (NaN once a row has failed, its
+        failing state excluded) and ``(n_steps, N, nu)`` clipped actions (NaN after failure).
+    """
+
+    reason: np.ndarray
+    steps_to_fail: np.ndarray
+    v_bar: np.ndarray
+    x_final: np.ndarray
+    n_steps: int
+    plant_steps: int
+    states: np.ndarray | None = None
+    actions: np.ndarray | None = None
+
+    @property
+    def success(self) -> np.ndarray:
+        return self.reason == 0
+
+
+def _actions(policy: Callable, x: np.ndarray, rows: np.ndarray | None, nu: int) -> np.ndarray:
+    """Query the policy on a (B, nx) batch and validate its output as (B, nu) float64."""
+    u = policy(x) if rows is None else policy(x, rows)
+    if hasattr(u, "detach"):  # a torch tensor
+        u = u.detach().cpu().numpy()
+    u = np.asarray(u, dtype=np.float64)
+    b = x.shape[0]
+    if u.shape != (b, nu):
+        if nu == 1 and u.shape == (b,):
+            u = u[:, None]
+        else:
+            raise ValueError(
+                f"policy must return actions of shape ({b}, {nu}) for states of shape {x.shape}, "
+                f"got {u.shape}"
+            )
+    return u
+
+
+def rollout(
+    system: ControlSystem,
+    policy: Callable,
+    x0: np.ndarray,
+    n_steps: int,
+    v_threshold: float = 1e-3,
+    v_init: float = 100.0,
+    smoothing: float = 0.9,
+    rows_arg: bool = False,
+    record: bool = False,
+) -> Rollout:
+    """Simulate ``dx/dt = f(x, policy(x))`` from every row of ``x0`` for ``n_steps`` steps.
+
+    Parameters
+    ----------
+    system : ControlSystem
+        The true plant (``system.step`` is called directly: no black-box queries are counted;
+        the returned ``plant_steps`` says how many closed-loop steps were simulated).
+    policy : callable
+        ``policy(x) -> u`` (or ``policy(x, rows)`` with ``rows_arg``) on float64 ``(B, nx)``
+        states, ``(B, nu)`` (or ``(B,)`` for ``nu == 1``) actions in physical units; states
+        with ``|x_i| < 1e-30`` are passed as exact zeros (see `ni4c_learn.roa.estimate_roa`).
+    x0 : numpy.ndarray, shape (N, nx)
+        Finite starts (angles already wrapped).
+    n_steps : int
+    v_threshold, v_init, smoothing : float
+        The energy test.
+    rows_arg : bool
+        Pass the original row indices of the active rows as the policy's second argument.
+    record : bool
+        Keep every state and action (memory ``N·n_steps·(nx + nu)`` floats: for a few starts).
+
+    Returns
+    -------
+    Rollout
+    """
+    nx, nu = system.state_dim, system.action_dim
+    starts = np.asarray(x0, dtype=np.float64)
+    N = starts.shape[0]
+    reason = np.zeros(N, dtype=np.int8)
+    steps_to_fail = np.full(N, -1, dtype=np.int64)
+    v_bar_out = np.full(N, np.nan)
+    x_final = starts.copy()
+    states = actions = None
+    if record:
+        states = np.full((n_steps + 1, N, nx), np.nan)
+        actions = np.full((n_steps, N, nu), np.nan)
+
+    inside0 = system.in_bounds(starts) if N else np.zeros(0, dtype=bool)
+    reason[~inside0] = 1
+    steps_to_fail[~inside0] = 0
+    idx = np.flatnonzero(inside0)
+    x = starts[idx].copy()
+    if record:
+        states[0, idx] = x
+    v_bar = np.full(idx.size, float(v_init))
+    s, one_minus_s = float(smoothing), 1.0 - float(smoothing)
+    in_x = bounds_checker(system)
+    energy = energy_function(system)
+    ones_x, ones_u = np.ones(nx), np.ones(nu)
+    plant_steps = 0
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for k in range(1, int(n_steps) + 1):
+            if idx.size == 0:
+                break
+            tiny = np.abs(x) < TINY  # float32 nets slow ~100x on denormals
+            u = _actions(policy, np.where(tiny, 0.0, x) if tiny.any() else x,
+                         idx if rows_arg else None, nu)
+            if not np.isfinite(u @ ones_u).all():
+                bad_u = ~np.isfinite(u).all(axis=1)
+                reason[idx[bad_u]] = 3
+                steps_to_fail[idx[bad_u]] = k - 1
+                x_final[idx[bad_u]] = x[bad_u]
+                keep = ~bad_u
+                idx, x, v_bar, u = idx[keep], x[keep], v_bar[keep], u[keep]
+                if idx.size == 0:
+                    break
+            np.clip(u, system.u_low, system.u_high, out=u)
+            x = system.step(x, u)
+            plant_steps += idx.size
+            if record:
+                actions[k - 1, idx] = u
+            ok = in_x(x)
+            maybe_inf = ~np.isfinite(x @ ones_x)  # cheap filter; exact test on flagged rows only
+            if maybe_inf.any():
+                flagged = np.flatnonzero(maybe_inf)
+                nonfinite = flagged[~np.isfinite(x[flagged]).all(axis=1)]
+                ok[nonfinite] = False
+            else:
+                nonfinite = np.empty(0, dtype=np.int64)
+            if not ok.all():
+                failed = ~ok
+                reason[idx[failed]] = 1
+                reason[idx[nonfinite]] = 2
+                steps_to_fail[idx[failed]] = k
+                x_final[idx[failed]] = x[failed]
+                idx, x, v_bar = idx[ok], x[ok], v_bar[ok]
+            if record:
+                states[k, idx] = x
+            v_bar *= s
+            v_bar += one_minus_s * energy(x)
+
+    x_final[idx] = x
+    v_bar_out[idx] = v_bar
+    reason[idx[~(v_bar <= v_threshold)]] = 4
+    return Rollout(reason, steps_to_fail, v_bar_out, x_final, int(n_steps), plant_steps,
+                   states, actions)
+
+
+def bounds_checker(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
+    """A fast ``x in X`` test on finite values: per bounded column, angle columns exempt.
+
+    Same verdict as ``system.in_bounds`` for finite rows (NaN rows also fail; infinities are
+    caught separately by the caller).
+    """
+    low, high = system.state_bounds
+    cols = [
+        (j, low[j], high[j])
+        for j in range(system.state_dim)
+        if j not in system.angle_indices and (np.isfinite(low[j]) or np.isfinite(high[j]))
+    ]
+
+    def check(x: np.ndarray) -> np.ndarray:
+        ok = np.ones(x.shape[0], dtype=bool)
+        for j, lo, hi in cols:
+            col = x[:, j]
+            ok &= col >= lo
+            ok &= col <= hi
+        return ok
+
+    return check
+
+
+def energy_function(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
+    """``system.lyapunov`` for wrapped states, with the copies skipped where they are no-ops."""
+    err = list(system.error_indices)
+    ang = set(system.angle_indices) & set(err)
+    if any(system.x_eq[i] != 0.0 for i in ang):
+        return system.lyapunov  # angle errors need re-wrapping
+    full = err == list(range(system.state_dim))
+    x_eq = system.x_eq[err]
+    Q = system.Q
+    shift = bool(np.any(x_eq != 0.0))
+    diag = np.diag(Q).copy() if np.allclose(Q, np.diag(np.diag(Q))) else None
+
+    def energy(x: np.ndarray) -> np.ndarray:
+        e = x if full else x[:, err]
+        if shift:
+            e = e - x_eq
+        if diag is not None:
+            return (e * e) @ diag
+        return np.einsum("ij,ij->i", e @ Q, e)
+
+    return energy
+
+
+def wrap_starts(system: ControlSystem, x0: Sequence) -> np.ndarray:
+    """``x0`` as a float64 (N, nx) copy with the angle coordinates wrapped to [-pi, pi)."""
+    from ni4c_envs.system import wrap_angles
+
+    return wrap_angles(np.array(x0, dtype=np.float64, ndmin=2), system.angle_indices)
