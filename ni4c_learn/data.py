@@ -31,6 +31,7 @@ __all__ = [
     "collect",
     "sample_states",
     "near_eq_box",
+    "check_finite_answers",
 ]
 
 
@@ -161,8 +162,50 @@ def _wrap_diff(d: np.ndarray, angle_indices) -> np.ndarray:
     return d
 
 
-def _transition_derivatives(env, x: np.ndarray, u: np.ndarray, rng, obs_noise: float):
-    """Estimate f(x, u) from two held-input steps; returns (f_hat, ok mask, env steps used)."""
+def check_finite_answers(values: np.ndarray, x: np.ndarray, u: np.ndarray, query: str) -> None:
+    """Raise if a black-box answer is not a finite (B, nx) array.
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        The answers, one row per queried state, expected shape ``x.shape``.
+    x, u : numpy.ndarray
+        The queried states (B, nx) and inputs (B, nu).
+    query : str
+        What was asked (``"f(x, u)"``, ``"f(x, 0)"``, ...), named in the error.
+
+    Raises
+    ------
+    ValueError
+        Naming the query, the expected shape or the first bad sample (index, x, u, answer).
+    """
+    values = np.asarray(values)
+    if values.shape != x.shape:
+        raise ValueError(
+            f"black-box query {query} returned shape {values.shape}, expected {x.shape}"
+        )
+    nonfinite = ~np.isfinite(values).all(axis=1)
+    if nonfinite.any():
+        i = int(np.flatnonzero(nonfinite)[0])
+        raise ValueError(
+            f"the plant returned a non-finite answer to {query} for {int(nonfinite.sum())} of "
+            f"{len(x)} samples; first at sample {i}: x={x[i].tolist()}, u={u[i].tolist()}, "
+            f"answer={values[i].tolist()}. Check the plant's vector field on the sampling region"
+        )
+
+
+# `ControlEnv.step` replaces a non-finite state by +-1e300 before reporting it
+_NONFINITE_SENTINEL = 1e300
+
+
+def _transition_derivatives(
+    env, x: np.ndarray, u: np.ndarray, rng, obs_noise: float, query: str = "f(x, u)"
+):
+    """Estimate f(x, u) from two held-input steps; returns (f_hat, ok mask, env steps used).
+
+    A step whose next state is non-finite (the plant answered NaN/inf) raises ValueError;
+    a step that merely leaves X drops the sample.
+    """
     from ni4c_envs.env import ControlVectorEnv
 
     system = env.unwrapped.system
@@ -171,11 +214,20 @@ def _transition_derivatives(env, x: np.ndarray, u: np.ndarray, rng, obs_noise: f
     _, info = venv.reset(seed=int(rng.integers(2**31)), options={"state": x})
     x0 = info["state"]
     states, ok = [x0], np.ones(n, dtype=bool)
+    nonfinite = np.zeros(n, dtype=bool)
     for _ in range(2):
         _, _, term, trunc, info = venv.step(u)
+        s = info["state"].copy()
+        # only a live sample's step is the plant's answer (a done one is reset next step)
+        nonfinite |= ok & ~(np.isfinite(s) & (np.abs(s) < _NONFINITE_SENTINEL)).all(axis=1)
         ok &= ~(term | trunc)
-        states.append(info["state"].copy())
+        states.append(s)
+        if nonfinite.any():
+            break
     venv.close()
+    if nonfinite.any():
+        answers = np.where(nonfinite[:, None], np.nan, 0.0) * np.ones_like(x)
+        check_finite_answers(answers, x, u, f"{query} (transition estimate: next state)")
     box = system.region("train")
     noise_scale = obs_noise * 0.5 * (box[1] - box[0])
     x1, x2 = (s + noise_scale * rng.standard_normal(s.shape) for s in states[1:])
@@ -183,7 +235,7 @@ def _transition_derivatives(env, x: np.ndarray, u: np.ndarray, rng, obs_noise: f
     d1 = _wrap_diff(x1 - x0, ai)
     d2 = _wrap_diff(x2 - x0, ai)
     f_hat = (4.0 * d1 - d2) / (2.0 * system.dt)
-    ok &= np.isfinite(f_hat).all(axis=1)
+    check_finite_answers(f_hat, x, u, f"{query} (transition estimate)")
     return f_hat, ok, 2 * n
 
 
@@ -253,13 +305,17 @@ def collect(
     }
     if source == "derivatives":
         q0 = base.query_count
-        fu = base.f(x, u)
-        f0 = ZeroInputQuery(env).f0(x)
+        fu = np.asarray(base.f(x, u), dtype=np.float64)
+        check_finite_answers(fu, x, u, "f(x, u) (env.unwrapped.f)")
+        f0 = np.asarray(ZeroInputQuery(env).f0(x), dtype=np.float64)
+        check_finite_answers(f0, x, np.zeros_like(u), "f(x, 0) (ZeroInputQuery.f0)")
         info["queries"] = int(base.query_count - q0)
         info["env_steps"] = 0
     elif source == "transitions":
         fu, ok_u, steps_u = _transition_derivatives(env, x, u, rng, obs_noise)
-        f0, ok_0, steps_0 = _transition_derivatives(env, x, np.zeros_like(u), rng, obs_noise)
+        f0, ok_0, steps_0 = _transition_derivatives(
+            env, x, np.zeros_like(u), rng, obs_noise, "f(x, 0)"
+        )
         ok = ok_u & ok_0
         x, u, fu, f0 = x[ok], u[ok], fu[ok], f0[ok]
         info.update(
