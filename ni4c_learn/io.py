@@ -1,7 +1,9 @@
 """Atomic file writes and JSON conversion shared by the learner, the baselines and the bench.
 
 Nothing a user made is lost to an interrupted write: every file is written to a temporary file in
-the same folder and moved into place with ``os.replace``.
+the same folder and moved into place with ``os.replace``. The file gets the mode ``open()`` would
+give a new file, ``0o666 & ~umask`` (``tempfile.mkstemp`` alone would leave it ``0o600``, unreadable
+by collaborators).
 """
 
 from __future__ import annotations
@@ -10,21 +12,78 @@ import json
 import math
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "to_jsonable"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "to_jsonable",
+    "current_umask",
+]
+
+
+_UMASK_LOCK = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows.
+
+    Linux reports it in ``/proc/self/status``; elsewhere it is read with ``os.umask`` under a
+    lock, setting the restrictive ``0o077`` for the instant in between (a file another thread
+    creates in that instant is at worst private, never world-writable).
+
+    Returns
+    -------
+    int
+        The umask, e.g. ``0o022``.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _UMASK_LOCK:
+        old = os.umask(0o077)
+        os.umask(old)
+    return old
+
+
+def _set_default_mode(fd: int, tmp: str) -> None:
+    """Give the temporary file the mode a new file from ``open()`` would have."""
+    mode = 0o666 & ~current_umask()
+    if hasattr(os, "fchmod"):
+        os.fchmod(fd, mode)
+    else:  # pragma: no cover - platforms without fchmod
+        os.chmod(tmp, mode)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder + os.replace)."""
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder + os.replace).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination; missing parent folders are created.
+    data : bytes
+        The whole content.
+
+    Notes
+    -----
+    The final file has mode ``0o666 & ~umask``, as a file created by ``open(path, "wb")``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
+            _set_default_mode(fh.fileno(), tmp)
             fh.write(data)
         os.replace(tmp, path)
     except BaseException:
