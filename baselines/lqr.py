@@ -44,46 +44,24 @@ import numpy as np
 
 from ni4c_envs.system import ControlSystem, as_batch
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
+from ni4c_learn.linearize import linearize  # the project's one linearisation (re-exported)
 
 __all__ = ["LQR", "linearize", "R_GRID", "SELECT_SEED_OFFSET"]
 
 R_GRID = tuple(10.0**k for k in range(-5, 3))  # 1e-5 ... 1e2
 SELECT_SEED_OFFSET = 10_007
 FORMAT_VERSION = 1
-
-
-def linearize(
-    f: Any, x_eq: np.ndarray, u_eq: np.ndarray, fd_step: float = 1e-5
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Central finite-difference Jacobians of ``f`` at ``(x_eq, u_eq)`` in one batched query.
-
-    Parameters
-    ----------
-    f : callable
-        Batched vector field ``f(x (B, nx), u (B, nu)) -> (B, nx)``.
-    x_eq, u_eq : numpy.ndarray
-        The linearisation point.
-    fd_step : float
-        Relative step; coordinate ``i`` uses ``fd_step * max(1, |z_i|)``.
-
-    Returns
-    -------
-    A : (nx, nx), B : (nx, nu), n_queries : int
-    """
-    x_eq = np.asarray(x_eq, dtype=np.float64)
-    u_eq = np.asarray(u_eq, dtype=np.float64)
-    nx, nu = x_eq.size, u_eq.size
-    z = np.concatenate([x_eq, u_eq])
-    h = fd_step * np.maximum(1.0, np.abs(z))
-    pts = np.repeat(z[None, :], 2 * (nx + nu), axis=0)
-    for i in range(nx + nu):
-        pts[2 * i, i] += h[i]
-        pts[2 * i + 1, i] -= h[i]
-    out = np.asarray(f(pts[:, :nx], pts[:, nx:]), dtype=np.float64)
-    if out.shape != (2 * (nx + nu), nx):
-        raise ValueError(f"f returned shape {out.shape}, expected {(2 * (nx + nu), nx)}")
-    jac = ((out[0::2] - out[1::2]) / (2.0 * h[:, None])).T  # (nx, nx + nu)
-    return jac[:, :nx].copy(), jac[:, nx:].copy(), pts.shape[0]
+# Constructor options and their defaults (see the class docstring).
+_OPTIONS: dict[str, Any] = {
+    "R": None,
+    "r_grid": None,
+    "n_select": 2000,
+    "horizon": 10.0,
+    "fd_step": 1e-5,
+    "feedforward": True,
+    "n_phase": 128,
+}
+_FIT_BUDGET = ("r_grid", "n_select", "horizon", "R")
 
 
 def _system(env: Any) -> ControlSystem:
@@ -103,6 +81,8 @@ class LQR:
         error indices) and black-box queries ``env.unwrapped.f`` are used.
     seed : int
         Offsets the seed of the sample that chooses R (``seed + SELECT_SEED_OFFSET``).
+    **options
+        Any of `option_names` (unknown names raise ValueError), namely:
     R : array_like, optional
         Input weight (``(nu, nu)``, its diagonal, or a scalar times I). None: chosen by ROA.
     r_grid : sequence of float, optional
@@ -129,9 +109,11 @@ class LQR:
     eigenvalues : numpy.ndarray
         Closed-loop eigenvalues of ``A_e - B_e K_e`` (the designed block).
     samples_used : int
-        Black-box queries of the linearisation.
+        Black-box queries of the linearisation (and of the feed-forward table).
     tuning_steps : int
         Closed-loop plant steps simulated while choosing R.
+    plant_samples : int
+        Every true-plant sample used: ``samples_used + tuning_steps``.
     learning_curves : dict
         ``{"select/r": [...], "select/roa": [...]}`` over the R grid (empty with a given R).
     fit_seconds : float
@@ -139,30 +121,26 @@ class LQR:
         Phase coordinate and ``(n_phase, nu)`` table of the tracking feed-forward (None if unused).
     """
 
-    def __init__(
-        self,
-        env: Any,
-        seed: int = 0,
-        R: Any = None,
-        r_grid: Any = None,
-        n_select: int = 2000,
-        horizon: float = 10.0,
-        fd_step: float = 1e-5,
-        feedforward: bool = True,
-        n_phase: int = 128,
-    ) -> None:
+    def __init__(self, env: Any, seed: int = 0, **options: Any) -> None:
+        unknown = sorted(set(options) - self.option_names())
+        if unknown:
+            raise ValueError(
+                f"unknown LQR option(s) {unknown}; expected some of {sorted(self.option_names())}"
+            )
+        opts = {**_OPTIONS, **options}
         self.env = env
         self.system = _system(env)
         self.seed = int(seed)
+        R, r_grid = opts["R"], opts["r_grid"]
         self._R_given = None if R is None else self._as_R(R)
         self.r_grid = tuple(R_GRID if r_grid is None else self._check_grid(r_grid))
-        self.n_select = self._check_n(n_select)
-        self.horizon = float(horizon)
-        self.fd_step = float(fd_step)
-        self.feedforward = bool(feedforward)
-        self.n_phase = int(n_phase)
+        self.n_select = self._check_n(opts["n_select"])
+        self.horizon = float(opts["horizon"])
+        self.fd_step = float(opts["fd_step"])
+        self.feedforward = bool(opts["feedforward"])
+        self.n_phase = int(opts["n_phase"])
         if self.n_phase < 4:
-            raise ValueError(f"n_phase must be >= 4, got {n_phase}")
+            raise ValueError(f"n_phase must be >= 4, got {opts['n_phase']}")
         self.ff_index: int | None = None  # exogenous phase coordinate of the feed-forward table
         self.ff_u: np.ndarray | None = None  # (n_phase, nu) on linspace(-pi, pi, endpoint=False)
         self.A: np.ndarray | None = None
@@ -174,6 +152,24 @@ class LQR:
         self.tuning_steps = 0
         self.learning_curves: dict[str, list[float]] = {}
         self.fit_seconds = 0.0
+
+    @classmethod
+    def option_names(cls) -> set[str]:
+        """The keyword options the constructor accepts (besides ``env`` and ``seed``).
+
+        Returns
+        -------
+        set of str
+            ``R``, ``r_grid``, ``n_select``, ``horizon``, ``fd_step``, ``feedforward``,
+            ``n_phase``.
+        """
+        return set(_OPTIONS)
+
+    @property
+    def plant_samples(self) -> int:
+        """Every true-plant sample used: the linearisation's queries (``samples_used``) plus the
+        closed-loop steps simulated while choosing R (``tuning_steps``)."""
+        return int(self.samples_used) + int(self.tuning_steps)
 
     # ------------------------------------------------------------------ validation helpers
     def _as_R(self, R: Any) -> np.ndarray:
@@ -260,19 +256,19 @@ class LQR:
         i0 = lo.astype(np.int64) % n
         return (1.0 - w) * self.ff_u[i0] + w * self.ff_u[(i0 + 1) % n]
 
-    def fit(
-        self,
-        r_grid: Any = None,
-        n_select: int | None = None,
-        horizon: float | None = None,
-        R: Any = None,
-    ) -> LQR:
+    def fit(self, *, log_dir: str | None = None, quiet: bool = False, **budget: Any) -> LQR:
         """Linearise, choose R (unless given) and compute the gain.
 
         Parameters
         ----------
-        r_grid, n_select, horizon, R : optional
-            Override the constructor's values.
+        log_dir : str, optional
+            TensorBoard folder: the R search is logged there (``select/roa`` and
+            ``select/log10_r`` per grid point, tagged under ``lqr``).
+        quiet : bool
+            Accepted for the common method interface; LQR prints nothing either way.
+        **budget
+            Any of ``r_grid``, ``n_select``, ``horizon``, ``R``: override the constructor's
+            values.
 
         Returns
         -------
@@ -280,6 +276,14 @@ class LQR:
             ``self``.
         """
         from ni4c_learn.roa import estimate_roa
+
+        unknown = sorted(set(budget) - set(_FIT_BUDGET))
+        if unknown:
+            raise ValueError(
+                f"unknown LQR.fit budget key(s) {unknown}; expected some of {sorted(_FIT_BUDGET)}"
+            )
+        r_grid, n_select = budget.get("r_grid"), budget.get("n_select")
+        horizon, R = budget.get("horizon"), budget.get("R")
 
         t0 = time.perf_counter()
         if r_grid is not None:
@@ -336,8 +340,21 @@ class LQR:
                 raise ValueError(f"control.lqr failed for every r in {self.r_grid}")
             _, self.R, self.K, self.eigenvalues = best
             self.learning_curves = {"select/r": rs, "select/roa": roas}
+            if log_dir is not None:
+                self._log_search(log_dir, rs, roas)
         self.fit_seconds = time.perf_counter() - t0
         return self
+
+    @staticmethod
+    def _log_search(log_dir: str, rs: list[float], roas: list[float]) -> None:
+        """Write the R search to TensorBoard (one step per grid point)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        with SummaryWriter(log_dir=str(Path(log_dir) / "lqr")) as writer:
+            for i, (r, roa) in enumerate(zip(rs, roas, strict=True)):
+                writer.add_scalar("select/log10_r", float(np.log10(r)), i)
+                if np.isfinite(roa):
+                    writer.add_scalar("select/roa", float(roa), i)
 
     # ------------------------------------------------------------------ policy
     def policy(self, x: Any) -> np.ndarray:
@@ -377,6 +394,7 @@ class LQR:
             "R_given": self._R_given is not None,
             "samples_used": int(self.samples_used),
             "tuning_steps": int(self.tuning_steps),
+            "plant_samples": int(self.plant_samples),
             "fit_seconds": float(self.fit_seconds),
             "learning_curves": {
                 k: [None if not np.isfinite(v) else float(v) for v in vals]
@@ -409,29 +427,40 @@ class LQR:
     def load(cls, path: str | os.PathLike, env: Any) -> LQR:
         """Rebuild a fitted LQR saved by `save` for ``env``.
 
+        Both files load without unpickling (``np.load(..., allow_pickle=False)``; object arrays
+        are refused).
+
         Raises
         ------
         ValueError
-            Missing or corrupt files, or dimensions that do not match ``env``.
+            Missing, corrupt or truncated files, non-numeric arrays, or dimensions that do not
+            match ``env``.
         """
         d = Path(path)
         try:
             meta = json.loads((d / "lqr.json").read_text())
             with np.load(d / "lqr.npz", allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError, KeyError) as exc:
-            raise ValueError(f"cannot read an LQR model from {d}: {exc}") from exc
-        if meta.get("method") != "lqr":
-            raise ValueError(f"{d} does not hold an LQR model (method={meta.get('method')!r})")
+                arrays = {k: np.asarray(z[k]) for k in z.files}
+        except Exception as exc:  # noqa: BLE001  (OSError, BadZipFile, zlib/format errors alike)
+            raise ValueError(
+                f"cannot read an LQR model from {d} (expected lqr.json and a pickle-free "
+                f"lqr.npz written by LQR.save): {type(exc).__name__}: {exc}"
+            ) from exc
+        if not isinstance(meta, dict) or meta.get("method") != "lqr":
+            got = meta.get("method") if isinstance(meta, dict) else type(meta).__name__
+            raise ValueError(f"{d} does not hold an LQR model (method={got!r})")
+        bad = sorted(k for k, a in arrays.items() if a.dtype.kind not in "fc")
+        if bad:
+            raise ValueError(f"{d / 'lqr.npz'}: arrays {bad} are not real/complex numbers")
         obj = cls(
             env,
             seed=meta.get("seed", 0),
             r_grid=meta.get("r_grid") or None,
-            n_select=meta.get("n_select", 2000),
-            horizon=meta.get("horizon", 10.0),
-            fd_step=meta.get("fd_step", 1e-5),
-            feedforward=meta.get("feedforward", True),
-            n_phase=meta.get("n_phase", 128),
+            n_select=meta.get("n_select", _OPTIONS["n_select"]),
+            horizon=meta.get("horizon", _OPTIONS["horizon"]),
+            fd_step=meta.get("fd_step", _OPTIONS["fd_step"]),
+            feedforward=meta.get("feedforward", _OPTIONS["feedforward"]),
+            n_phase=meta.get("n_phase", _OPTIONS["n_phase"]),
         )
         nx, nu = obj.system.state_dim, obj.system.action_dim
         need = {"A": (nx, nx), "B": (nx, nu), "K": (nu, nx), "R": (nu, nu)}
