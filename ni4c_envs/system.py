@@ -7,15 +7,37 @@ system description.
 
 from __future__ import annotations
 
+import numbers
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ControlSystem", "as_batch", "wrap_angles", "rk4_step"]
+__all__ = ["ControlSystem", "EquilibriumWarning", "as_batch", "wrap_angles", "rk4_step"]
 
 VectorField = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+# |f(x_eq, u_eq)| above this fraction of the largest |f| seen at construction warns
+EQUILIBRIUM_RTOL = 1e-6
+N_PROBE_RANDOM = 4  # random train-region states in the construction-time probe of f
+
+
+class EquilibriumWarning(UserWarning):
+    """``f(x_eq, u_eq)`` is not ~0: the state to stabilise is not an equilibrium."""
+
+
+def _positive_number(value: Any, name: str, unit: str = "") -> float:
+    """``value`` as a positive finite float; anything else (a string, None, an array) raises."""
+    is_number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
+        is_number = True
+    if not is_number or not (np.isfinite(value) and value > 0):
+        raise ValueError(
+            f"{name} must be a positive finite number{unit}, got {value!r} ({type(value).__name__})"
+        )
+    return float(value)
 
 
 def _as_array(value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -121,6 +143,25 @@ class ControlSystem:
         Labels for tables and plots.
     params : dict
         Physical constants, for documentation and tests only. Learners must not read them.
+
+    Raises
+    ------
+    ValueError
+        At construction, for any inconsistent description: besides the shapes and bounds of the
+        parameters, ``f`` is evaluated once on a small probe batch (``x_eq`` with ``u_eq``,
+        ``u_low`` and ``u_high``; the corners, centre and a few seeded random states of
+        ``train_region`` with those inputs) and must return a finite ``(B, nx)`` array;
+        ``train_region`` and ``roa_region`` must lie inside X (angle coordinates are exempt
+        from X, but clamping them to [-pi, pi] must not leave an empty interval).
+        The probe calls ``f`` directly: it is not a black-box query of any env.
+
+    Warns
+    -----
+    EquilibriumWarning
+        When ``|f(x_eq, u_eq)|`` over the error coordinates exceeds ``1e-6`` times the largest
+        ``|f|`` of the probe batch. Checked only when every coordinate is an error coordinate:
+        with exogenous coordinates (a reference phase) ``x_eq`` is a point of a trajectory, not
+        an equilibrium.
     """
 
     name: str
@@ -151,9 +192,7 @@ class ControlSystem:
         self.state_dim, self.action_dim = nx, nu
         if not callable(self.f):
             raise ValueError("f must be callable as f(x, u) -> dx/dt")
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a positive finite number, got {self.dt}")
-        self.dt = float(self.dt)
+        self.dt = _positive_number(self.dt, "dt", " of seconds")
         self.x_eq = _as_array(np.zeros(nx) if self.x_eq is None else self.x_eq, "x_eq", (nx,))
         self.u_eq = _as_array(np.zeros(nu) if self.u_eq is None else self.u_eq, "u_eq", (nu,))
         self.u_low = _as_array(self.u_low, "u_low", (nu,))
@@ -176,10 +215,19 @@ class ControlSystem:
         for name in ("state_bounds", "train_region", "roa_region"):
             box = getattr(self, name)
             for i in self.angle_indices:
-                box[0, i] = max(box[0, i], -np.pi)
-                box[1, i] = min(box[1, i], np.pi)
+                lo, hi = box[0, i], box[1, i]
+                box[0, i] = max(lo, -np.pi)
+                box[1, i] = min(hi, np.pi)
+                if box[0, i] > box[1, i]:
+                    raise ValueError(
+                        f"{name}[:, {i}] = [{lo}, {hi}] on angle coordinate {i} lies outside "
+                        f"[-pi, pi]: clamping it leaves an empty interval; give the angle "
+                        f"range within [-pi, pi]"
+                    )
             if name != "state_bounds" and not np.isfinite(box).all():
                 raise ValueError(f"{name} must be finite (it is sampled from)")
+        for name in ("train_region", "roa_region"):
+            self._check_inside_X(name)
 
         err = tuple(range(nx)) if self.error_indices is None else self.error_indices
         self.error_indices = tuple(int(i) for i in err)
@@ -187,9 +235,7 @@ class ControlSystem:
             raise ValueError(f"error_indices must be non-empty and lie in [0, {nx})")
         ne = len(self.error_indices)
         self.Q = self._check_pd(self.Q, "Q", ne)
-        if not (np.isfinite(self.alpha) and self.alpha > 0):
-            raise ValueError(f"alpha must be > 0, got {self.alpha}")
-        self.alpha = float(self.alpha)
+        self.alpha = _positive_number(self.alpha, "alpha", " (decay rate of V)")
         if self.R is None:
             ubar = 0.5 * (self.u_high - self.u_low)
             self.R = np.diag(1e-3 / ubar**2)
@@ -199,6 +245,84 @@ class ControlSystem:
         self.action_names = tuple(self.action_names or (f"u{i}" for i in range(nu)))
         if len(self.state_names) != nx or len(self.action_names) != nu:
             raise ValueError("state_names/action_names must have state_dim/action_dim entries")
+        self._probe_f()
+
+    def _check_inside_X(self, name: str) -> None:
+        """``name`` (a region) must lie inside ``state_bounds``; angle coordinates are exempt."""
+        box, (low, high) = getattr(self, name), self.state_bounds
+        for i in range(self.state_dim):
+            if i in self.angle_indices:
+                continue
+            if box[0, i] < low[i] or box[1, i] > high[i]:
+                raise ValueError(
+                    f"{name}[:, {i}] = [{box[0, i]}, {box[1, i]}] ({self._coord_name(i)})"
+                    f" must lie inside X = state_bounds[:, {i}] = [{low[i]}, {high[i]}]"
+                )
+
+    def _coord_name(self, i: int) -> str:
+        """The name of state coordinate ``i`` if one was given, else ``"x<i>"``."""
+        names = self.state_names
+        return str(names[i]) if names is not None and len(names) > i else f"x{i}"
+
+    def _probe_f(self) -> None:
+        """Evaluate ``f`` once on a small batch: shape ``(B, nx)``, finite; warn off-equilibrium.
+
+        The batch: ``x_eq`` with ``u_eq``, ``u_low`` and ``u_high``; the low and high corners, the
+        centre and `N_PROBE_RANDOM` seeded random states of ``train_region``, with those inputs
+        in turn. ``f`` is called directly (not through an env): no black-box query is counted.
+        """
+        nx = self.state_dim
+        lo, hi = self.train_region
+        rng = np.random.default_rng(0)
+        train = np.vstack([lo, hi, 0.5 * (lo + hi), rng.uniform(lo, hi, size=(N_PROBE_RANDOM, nx))])
+        x = np.vstack([np.repeat(self.x_eq[None, :], 3, axis=0), train])
+        us = np.stack([self.u_eq, self.u_low, self.u_high])
+        u = us[np.arange(len(x)) % 3]
+        where = (
+            ["x_eq"] * 3
+            + ["train_region low corner", "train_region high corner", "train_region centre"]
+            + ["train_region sample"] * N_PROBE_RANDOM
+        )
+        try:
+            out = self.f(x.copy(), u.copy())
+        except Exception as exc:
+            raise ValueError(
+                f"{self.name}: f(x, u) raised {type(exc).__name__} on the construction-time "
+                f"probe batch x of shape {x.shape}, u of shape {u.shape}: {exc}"
+            ) from exc
+        try:
+            out = np.asarray(out, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{self.name}: f(x, u) must return a float array of shape (B, nx) = "
+                f"({len(x)}, {nx}), got {type(out).__name__} ({exc})"
+            ) from exc
+        if out.shape != (len(x), nx):
+            raise ValueError(
+                f"{self.name}: f(x, u) must return shape (B, nx) = ({len(x)}, {nx}) for x of "
+                f"shape {x.shape} and u of shape {u.shape}, got {out.shape}"
+            )
+        bad = ~np.isfinite(out).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{self.name}: f(x, u) returned a non-finite value at x={x[i].tolist()} "
+                f"({where[i]}), u={u[i].tolist()}: {out[i].tolist()}; f must be finite on "
+                f"train_region x [u_low, u_high]"
+            )
+        if len(self.error_indices) == nx:  # no exogenous coordinates: x_eq is an equilibrium
+            err = list(self.error_indices)
+            at_eq = float(np.linalg.norm(out[0, err]))
+            scale = float(np.linalg.norm(out[:, err], axis=1).max())
+            if at_eq > EQUILIBRIUM_RTOL * scale:
+                warnings.warn(
+                    f"{self.name}: |f(x_eq, u_eq)| = {at_eq:.3g} is not ~0 (the largest |f| of "
+                    f"the construction-time probe is {scale:.3g}): x_eq={self.x_eq.tolist()}, "
+                    f"u_eq={self.u_eq.tolist()} is not an equilibrium; f(x_eq, u_eq) = "
+                    f"{out[0].tolist()}",
+                    EquilibriumWarning,
+                    stacklevel=4,
+                )
 
     @staticmethod
     def _check_pd(value: Any, name: str, dim: int) -> np.ndarray:

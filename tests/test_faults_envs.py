@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -77,3 +78,157 @@ def test_collect_on_a_clean_plant_is_unchanged():
     assert len(ds) == 50 and np.isfinite(ds.fu).all() and ds.meta["queries"] == 100
     ds = collect(env, 50, seed=0, source="transitions")
     assert len(ds) == 50 and np.isfinite(ds.fu).all()
+
+
+# ------------------------------------------------------------ 2. ControlSystem validates early
+def _integrator(x, u):
+    return np.stack([x[:, 1], u[:, 0]], axis=1)
+
+
+@pytest.mark.parametrize(
+    ("f", "match"),
+    [
+        (
+            lambda x, u: np.concatenate([x, u], axis=1),
+            r"shape \(B, nx\) = \(10, 2\).*got \(10, 3\)",
+        ),
+        (lambda x, u: x[:, 1] + u[:, 0], r"shape \(B, nx\) = \(10, 2\).*got \(10,\)"),
+        (lambda x, u: _integrator(x, u)[:1], r"shape \(B, nx\) = \(10, 2\).*got \(1, 2\)"),
+        (lambda x, u: np.full_like(x, np.nan), "non-finite value at x=.*x_eq"),
+        (lambda x, u: 1.0 / (x - x), "non-finite"),
+        (lambda x, u: x[:, 5], "raised IndexError on the construction-time probe"),
+    ],
+    ids=["too-wide", "flat", "one-row", "nan", "div0", "raises"],
+)
+def test_bad_vector_field_fails_at_construction(f, match):
+    with np.errstate(all="ignore"), pytest.raises(ValueError, match=match):
+        _system(f)
+
+
+def test_flat_output_of_a_one_state_plant_is_not_broadcast():
+    kwargs = dict(
+        name="scalar",
+        state_dim=1,
+        action_dim=1,
+        dt=0.01,
+        state_bounds=[[-2.0], [2.0]],
+        train_region=[[-1.0], [1.0]],
+        Q=[1.0],
+        alpha=0.5,
+        u_low=[-1.0],
+        u_high=[1.0],
+    )
+    ControlSystem(f=lambda x, u: -x + u, **kwargs)  # (B, 1): fine
+    with pytest.raises(ValueError, match=r"\(B, nx\) = \(10, 1\).*got \(10,\)"):
+        ControlSystem(f=lambda x, u: -x[:, 0] + u[:, 0], **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        ({"train_region": [[-1.0, -1.0], [1.0, 6.0]]}, r"train_region\[:, 1\] = \[-1.0, 6.0\]"),
+        ({"train_region": [[-7.0, -1.0], [1.0, 1.0]]}, r"train_region\[:, 0\].*\[-5.0, 5.0\]"),
+        ({"roa_region": [[-6.0, -6.0], [6.0, 6.0]]}, r"roa_region\[:, 0\].*inside X"),
+    ],
+)
+def test_regions_outside_X_are_rejected(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        _system(_integrator, **overrides)
+
+
+def _pendulum(x, u):
+    return np.stack([x[:, 1], 9.81 * np.sin(x[:, 0]) + u[:, 0]], axis=1)
+
+
+@pytest.mark.parametrize("region", ["train_region", "roa_region", "state_bounds"])
+@pytest.mark.parametrize("interval", [(3.5, 4.0), (-5.0, -3.2)])
+def test_an_angle_range_emptied_by_clamping_names_the_coordinate(region, interval):
+    box = {
+        "state_bounds": [[-np.pi, -8.0], [np.pi, 8.0]],
+        "train_region": [[-1.0, -1.0], [1.0, 1.0]],
+        "roa_region": [[-2.0, -2.0], [2.0, 2.0]],
+    }
+    w = 8.0 if region == "state_bounds" else 1.0
+    box[region] = [[interval[0], -w], [interval[1], w]]
+    with pytest.raises(ValueError, match=rf"{region}\[:, 0\].*angle coordinate 0.*\[-pi, pi\]"):
+        _system(_pendulum, angle_indices=(0,), **box)
+    # an angle range wider than the circle is clamped, not rejected
+    box[region] = [[-4.0, -w], [4.0, w]]
+    sysm = _system(_pendulum, angle_indices=(0,), **box)
+    assert sysm.region({"train_region": "train", "roa_region": "roa"}.get(region, "X"))[
+        1, 0
+    ] == pytest.approx(np.pi)
+
+
+@pytest.mark.parametrize("dt", ["0.01", None, [0.01], True, np.nan, -0.01])
+def test_dt_must_be_a_number(dt):
+    with pytest.raises(ValueError, match="dt must be a positive finite number of seconds"):
+        _system(_integrator, dt=dt)
+
+
+def test_numeric_dt_types_are_accepted():
+    for dt in (0.05, np.float32(0.05), np.float64(0.05), np.array(0.05), 1):
+        assert isinstance(_system(_integrator, dt=dt).dt, float)
+
+
+def test_x_eq_that_is_not_an_equilibrium_warns():
+    from ni4c_envs.system import EquilibriumWarning
+
+    with pytest.warns(EquilibriumWarning, match=r"\|f\(x_eq, u_eq\)\| = 0.5"):
+        _system(_integrator, x_eq=[0.0, 0.5])
+    with pytest.warns(EquilibriumWarning, match="not an equilibrium"):
+        _system(lambda x, u: _integrator(x, u) + [0.0, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _system(_integrator, x_eq=[0.5, 0.0])  # any position at rest is an equilibrium
+        _system(lambda x, u: _integrator(x, u - 0.3), u_eq=[0.3])
+
+
+def test_construction_probe_calls_f_once_and_counts_no_query():
+    calls = []
+
+    def f(x, u):
+        calls.append(x.shape)
+        return _integrator(x, u)
+
+    env = ControlEnv(_system(f))
+    assert calls == [(10, 2)] and env.query_count == 0
+    env.f(np.zeros((3, 2)), np.zeros((3, 1)))
+    assert env.query_count == 3
+
+
+def _readme_pendulum(x, u):
+    theta, omega = x[:, 0], x[:, 1]
+    return np.stack([omega, 9.81 * np.sin(theta) - 0.1 * omega + u[:, 0]], axis=1)
+
+
+def test_shipped_plants_and_the_readme_plant_construct_without_warnings():
+    import gymnasium as gym
+
+    import ni4c_envs
+
+    cases = [("NLinkPendulum-v0", {"n": n}) for n in (1, 2, 3)]
+    cases += [(i, {}) for i in ni4c_envs.ENV_IDS if i != "NLinkPendulum-v0"]
+    cases += [("VehiclePath-v0", {"curvature": 0.2})]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for env_id, kwargs in cases:
+            gym.make(env_id, **kwargs)
+            gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **kwargs)
+        ControlSystem(
+            name="my-pendulum",
+            state_dim=2,
+            action_dim=1,
+            dt=0.01,
+            f=_readme_pendulum,
+            u_low=[-5.0],
+            u_high=[5.0],
+            state_bounds=[[-np.pi, -8.0], [np.pi, 8.0]],
+            angle_indices=(0,),
+            train_region=[[-1.0, -2.0], [1.0, 2.0]],
+            roa_region=[[-2.0, -4.0], [2.0, 4.0]],
+            Q=np.diag([1.0, 0.1]),
+            alpha=0.5,
+            state_names=("theta", "omega"),
+            action_names=("torque",),
+        )
