@@ -13,10 +13,13 @@ Three levels:
 ``"tiny"``
     For the test suite only (hidden ``--budget tiny``): seconds per cell, the numbers mean nothing.
 
-A budget is ``{"init": {...}, "fit": {...}}``: the bench calls
-``get_method(name)(env, seed=seed, **init).fit(**fit)``. Keys a method's signature does not accept
-are dropped (and recorded in the cell's JSON), so a user's method registered under a new name simply
-gets an empty budget. Methods unknown here get ``{"init": {}, "fit": {}}``.
+A budget is ``{"init": {...}, "fit": {...}}``: the bench calls the method through
+`baselines.registry.Method`, ``get_method(name)(env, seed=seed, **init).fit(log_dir=...,
+quiet=..., **fit)``. ``init`` keys are constructor options, checked against the method's
+``option_names()`` before anything runs (a usage error otherwise); ``fit`` keys are passed as they
+are (a method that does not take one fails its cell with the ``TypeError``). Methods unknown here
+(a user's method registered under a new name) get ``{"init": {}, "fit": {}}``. Both parts are in
+every cell's key, so changing a budget here invalidates the cells run with the old one.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-__all__ = ["LEVELS", "get_budget", "eval_budget", "tensorboard_arg", "quiet_args", "cost_hint"]
+__all__ = ["LEVELS", "get_budget", "eval_budget", "cost_hint"]
 
 LEVELS = ("paper", "quick", "tiny")
 
@@ -109,24 +112,6 @@ def eval_budget(level: str = "paper") -> dict[str, Any]:
     """ROA evaluation settings at ``level``: ``n``, ``grid``, ``horizon``, ``response_seconds``."""
     _check_level(level)
     return dict(_EVAL[level])
-
-
-# Where a built-in method takes its TensorBoard folder and how to silence its progress bars when
-# several workers share a terminal: (part, keyword) with part "init" or "fit". Methods not listed
-# are inspected: a constructor or fit parameter named tensorboard_log / log_dir / ... gets the
-# folder, and progress / progress_bar / verbose silence it.
-_TENSORBOARD_ARG = {"ni4c": ("fit", "tensorboard"), "ppo": ("init", "tensorboard_log")}
-_QUIET_ARGS: dict[str, dict[str, dict[str, Any]]] = {"ni4c": {"fit": {"progress": False}}}
-
-
-def tensorboard_arg(method: str) -> tuple[str, str] | None:
-    """``(part, keyword)`` through which ``method`` takes a TensorBoard folder, if known."""
-    return _TENSORBOARD_ARG.get(method.lower())
-
-
-def quiet_args(method: str) -> dict[str, dict[str, Any]]:
-    """Keyword arguments (by part) that silence ``method``'s own progress output, if known."""
-    return copy.deepcopy(_QUIET_ARGS.get(method.lower(), {}))
 
 
 # Rough relative cost of a cell, only to start the longest cells first (shorter makespan).

@@ -1,4 +1,4 @@
-"""Figures of `ni4c-bench` (matplotlib, Agg, PNG), drawn from the cell files of one env.
+"""Figures of `ni4c-bench` (matplotlib, Agg, PNG), drawn from the cell records of one table.
 
 - ``roa_maps.png``: the ROA of every method side by side on the paper's 2-D slice (the other
   coordinates at x_eq), training region outlined.
@@ -16,7 +16,6 @@ this module changes no global matplotlib state.
 from __future__ import annotations
 
 import io
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,30 +44,28 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def _load(task: dict[str, Any]) -> tuple[dict[str, Any] | None, dict[str, np.ndarray] | None]:
+def _arrays(env_dir: Path, rec: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    """The arrays of a finished cell record (``env_dir/cells/<rec["arrays"]>``), or None."""
+    if rec.get("status") != "ok" or not rec.get("arrays"):
+        return None
     try:
-        rec = json.loads(Path(task["cell_json"]).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None, None
-    if rec.get("status") != "ok":
-        return rec, None
-    try:
-        with np.load(task["cell_npz"]) as data:
-            arrays = {k: data[k] for k in data.files}
+        with np.load(Path(env_dir) / "cells" / str(rec["arrays"])) as data:
+            return {k: data[k] for k in data.files}
     except (OSError, ValueError):
-        return rec, None
-    return rec, arrays
+        return None
 
 
-def _representatives(tasks: Sequence[dict[str, Any]]) -> dict[str, tuple[dict, dict, int]]:
+def _representatives(env_dir: Path, recs: Sequence[dict[str, Any]]
+                     ) -> dict[str, tuple[dict, dict, int]]:
     """First finished seed of every method: ``{method: (record, arrays, seed)}``."""
     out: dict[str, tuple[dict, dict, int]] = {}
-    for task in tasks:
-        if task["method"] in out:
+    for rec in recs:
+        method = str(rec.get("method"))
+        if method in out:
             continue
-        rec, arrays = _load(task)
-        if rec is not None and arrays is not None:
-            out[task["method"]] = (rec, arrays, task["seed"])
+        arrays = _arrays(env_dir, rec)
+        if arrays is not None:
+            out[method] = (rec, arrays, int(rec.get("seed") or 0))
     return out
 
 
@@ -283,26 +280,26 @@ def plot_learning_curves(curves: dict[str, list[tuple[int, dict[str, list[float]
 
 
 def make_figures(
-    env_dir: Path, spec: dict[str, Any], tasks: Sequence[dict[str, Any]]
+    env_dir: Path, spec: dict[str, Any], recs: Sequence[dict[str, Any]]
 ) -> list[Path]:
-    """Draw every figure of one env from its cell files; returns the PNGs written."""
+    """Draw every figure of one env from its cell records (those of the table, arrays read from
+    ``env_dir/cells``); returns the PNGs written."""
     env_dir = Path(env_dir)
     system = spec["system"]
-    sl = tasks[0]["eval"].get("slice") if tasks else None
+    sl = next(((r.get("eval") or {}).get("slice") for r in recs if r.get("eval")), None)
     sl = None if sl is None else (int(sl[0]), int(sl[1]))
     kw = ", ".join(f"{k}={v!r}" for k, v in sorted(spec["kwargs"].items()))
     title = spec["id"] + (f" ({kw})" if kw else "")
-    reps = _representatives(tasks)
+    reps = _representatives(env_dir, recs)
     written: list[Path | None] = []
     if sl is not None:
         written.append(plot_roa_maps(reps, system, sl, title, env_dir / "roa_maps.png"))
         written.append(plot_phase_portrait(reps, system, sl, title, env_dir / "phase_portrait.png"))
     written.append(plot_responses(reps, system, sl, title, env_dir / "responses.png"))
     curves: dict[str, list[tuple[int, dict[str, list[float]]]]] = {}
-    for task in tasks:
-        rec, _ = _load(task)
-        if rec is not None and rec.get("status") == "ok":
-            curves.setdefault(task["method"], []).append(
-                (task["seed"], rec.get("learning_curves") or {}))
+    for rec in recs:
+        if rec.get("status") == "ok":
+            curves.setdefault(str(rec.get("method")), []).append(
+                (int(rec.get("seed") or 0), rec.get("learning_curves") or {}))
     written.append(plot_learning_curves(curves, title, env_dir / "learning_curves.png"))
     return [p for p in written if p is not None]

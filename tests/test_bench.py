@@ -59,14 +59,22 @@ if ENV_ID not in gym.registry:
 
 # ----------------------------------------------------------------------------------- the fakes
 class _FakeBase:
+    """Follows `baselines.registry.Method`."""
+
     gain = np.zeros((1, 2))
 
     def __init__(self, env, seed=0, scale=1.0):
         self.env, self.seed, self.scale = env, seed, float(scale)
         self.samples_used, self.learning_curves, self.fit_seconds = 0, {}, 0.0
+        self.plant_samples = 0
 
-    def fit(self, steps=3):
+    @classmethod
+    def option_names(cls):
+        return {"scale"}
+
+    def fit(self, *, log_dir=None, quiet=False, steps=3):
         self.samples_used = 10 * int(steps) + self.seed
+        self.plant_samples = self.samples_used + 5
         self.learning_curves = {"train/loss": [1.0 / (k + 1) for k in range(int(steps))]}
         self.fit_seconds = 0.01
         return self
@@ -95,12 +103,12 @@ class GainMethod(_FakeBase):
 
 
 class FailMethod(_FakeBase):
-    def fit(self, steps=3):
+    def fit(self, *, log_dir=None, quiet=False, steps=3):
         raise RuntimeError("deliberate failure in fit")
 
 
 class CrashMethod(_FakeBase):
-    def fit(self, steps=3):
+    def fit(self, *, log_dir=None, quiet=False, steps=3):
         os._exit(3)  # kills the worker process: no exception, no JSON
 
 
@@ -170,8 +178,8 @@ def test_fake_methods_tables_failures_and_resume(tmp_path, capsys):
     assert (env_dir / "cells" / "bfail_seed0.json").stat().st_mtime_ns > failed - 10**9
     assert (env_dir / "table.md").stat().st_mtime_ns >= table_before
 
-    # changed evaluation settings invalidate the finished cells
-    _run(tmp_path, "--n-eval", "50", methods="bgain", jobs="1")
+    # changed evaluation settings invalidate the finished cells (replacing them needs --rerun)
+    _run(tmp_path, "--n-eval", "50", "--rerun", methods="bgain", jobs="1")
     after2 = json.loads((env_dir / "cells" / "bgain_seed0.json").read_text())
     assert after2["roa"]["n"] == 50
 
