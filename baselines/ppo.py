@@ -34,7 +34,6 @@ entry holds cloudpickled objects that run code when loaded) are refused unless
 from __future__ import annotations
 
 import inspect
-import io
 import json
 import os
 import time
@@ -48,8 +47,8 @@ from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEp
 from stable_baselines3.common.utils import LinearSchedule
 
 from baselines.callbacks import ROACheckpoint, RolloutCurves
+from baselines.ppo_files import FORMAT_VERSION, read_ppo, write_ppo  # noqa: F401  (re-exported)
 from ni4c_envs.system import ControlSystem, as_batch
-from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "PPO",
@@ -61,10 +60,6 @@ __all__ = [
     "ppo_search_records",
 ]
 
-FORMAT_VERSION = 2  # 1: SB3 zip (pickled); 2: JSON + tensor state dicts
-META_FILE, WEIGHTS_FILE, OPTIMIZER_FILE, SB3_ZIP = (
-    "ppo.json", "ppo.pt", "ppo_optimizer.pt", "ppo.zip",
-)
 PAPER_EPISODES = 3000
 PAPER_EPISODE_STEPS = 200
 PAPER_TIMESTEPS = PAPER_EPISODES * PAPER_EPISODE_STEPS
@@ -216,56 +211,6 @@ def _activation(name: str) -> Any:
     return acts[name]
 
 
-def _box_to_json(space: Any) -> dict[str, Any]:
-    """A Box as JSON (infinite bounds as null: -inf for ``low``, +inf for ``high``)."""
-    if not isinstance(space, gym.spaces.Box):
-        raise ValueError(f"PPO files store Box spaces only, got {space}")
-    return {
-        "type": "Box",
-        "shape": list(space.shape),
-        "dtype": str(space.dtype),
-        "low": [None if not np.isfinite(v) else float(v) for v in space.low.reshape(-1)],
-        "high": [None if not np.isfinite(v) else float(v) for v in space.high.reshape(-1)],
-    }
-
-
-def _check_box(saved: Any, space: Any, what: str, where: Path) -> None:
-    """Raise ValueError unless the stored Box description equals ``space``."""
-    if not isinstance(saved, dict) or saved.get("type") != "Box":
-        raise ValueError(f"{where}: {what} space missing or not a Box description")
-    want = _box_to_json(space)
-    if saved != want:
-        diff = sorted(k for k in want if saved.get(k) != want[k])
-        raise ValueError(
-            f"{where}: the model's {what} space differs from the env's in {diff} "
-            f"(model {saved.get('shape')} {saved.get('dtype')}, "
-            f"env {want['shape']} {want['dtype']})"
-        )
-
-
-def _load_tensor_file(path: Path, what: str) -> dict:
-    """``torch.load(path, weights_only=True)`` with every failure as a ValueError."""
-    import torch
-
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError as exc:
-        raise ValueError(f"{path}: {what} file missing") from exc
-    except Exception as exc:  # noqa: BLE001  (zip, unpickling and torch errors alike)
-        raise ValueError(
-            f"{path}: corrupt or unreadable {what} (expected tensors loadable with "
-            f"torch.load(weights_only=True)): {exc}"
-        ) from exc
-
-
-def _plain(value: Any) -> bool:
-    """Whether ``value`` survives a JSON round trip unchanged."""
-    try:
-        return json.loads(json.dumps(value)) == value
-    except (TypeError, ValueError):
-        return False
-
-
 class PPO:
     """Proximal policy optimisation (stable-baselines3) with the paper's budget and networks.
 
@@ -407,7 +352,7 @@ class PPO:
         ones = np.ones(self.system.action_dim, dtype=np.float32)
         return RescaleAction(env, min_action=-ones, max_action=ones)
 
-    def _build(self, tensorboard_log: str | None = None) -> Any:
+    def _build(self, tensorboard_log: str | None = None, verbose: int = 0) -> Any:
         from stable_baselines3 import PPO as SB3PPO
 
         hp = dict(self.hyperparameters)
@@ -430,7 +375,7 @@ class PPO:
             device="cpu",
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
-            verbose=self.verbose,
+            verbose=verbose,
             **hp,
         )
 
@@ -487,7 +432,7 @@ class PPO:
             torch.set_num_threads(int(self.torch_threads))
         try:
             if self.model is None:
-                self.model = self._build(self.tensorboard_log)
+                self.model = self._build(self.tensorboard_log, verbose)
             else:
                 if self.model.get_env() is None:
                     self.model.set_env(self._train_env())
@@ -550,91 +495,11 @@ class PPO:
     __call__ = policy
 
     # ------------------------------------------------------------------ persistence
-    def _meta(self) -> dict[str, Any]:
-        bad = sorted(k for k, v in self.hyperparameters.items() if not _plain(v))
-        if bad:
-            raise ValueError(f"hyper-parameters {bad} are not plain JSON values; cannot save them")
-        return {
-            "method": "ppo",
-            "format_version": FORMAT_VERSION,
-            "env_id": self.env_id,
-            "env_kwargs": self.env_kwargs,
-            "system": self.system.name,
-            "state_dim": self.system.state_dim,
-            "action_dim": self.system.action_dim,
-            "observation_space": _box_to_json(self.model.observation_space),
-            "action_space": _box_to_json(self.model.action_space),
-            "seed": self.seed,
-            "total_timesteps": self.total_timesteps,
-            "max_episodes": self.max_episodes,
-            "verbose": self.verbose,
-            "torch_threads": self.torch_threads,
-            "hyperparameters": self.hyperparameters,
-            "num_timesteps": int(self.model.num_timesteps),
-            "n_updates": int(getattr(self.model, "_n_updates", 0)),
-            "samples_used": int(self.samples_used),
-            "plant_samples": int(self.plant_samples),
-            "queries_used": int(self.queries_used),
-            "episodes": int(self.episodes),
-            "select_every": self.select_every,
-            "n_select": self.n_select,
-            "select_horizon": self.select_horizon,
-            "tuning_steps": int(self.tuning_steps),
-            "selected_timesteps": self.selected_timesteps,
-            "fit_seconds": float(self.fit_seconds),
-            "learning_curves": self.learning_curves,
-        }
-
     def save(self, path: str | os.PathLike) -> None:
         """Write ``path/ppo.pt`` (policy state dict), ``path/ppo_optimizer.pt`` (optimizer state)
         and ``path/ppo.json`` (settings, spaces, counts, curves), each atomically; nothing in them
-        needs unpickling to load."""
-        import torch
-
-        if self.model is None:
-            raise RuntimeError("call fit() before save()")
-        meta = self._meta()
-        d = Path(path)
-        d.mkdir(parents=True, exist_ok=True)
-        for name, state in (
-            (WEIGHTS_FILE, self.model.policy.state_dict()),
-            (OPTIMIZER_FILE, self.model.policy.optimizer.state_dict()),
-        ):
-            buf = io.BytesIO()
-            torch.save(state, buf)
-            atomic_write_bytes(d / name, buf.getvalue())
-        atomic_write_json(d / META_FILE, meta, sort_keys=False)
-
-    @classmethod
-    def _from_meta(cls, meta: dict[str, Any], env: Any, where: Path) -> PPO:
-        hp = meta.get("hyperparameters") or {}
-        if not isinstance(hp, dict):
-            raise ValueError(f"{where}: hyperparameters must be a JSON object")
-        opts = {k: meta[k] for k in _OPTIONS if k in meta and k not in ("env_kwargs",)}
-        if isinstance(env, str) and meta.get("env_kwargs"):
-            opts["env_kwargs"] = meta["env_kwargs"]
-        try:
-            obj = cls(env, seed=meta.get("seed", 0), **opts, **hp)
-        except TypeError as exc:
-            raise ValueError(f"{where}: bad settings ({exc})") from exc
-        dims = (meta.get("state_dim"), meta.get("action_dim"))
-        if (obj.system.state_dim, obj.system.action_dim) != dims:
-            raise ValueError(
-                f"{where}: model is for state/action dims {dims[0]}/{dims[1]}, env has "
-                f"{obj.system.state_dim}/{obj.system.action_dim}"
-            )
-        return obj
-
-    def _restore_counts(self, meta: dict[str, Any]) -> None:
-        self.samples_used = int(meta.get("samples_used", 0))
-        self.queries_used = int(meta.get("queries_used", 0))
-        self.episodes = int(meta.get("episodes", 0))
-        self.tuning_steps = int(meta.get("tuning_steps", 0))
-        sel = meta.get("selected_timesteps")
-        self.selected_timesteps = None if sel is None else int(sel)
-        self.fit_seconds = float(meta.get("fit_seconds", 0.0))
-        curves = meta.get("learning_curves") or {}
-        self.learning_curves = {str(k): list(v) for k, v in curves.items()}
+        needs unpickling to load (`baselines.ppo_files`)."""
+        write_ppo(self, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: Any, *, trust_pickle: bool = False) -> PPO:
@@ -651,7 +516,7 @@ class PPO:
         trust_pickle : bool
             Also load folders of format 1 (SB3's zip, ``ppo.zip``), whose ``data`` entry holds
             cloudpickled objects: unpickling runs whatever code the file names, so pass True only
-            for files from a source you trust (then re-save them in the safe format).
+            for files from a source you trust (then save them again in the safe format).
 
         Raises
         ------
@@ -659,74 +524,4 @@ class PPO:
             Missing, corrupt or truncated files, a format-1 folder without ``trust_pickle=True``,
             or spaces/weights that do not match ``env``.
         """
-        d = Path(path)
-        meta_path = d / META_FILE
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"cannot read PPO metadata {meta_path}: {exc}") from exc
-        if not isinstance(meta, dict) or meta.get("method") != "ppo":
-            got = meta.get("method") if isinstance(meta, dict) else type(meta).__name__
-            raise ValueError(f"{d} does not hold a PPO model (method={got!r})")
-        version = meta.get("format_version")
-        if version == 1:
-            return cls._load_sb3_zip(d, meta, env, trust_pickle)
-        if version != FORMAT_VERSION:
-            raise ValueError(
-                f"{meta_path}: unknown PPO format_version {version!r} (expected 1 or "
-                f"{FORMAT_VERSION})"
-            )
-        state = _load_tensor_file(d / WEIGHTS_FILE, "policy weights")
-        import torch
-
-        if not isinstance(state, dict) or not all(
-            isinstance(v, torch.Tensor) for v in state.values()
-        ):
-            raise ValueError(f"{d / WEIGHTS_FILE}: expected a state dict of tensors")
-        obj = cls._from_meta(meta, env, d)
-        obj.model = obj._build()
-        _check_box(meta.get("observation_space"), obj.model.observation_space, "observation", d)
-        _check_box(meta.get("action_space"), obj.model.action_space, "action", d)
-        try:
-            obj.model.policy.load_state_dict(state, strict=True)
-        except RuntimeError as exc:
-            raise ValueError(
-                f"{d / WEIGHTS_FILE}: weights do not match the saved settings ({exc})"
-            ) from exc
-        if (d / OPTIMIZER_FILE).exists():
-            opt_state = _load_tensor_file(d / OPTIMIZER_FILE, "optimizer state")
-            try:
-                obj.model.policy.optimizer.load_state_dict(opt_state)
-            except (ValueError, KeyError, TypeError, RuntimeError) as exc:
-                raise ValueError(
-                    f"{d / OPTIMIZER_FILE}: optimizer state does not match the policy ({exc})"
-                ) from exc
-        obj.model.num_timesteps = int(meta.get("num_timesteps", meta.get("samples_used", 0)))
-        obj.model._n_updates = int(meta.get("n_updates", 0))
-        obj._restore_counts(meta)
-        return obj
-
-    @classmethod
-    def _load_sb3_zip(
-        cls, d: Path, meta: dict[str, Any], env: Any, trust_pickle: bool
-    ) -> PPO:
-        """Format 1: SB3's own zip (unpickles its ``data`` entry), only with ``trust_pickle``."""
-        zip_path = d / SB3_ZIP
-        if not trust_pickle:
-            raise ValueError(
-                f"{zip_path} is an old-format PPO model (a stable-baselines3 zip whose 'data' "
-                "entry is cloudpickled: loading it can run arbitrary code). Pass "
-                "PPO.load(path, env, trust_pickle=True) only if you trust the file's source, "
-                "then save it again to get the pickle-free format."
-            )
-        from stable_baselines3 import PPO as SB3PPO
-
-        obj = cls._from_meta(meta, env, d)
-        try:
-            obj.model = SB3PPO.load(zip_path, device="cpu")
-        except Exception as exc:  # noqa: BLE001  (SB3 raises many kinds on a bad zip)
-            raise ValueError(f"cannot load the SB3 model {zip_path}: {exc}") from exc
-        if obj.model.observation_space.shape != (obj.system.state_dim,):
-            raise ValueError(f"{d}: observation space {obj.model.observation_space} != env's")
-        obj._restore_counts(meta)
-        return obj
+        return read_ppo(cls, path, env, trust_pickle=trust_pickle)
