@@ -7,9 +7,17 @@ and ``NLinkPendulumTrack-v0``. Bring your own plant with ``ControlEnv(ControlSys
 from gymnasium.envs.registration import register, registry
 
 from ni4c_envs.env import ControlEnv, ControlVectorEnv
-from ni4c_envs.system import ControlSystem
+from ni4c_envs.system import ControlSystem, EquilibriumWarning
+from ni4c_envs.wrappers import ZeroInputQuery
 
-__all__ = ["ControlSystem", "ControlEnv", "ControlVectorEnv", "ENV_IDS"]
+__all__ = [
+    "ControlSystem",
+    "ControlEnv",
+    "ControlVectorEnv",
+    "ZeroInputQuery",
+    "EquilibriumWarning",
+    "ENV_IDS",
+]
 
 _ENVS = {
     "NLinkPendulum-v0": "n_link_pendulum:NLinkPendulum",

@@ -22,9 +22,14 @@ __all__ = [
     "NLinkPendulumEnv",
     "NLinkPendulumVectorEnv",
     "OMEGA_MAX",
+    "MAX_LINKS",
 ]
 
 OMEGA_MAX = 10.0  # |omega_i| <= 10 rad/s defines X
+# Largest n: the symbolic (Kane) derivation grows fast with n. Measured on one busy 2-core
+# machine: n = 4 about 1 s, 6 about 2 s, 8 about 6 s, 10 about 16 s, 12 about 27 s (n = 1000
+# would never finish), so n <= 8 keeps ``gym.make`` under about 10 s.
+MAX_LINKS = 8
 TRAIN_THETA = np.pi / 3
 TRAIN_OMEGA = 10.0 / 3
 
@@ -101,7 +106,8 @@ def make_n_link_pendulum_system(
     Parameters
     ----------
     n : int
-        Number of links, ``>= 1``.
+        Number of links, ``1 <= n <= MAX_LINKS`` (8: the symbolic derivation takes seconds at
+        n = 8 and grows fast beyond).
     masses : float or sequence of n floats, optional
         Point masses ``m_i`` at the link ends in kg (default 1 each).
     lengths : float or sequence of n floats, optional
@@ -130,13 +136,18 @@ def make_n_link_pendulum_system(
     Raises
     ------
     ValueError
-        For ``n < 1``, non-positive or wrongly sized masses/lengths, negative damping or
-        gravity, non-positive ``dt``/``u_max``/``alpha``, or a ``Q`` that is not positive
-        definite.
+        For ``n < 1`` or ``n > MAX_LINKS``, non-positive or wrongly sized masses/lengths,
+        negative damping or gravity, non-positive ``dt``/``u_max``/``alpha``, or a ``Q`` that
+        is not positive definite.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 1:
         raise ValueError(f"n must be an integer >= 1, got {n!r}")
     n = int(n)
+    if n > MAX_LINKS:
+        raise ValueError(
+            f"n must be an integer <= {MAX_LINKS} (MAX_LINKS), got {n}: the symbolic derivation "
+            f"of the equations of motion grows too fast beyond {MAX_LINKS} links"
+        )
     m = _per_link(masses, n, "masses", 1.0)
     lengths_ = _per_link(lengths, n, "lengths", 1.0 / n)
     g = _finite(g, "g", nonneg=True)
@@ -261,8 +272,12 @@ class NLinkPendulumEnv(ControlEnv):
     `ControlEnv`). Invalid values raise ``ValueError`` at ``gym.make``.
     ``render_mode="rgb_array"`` draws the links and masses.
 
+    ``n`` is limited to ``1 <= n <= 8`` (``MAX_LINKS``): the equations are derived symbolically
+    at ``gym.make`` (once per n and process), which takes about 6 s at n = 8 on a busy 2-core
+    machine and grows fast (about 16 s at n = 10); a larger n raises ``ValueError``.
+
     ## Version History
-    * v0: initial version (NI4C 2-link/3-link configuration; any n).
+    * v0: initial version (NI4C 2-link/3-link configuration; any n up to 8).
     """
 
     def __init__(

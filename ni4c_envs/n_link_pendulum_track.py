@@ -218,7 +218,8 @@ def make_n_link_pendulum_track_system(
     Parameters
     ----------
     n : int
-        Number of links (the registered task uses 2).
+        Number of links (the registered task uses 2), ``1 <= n <= MAX_LINKS`` (8) as for the
+        pendulum (`make_n_link_pendulum_system`).
     w0 : float
         Reference phase rate in rad/s, ``> 0`` (default 2: period pi s).
     amplitude : float
@@ -359,7 +360,8 @@ class NLinkPendulumTrackEnv(ControlEnv):
     reference_seed=0, masses=None, lengths=None, g=9.81, damping=0.0, dt=0.01, u_max=10.0,
     Q=None, alpha=0.5, n=2, render_mode=None, penalty_horizon=200)``; see
     `make_n_link_pendulum_track_system` (``n`` other than 2 works too: state
-    ``[e_theta (n), e_omega (n), phi]``).
+    ``[e_theta (n), e_omega (n), phi]``; ``1 <= n <= 8``, the pendulum's ``MAX_LINKS``, because
+    the equations are derived symbolically at ``gym.make``; a larger n raises ``ValueError``).
     ``render_mode="rgb_array"`` draws the links and a grey ghost of the reference.
 
     ## Version History

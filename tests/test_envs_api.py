@@ -345,3 +345,15 @@ def test_user_plant_through_control_env_passes_both_checkers():
     sb3_check_env(env, warn=False)
     env.reset(seed=0)
     assert env.render().shape[2] == 3
+
+
+def test_package_root_exports_the_black_box_helpers():
+    import ni4c_envs.wrappers
+    from ni4c_envs import ZeroInputQuery as RootZIQ
+
+    assert RootZIQ is ni4c_envs.wrappers.ZeroInputQuery
+    assert {"ZeroInputQuery", "ControlEnv", "ControlSystem"} <= set(ni4c_envs.__all__)
+    namespace: dict = {}
+    exec("from ni4c_envs import *", namespace)
+    env = namespace["ZeroInputQuery"](gym.make("CartPole-NI4C-v0"))
+    assert env.f0(np.zeros(4)).shape == (4,)

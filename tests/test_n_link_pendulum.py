@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import ni4c_envs  # noqa: F401  (registers the ids)
 from ni4c_envs.n_link_pendulum import (
+    MAX_LINKS,
     NLinkPendulumEnv,
     default_Q,
     make_n_link_pendulum_system,
@@ -387,3 +388,26 @@ def test_layouts_broadcast_input_and_threads():
         t.join()
     np.testing.assert_array_equal(results[0], ref[0::2])
     np.testing.assert_array_equal(results[1], ref[1::2])
+
+
+@pytest.mark.parametrize("n", [MAX_LINKS + 1, 1000])
+def test_n_above_the_limit_raises_before_deriving(n, monkeypatch):
+    import ni4c_envs._kane as kane
+
+    def no_derivation(*args, **kwargs):
+        raise AssertionError("the symbolic derivation must not start for n > MAX_LINKS")
+
+    monkeypatch.setattr(kane, "compile_dynamics", no_derivation)
+    monkeypatch.setattr(kane, "derive", no_derivation)
+    match = rf"n must be an integer <= {MAX_LINKS} \(MAX_LINKS\), got {n}"
+    with pytest.raises(ValueError, match=match):
+        gym.make("NLinkPendulum-v0", n=n)
+    with pytest.raises(ValueError, match=match):
+        gym.make_vec("NLinkPendulum-v0", num_envs=2, vectorization_mode="vector_entry_point", n=n)
+    assert MAX_LINKS == 8 and f"n <= {MAX_LINKS}" in NLinkPendulumEnv.__doc__.replace("1 <= ", "")
+
+
+@pytest.mark.slow
+def test_the_largest_n_still_builds():
+    env = gym.make("NLinkPendulum-v0", n=MAX_LINKS)
+    assert env.observation_space.shape == (2 * MAX_LINKS,)

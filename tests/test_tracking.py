@@ -207,3 +207,21 @@ def test_render_shows_links_and_ghost():
     )
     assert blue.sum() > 200 and grey.sum() > 100
     env.close()
+
+
+def test_tracking_n_above_the_pendulum_limit_raises(monkeypatch):
+    import ni4c_envs._kane as kane
+    from ni4c_envs.n_link_pendulum import MAX_LINKS
+
+    def no_derivation(*args, **kwargs):
+        raise AssertionError("the symbolic derivation must not start for n > MAX_LINKS")
+
+    monkeypatch.setattr(kane, "compile_dynamics", no_derivation)
+    for make in (
+        lambda: gym.make("NLinkPendulumTrack-v0", n=MAX_LINKS + 1),
+        lambda: gym.make_vec(
+            "NLinkPendulumTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", n=500
+        ),
+    ):
+        with pytest.raises(ValueError, match=rf"n must be an integer <= {MAX_LINKS}"):
+            make()
