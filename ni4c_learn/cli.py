@@ -6,8 +6,12 @@ Example::
 
 writes ``OUT/model/`` (``model.pt`` + ``config.json``), ``OUT/config.json`` (the resolved
 configuration), ``OUT/dataset/train.npz|json`` and ``val.npz|json``, ``OUT/tb/`` (TensorBoard),
-``OUT/checkpoints/`` (best weights during training) and prints where they are. ``--resume`` reuses
-the saved dataset and, when stage 1 finished earlier, its weights (stage 2 is retrained).
+``OUT/checkpoints/`` (best weights during training) and prints where they are.
+
+``--resume`` reuses OUT's dataset and, when stage 1 finished earlier, its weights, counts and
+curves (stage 2 is retrained); it first compares OUT's resolved configuration with the request
+and refuses, naming the differences, when they disagree. A resumed run ends with the same weights
+as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -19,113 +23,152 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "parse_kwargs"]
+__all__ = ["main", "parse_kwargs", "split_top_level"]
 
 
-def parse_kwargs(items: list[str] | None) -> dict[str, Any]:
-    """``["n=3", "name=x"]`` -> ``{"n": 3, "name": "x"}`` (values parsed as Python literals)."""
+def split_top_level(text: str) -> list[str]:
+    """Split ``a=1,b=(1, 2)`` on the commas outside brackets and quotes."""
+    parts, depth, cur, quote = [], 0, [], None
+    for ch in text:
+        if quote:
+            cur.append(ch)
+            if ch == quote:
+                quote = None
+            continue
+        if ch in "'\"":
+            quote = ch
+        elif ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+            continue
+        cur.append(ch)
+    if cur:
+        parts.append("".join(cur))
+    return [p for p in (s.strip() for s in parts) if p]
+
+
+def parse_kwargs(items: list[str] | None, what: str = "KEY=VALUE") -> dict[str, Any]:
+    """``["n=3", "x0=(1, 2),name=a"]`` -> ``{"n": 3, "x0": (1, 2), "name": "a"}``.
+
+    Values are Python literals (nested ones included), anything else is a string; keys must be
+    identifiers."""
     out: dict[str, Any] = {}
     for item in items or []:
-        for part in item.split(","):
-            if not part:
-                continue
+        for part in split_top_level(item):
             if "=" not in part:
-                raise ValueError(f"expected KEY=VALUE, got {part!r}")
-            key, val = part.split("=", 1)
+                raise ValueError(f"{what} expects KEY=VALUE, got {part!r}")
+            key, val = (s.strip() for s in part.split("=", 1))
+            if not key.isidentifier():
+                raise ValueError(f"{what} key must be an identifier, got {key!r}")
             try:
-                out[key.strip()] = ast.literal_eval(val)
+                out[key] = ast.literal_eval(val)
             except (ValueError, SyntaxError):
-                out[key.strip()] = val
+                out[key] = val
     return out
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ni4c-train", description=__doc__.split("\n")[0])
     p.add_argument("--env", required=True, help="registered env id, e.g. NLinkPendulum-v0")
-    p.add_argument(
-        "--env-kwargs",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="keyword arguments of the env, e.g. n=3",
-    )
+    p.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="keyword arguments of the env, e.g. n=3")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--n-train", type=int, default=10_000)
-    p.add_argument("--n-val", type=int, default=5_000)
-    p.add_argument("--epochs", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--seed", type=_nonnegative_int, default=0)
+    p.add_argument("--preset", default=None, help="NI4C preset (default: NI4C's default)")
+    p.add_argument("--n-train", type=_positive_int, default=10_000)
+    p.add_argument("--n-val", type=_positive_int, default=5_000)
+    p.add_argument("--epochs", type=_positive_int, default=300)
+    p.add_argument("--batch-size", type=_positive_int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--lr-decay", type=float, default=0.99)
     p.add_argument("--data", choices=["derivatives", "transitions"], default="derivatives")
-    p.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="other NI4CConfig fields, e.g. dropout=0.2 weighting='none'",
-    )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="reuse OUT's dataset and finished stage 1 instead of starting over",
-    )
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="tqdm progress bars (default: only on a terminal)",
-    )
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="other NI4C options, e.g. dropout=0.2 weighting='none'")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse OUT's dataset and finished stage 1 instead of starting over")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="tqdm progress bars (default: only on a terminal)")
     return p
 
 
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return v
+
+
+def _nonnegative_int(text: str) -> int:
+    v = int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
+    return v
+
+
+def _resolved(args: argparse.Namespace, env_kwargs: dict, options: dict) -> dict[str, Any]:
+    return {"env": args.env, "env_kwargs": env_kwargs, "seed": args.seed, "preset": args.preset,
+            "n_train": args.n_train, "n_val": args.n_val, "options": options}
+
+
+def _differences(saved: dict[str, Any], want: dict[str, Any]) -> list[str]:
+    return [f"{k}: saved {saved.get(k)!r}, requested {want[k]!r}"
+            for k in want if saved.get(k) != want[k]]
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ni4c-train``; returns the exit status."""
+    """Entry point of ``ni4c-train``; returns the exit status (2 for usage errors)."""
     args = _parser().parse_args(argv)
-    import gymnasium as gym
-    import torch
-
-    import ni4c_envs  # noqa: F401  (registers the ids)
-    from ni4c_learn.data import Dataset
-    from ni4c_learn.io import atomic_write_json
-    from ni4c_learn.trainer import NI4C
-
     try:
-        env_kwargs = parse_kwargs(args.env_kwargs)
-        overrides = parse_kwargs(args.set)
+        env_kwargs = parse_kwargs(args.env_kwargs, "--env-kwargs")
+        options = parse_kwargs(args.set, "--set")
     except ValueError as exc:
         print(f"ni4c-train: {exc}", file=sys.stderr)
         return 2
+    options.update(data=args.data, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                   lr_decay=args.lr_decay)
+    import gymnasium as gym
+
+    import ni4c_envs  # noqa: F401  (registers the ids)
+    from ni4c_learn.data import Dataset
+    from ni4c_learn.io import atomic_write_json, to_jsonable
+    from ni4c_learn.trainer import NI4C
+    from ni4c_learn.training import save_state
+
+    try:
+        env = gym.make(args.env, **env_kwargs)
+        agent = NI4C(env, seed=args.seed, preset=args.preset, **options)
+    except Exception as exc:  # noqa: BLE001 - a bad id, env kwarg or option is a usage error
+        print(f"ni4c-train: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     dirs = {k: out / k for k in ("model", "dataset", "tb", "checkpoints")}
-    for d in dirs.values():
-        d.mkdir(parents=True, exist_ok=True)
-    env = gym.make(args.env, **env_kwargs)
-    overrides.update(
-        data=args.data,
-        tensorboard=str(dirs["tb"]),
-        checkpoint_dir=str(dirs["checkpoints"]),
-        progress=args.progress,
-        extra={"env_id": args.env, "env_kwargs": env_kwargs},
-    )
-    agent = NI4C(env, seed=args.seed, **overrides)
+    resolved = to_jsonable(_resolved(args, env_kwargs, options))
     train_p, val_p = dirs["dataset"] / "train.npz", dirs["dataset"] / "val.npz"
+    marker = dirs["checkpoints"] / "stage1_done.pt"
     data = val = None
     skip_stage1 = False
-    if args.resume and train_p.exists() and val_p.exists():
-        data, val = Dataset.load(train_p), Dataset.load(val_p)
-        print(f"resumed dataset from {dirs['dataset']}")
-        ck = dirs["checkpoints"] / "stage1_done.pt"
-        if ck.exists():
-            from ni4c_learn.trainer import NI4CModel, compute_scales
-
-            agent.model = NI4CModel(
-                agent.system, agent.config, compute_scales(agent.system, data, agent.config)
-            )
-            state = torch.load(ck, map_location="cpu", weights_only=True)
-            agent.model.load_state_dict(state, strict=True)
+    if args.resume and (out / "config.json").exists():
+        saved = json.loads((out / "config.json").read_text()).get("resolved", {})
+        diff = _differences(saved, resolved)
+        if diff:
+            print(f"ni4c-train: cannot resume {out}: it was made with other settings ("
+                  + "; ".join(diff) + "); use another --out or drop --resume", file=sys.stderr)
+            return 2
+        if train_p.exists() and val_p.exists():
+            data, val = Dataset.load(train_p), Dataset.load(val_p)
+            agent.samples_used = sum(int(d.meta.get("queries", 0)) + int(d.meta.get("env_steps", 0))
+                                     for d in (data, val))
+            print(f"resumed dataset from {dirs['dataset']}")
+        if data is not None and marker.exists():
+            _resume_stage1(agent, data, marker)
             skip_stage1 = True
-            print(f"resumed stage 1 from {ck}")
+            print(f"resumed stage 1 from {marker}")
+    for d in dirs.values():
+        d.mkdir(parents=True, exist_ok=True)
     if data is None:
         import numpy as np
 
@@ -134,21 +177,21 @@ def main(argv: list[str] | None = None) -> int:
         val = agent.collect_data(args.n_val, int(ss[1].generate_state(1)[0]))
         data.save(train_p)
         val.save(val_p)
-    fit_kw = dict(
-        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay
-    )
-    atomic_write_json(
-        out / "config.json",
-        {
-            "env": args.env,
-            "env_kwargs": env_kwargs,
-            "seed": args.seed,
-            "n_train": len(data),
-            "n_val": len(val),
-            "config": {**agent.config.to_dict(), **fit_kw},
-        },
-    )
-    _fit_with_stage1_marker(agent, data, val, skip_stage1, dirs, fit_kw)
+    atomic_write_json(out / "config.json", {
+        "resolved": resolved,
+        **resolved,
+        "model": to_jsonable(vars(agent.model_config)),
+        "train": to_jsonable(vars(agent.train_config)),
+    })
+
+    def mark(stage: str, ag: NI4C) -> None:
+        if stage == "stage1":  # what --resume picks up: weights, counts and curves
+            save_state(ag.model, marker)
+            atomic_write_json(marker.with_suffix(".json"), {
+                "learning_curves": ag.learning_curves, "samples_used": int(ag.samples_used)})
+
+    agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
+              checkpoint_dir=dirs["checkpoints"], progress=args.progress, on_stage_end=mark)
     agent.save(dirs["model"])
     curves = agent.learning_curves
     print(json.dumps({k: c[-1] for k, c in curves.items() if c}, indent=None))
@@ -160,28 +203,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _fit_with_stage1_marker(agent, data, val, skip_stage1, dirs, fit_kw) -> None:
-    """Fit, saving the stage-1 weights once stage 1 finished (what ``--resume`` picks up)."""
-    import io
-
+def _resume_stage1(agent, data, marker: Path) -> None:
+    """Rebuild the model as the interrupted run did and load its stage-1 weights and records."""
     import torch
 
-    from ni4c_learn.io import atomic_write_bytes
+    from ni4c_learn.model import NI4CModel, compute_scales
 
-    orig = agent._stage1
-
-    def stage1_and_mark(*a, **k):
-        best = orig(*a, **k)
-        buf = io.BytesIO()
-        torch.save({n: t.detach().clone() for n, t in agent.model.state_dict().items()}, buf)
-        atomic_write_bytes(dirs["checkpoints"] / "stage1_done.pt", buf.getvalue())
-        return best
-
-    agent._stage1 = stage1_and_mark
-    try:
-        agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, **fit_kw)
-    finally:
-        del agent._stage1
+    scales = compute_scales(agent.system, data, agent.model_config, agent.train_config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(agent.seed + 1)  # as `NI4C._train` builds it
+        agent.model = NI4CModel(agent.system, agent.model_config, scales)
+    state = torch.load(marker, map_location="cpu", weights_only=True)
+    agent.model.load_state_dict(state, strict=True)
+    info = marker.with_suffix(".json")
+    if info.exists():
+        rec = json.loads(info.read_text())
+        agent.learning_curves = {k: list(v) for k, v in rec.get("learning_curves", {}).items()}
+        agent.samples_used = int(rec.get("samples_used", agent.samples_used))
+        agent._lr_steps = len(agent.learning_curves.get("stage1/val_loss", []))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,23 +1,39 @@
-"""`NI4CConfig`: every NI4C hyper-parameter in one dataclass, saved with the model as JSON."""
+"""NI4C's options in two dataclasses, and the named presets that fill them.
+
+* `ModelConfig`: the structural fields that define a saved model (networks, V's weight Q, α, the
+  preconditioner of P, the box the networks normalise over). Saved with the model and restored
+  by `NI4C.load`.
+* `TrainConfig`: how a fit learns (data source and sampling, loss weighting, optimiser, epochs).
+  Recorded next to every fit, never restored: a loaded model is refitted with whatever the new
+  `fit` asks for.
+
+Run-time switches (threads, progress bars, TensorBoard folder, checkpoint folder) are arguments of
+`NI4C.fit` and are not part of either.
+
+Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset's fields):
+
+``"paper"``
+    Algorithm 1 as published: plain eq. 11 MSE, uniform samples of the training box, P as the
+    network outputs it.
+``"near-eq"`` (the default)
+    The paper plus the near-x_eq fix, four fields that only change the data, the loss weights and
+    a fixed diagonal factor inside P's ``AᵀA + B − Bᵀ`` form (Theorem 1 untouched):
+    ``weighting="lyapunov"``, ``near_eq_fraction=0.2`` with ``near_eq_shape="lyapunov"`` /
+    ``near_eq_scale=0.3``, and ``p_precondition="balanced"``.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["NI4CConfig"]
+__all__ = ["ModelConfig", "TrainConfig", "PRESETS", "DEFAULT_PRESET", "resolve_config"]
 
 
 @dataclass
-class NI4CConfig:
-    """Hyper-parameters of NI4C. Defaults are the paper's (sec. IV-A) unless noted.
-
-    Plant facts (Q, alpha, bounds, regions, x_eq, u_eq) are *not* repeated here: they are read from
-    ``env.unwrapped.system``. ``Q`` and ``alpha`` may be overridden
-    (``NI4C(env, Q=..., alpha=...)``);
-    ``None`` means "the system's value".
-    """
+class ModelConfig:
+    """Structural fields of an NI4C model (saved and restored with it)."""
 
     hidden: int = 64
     """Width of every hidden layer of all three MLPs (paper: 64)."""
@@ -25,7 +41,7 @@ class NI4CConfig:
     """Number of hidden layers of all three MLPs (paper: 3)."""
     p_rank: int | None = None
     """Rows ``l`` of A in ``P = AᵀA + B − Bᵀ``; None = number of error coordinates."""
-    p_precondition: str = "balanced"
+    p_precondition: str = "none"
     """Fixed diagonal D in ``P = D(ÃᵀÃ + B̃ − B̃ᵀ)D`` (still Theorem 1's form): "balanced"
     (``D_i = sqrt(s_i / (2 Q_ii h_i))``, s_i the row's spread in the data, h_i the box
     half-width) or "none" (D = 1, the paper). Without it P must reach ~1/Q_ii (1e4 for the
@@ -39,6 +55,26 @@ class NI4CConfig:
     """Lyapunov weight over the error coordinates; None = ``system.Q``."""
     alpha: float | None = None
     """Decay rate of V in the stable hypothesis; None = ``system.alpha``."""
+    region: str = "train"
+    """Region the data are sampled from and the networks normalise over ("train" =
+    ``system.train_region``, the paper's box)."""
+
+    def __post_init__(self) -> None:
+        _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
+        for name in ("hidden", "depth"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.eps <= 0:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
+        if self.alpha is not None and not self.alpha > 0:
+            raise ValueError(f"alpha must be > 0, got {self.alpha}")
+
+
+@dataclass
+class TrainConfig:
+    """How a fit learns (recorded with every fit, not restored with a model)."""
 
     data: str = "derivatives"
     """Data source: "derivatives" (black-box ``f(x, u)`` and ``f(x, 0)``, the paper) or
@@ -46,33 +82,28 @@ class NI4CConfig:
     obs_noise: float = 0.0
     """Std of additive Gaussian noise on observed next states (``data="transitions"`` only),
     relative to the training box half-width of each coordinate."""
-    region: str = "train"
-    """Region the data are sampled from ("train" = ``system.train_region``, the paper's box)."""
-    near_eq_fraction: float = 0.2
+    near_eq_fraction: float = 0.0
     """Fraction of the data drawn from `ni4c_learn.data.near_eq_box` (densifies samples near
-    x_eq; 0 = the paper's uniform sampling). Part of the Hurwitz fix."""
+    x_eq; 0 = the paper's uniform sampling)."""
     near_eq_scale: float = 0.3
     """Size of the near-x_eq box relative to the largest V-balanced box (see ``near_eq_shape``)."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
     around x_eq by ``near_eq_scale``."""
-
-    weighting: str = "lyapunov"
+    weighting: str = "none"
     """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper), "lyapunov"
     (residual² · (1 + c) / (V(x)/mean V + c)) or "distance" (the same with the squared distance
     to x_eq in box-normalised error coordinates instead of V, so coordinates with tiny Q weights
-    count too). Relative errors near x_eq then matter; Theorem 1 stays intact since only the loss
-    changes, never f_s. Part of the Hurwitz fix."""
+    count too). Only the loss changes, never f_s, so Theorem 1 stays intact."""
     weight_c: float = 0.05
-    """Offset c of the Lyapunov weighting (relative to the mean V of the data)."""
+    """Offset c of the weighting (relative to the mean V of the data)."""
     normalise_residual: bool = True
     """Divide each row of the stage-2 residual by that row's spread in the data (floored, see
     ``scale_floor``) so rows with small dynamics (Q ~ 1e-3 coordinates) are not ignored."""
     scale_floor: float = 1e-3
     """Floor of every per-row output scale, relative to the largest row's scale (rows that are
     identically zero, e.g. a heading rate in f(x, 0), keep a finite weight)."""
-
     epochs: int = 300
     """Epochs per stage (paper: 300)."""
     epochs_stage2: int | None = None
@@ -87,67 +118,78 @@ class NI4CConfig:
     """Learning-rate floor (the authors' code: 1e-4)."""
     weight_decay: float = 0.0
     """Adam (L2) weight decay of stage 1 (the authors' code used 3e-7)."""
-    threads: int | None = 1
-    """``torch.set_num_threads`` during training (restored afterwards); None = leave torch's
-    setting. Default 1: batch-32 steps are overhead-bound and intra-op threads only add
-    synchronisation (30x slower on a busy 2-core machine)."""
-    torchscript: bool = True
-    """Run the hand-written training steps as TorchScript (~10% faster per batch-32 step than
-    Python; same arithmetic up to float rounding); falls back to Python where TorchScript is
-    unavailable."""
-    progress: bool | None = None
-    """tqdm bars: True / False, or None = only when stderr is a terminal."""
-    tensorboard: str | None = None
-    """Directory for TensorBoard logs (None: no logging)."""
-    checkpoint_dir: str | None = None
-    """Directory where the best weights so far are kept during training (None: memory only)."""
-
-    extra: dict[str, Any] = field(default_factory=dict)
-    """Free-form metadata stored with the model (env id, kwargs)."""
 
     def __post_init__(self) -> None:
-        if self.data not in ("derivatives", "transitions"):
-            raise ValueError(f"data must be 'derivatives' or 'transitions', got {self.data!r}")
-        if self.p_precondition not in ("balanced", "none"):
-            raise ValueError(
-                f"p_precondition must be 'balanced' or 'none', got {self.p_precondition!r}"
-            )
-        if self.weighting not in ("none", "lyapunov", "distance"):
-            raise ValueError(
-                f"weighting must be 'none', 'lyapunov' or 'distance', got {self.weighting!r}"
-            )
+        _one_of("data", self.data, ("derivatives", "transitions"))
+        _one_of("weighting", self.weighting, ("none", "lyapunov", "distance"))
+        _one_of("near_eq_shape", self.near_eq_shape, ("lyapunov", "scaled"))
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
-        if self.near_eq_shape not in ("lyapunov", "scaled"):
-            raise ValueError(
-                f"near_eq_shape must be 'lyapunov' or 'scaled', got {self.near_eq_shape!r}"
-            )
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
-        for name in ("hidden", "depth", "epochs", "batch_size"):
+        for name in ("epochs", "batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.epochs_stage2 is not None and int(self.epochs_stage2) < 1:
+            raise ValueError(f"epochs_stage2 must be >= 1, got {self.epochs_stage2}")
         if not (self.lr > 0 and 0 < self.lr_decay <= 1):
             raise ValueError(
                 f"lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}"
             )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.eps <= 0:
-            raise ValueError(f"eps must be > 0, got {self.eps}")
         if self.obs_noise < 0:
             raise ValueError(f"obs_noise must be >= 0, got {self.obs_noise}")
 
-    @classmethod
-    def field_names(cls) -> set[str]:
-        return {f.name for f in dataclasses.fields(cls)}
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "near-eq": {
+        "weighting": "lyapunov",
+        "near_eq_fraction": 0.2,
+        "near_eq_shape": "lyapunov",
+        "near_eq_scale": 0.3,
+        "p_precondition": "balanced",
+    },
+}
+DEFAULT_PRESET = "near-eq"
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> NI4CConfig:
-        unknown = set(d) - cls.field_names()
-        if unknown:
-            raise ValueError(f"unknown NI4C config keys {sorted(unknown)}")
-        return cls(**d)
+
+def _one_of(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+def field_names(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
+
+
+def option_names() -> set[str]:
+    """Every option ``NI4C(env, **options)`` accepts (fields of both configs)."""
+    return field_names(ModelConfig) | field_names(TrainConfig)
+
+
+def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``options`` as (ModelConfig fields, TrainConfig fields); unknown names raise."""
+    unknown = set(options) - option_names()
+    if unknown:
+        raise ValueError(
+            f"unknown NI4C options {sorted(unknown)}; expected fields of ModelConfig "
+            f"{sorted(field_names(ModelConfig))} or TrainConfig {sorted(field_names(TrainConfig))}"
+        )
+    model = {k: v for k, v in options.items() if k in field_names(ModelConfig)}
+    train = {k: v for k, v in options.items() if k in field_names(TrainConfig)}
+    return model, train
+
+
+def resolve_config(
+    preset: str | None = None, **options: Any
+) -> tuple[ModelConfig, TrainConfig]:
+    """The configs of ``preset`` (default `DEFAULT_PRESET`) with ``options`` on top."""
+    name = DEFAULT_PRESET if preset is None else preset
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
+    model, train = split_options({**PRESETS[name], **options})
+    if model.get("Q") is not None:
+        import numpy as np
+
+        model["Q"] = np.asarray(model["Q"], dtype=np.float64).tolist()
+    return ModelConfig(**model), TrainConfig(**train)

@@ -37,14 +37,11 @@ import numpy as np
 
 from ni4c_envs.system import ControlSystem
 from ni4c_learn.io import to_jsonable
+from ni4c_learn.rollout import FAIL_REASONS, rollout
 
 __all__ = ["ROAResult", "estimate_roa", "wilson_interval", "slice_grid", "get_system"]
 
 Policy = Callable[[np.ndarray], Any]
-
-TINY = 1e-30  # policy inputs below this magnitude are passed as exact zeros
-
-FAIL_REASONS = ("", "left_X", "non_finite", "non_finite_action", "not_converged")
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -215,24 +212,6 @@ class ROAResult:
         }
 
 
-def _actions(policy: Policy, x: np.ndarray, nu: int) -> np.ndarray:
-    """Query the policy on a (B, nx) batch and validate its output as (B, nu) float64."""
-    u = policy(x)
-    if hasattr(u, "detach"):  # a torch tensor
-        u = u.detach().cpu().numpy()
-    u = np.asarray(u, dtype=np.float64)
-    b = x.shape[0]
-    if u.shape != (b, nu):
-        if nu == 1 and u.shape == (b,):
-            u = u[:, None]
-        else:
-            raise ValueError(
-                f"policy must return actions of shape ({b}, {nu}) for states of shape {x.shape}, "
-                f"got {u.shape}"
-            )
-    return u
-
-
 def estimate_roa(
     env: Any,
     policy: Policy,
@@ -297,7 +276,7 @@ def estimate_roa(
     """
     t_start = time.perf_counter()
     system = get_system(env)
-    nx, nu = system.state_dim, system.action_dim
+    nx = system.state_dim
     if not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon}")
     if not 0.0 <= smoothing < 1.0:
@@ -319,7 +298,7 @@ def estimate_roa(
             raise ValueError(f"x0 must have shape (N, {nx}) with N >= 1, got {np.shape(x0)}")
         if not np.isfinite(starts).all():
             raise ValueError("x0 contains NaN or inf")
-        if system.angle_indices:
+        if system.angle_indices:  # wrapped to [-pi, pi) like every state of the rollout
             idx = list(system.angle_indices)
             starts[:, idx] = (starts[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
         source = "x0"
@@ -334,61 +313,9 @@ def estimate_roa(
 
     N = starts.shape[0]
     n_steps = max(1, int(round(horizon / system.dt)))
-    reason = np.zeros(N, dtype=np.int8)  # index into FAIL_REASONS
-    steps_to_fail = np.full(N, -1, dtype=np.int64)
-    v_bar_out = np.full(N, np.nan)
-
-    # Active set: rows still integrated, with their original indices.
-    inside0 = system.in_bounds(starts)
-    reason[~inside0] = 1
-    steps_to_fail[~inside0] = 0
-    idx = np.flatnonzero(inside0)
-    x = starts[idx].copy()
-    v_bar = np.full(idx.size, float(v_init))
-    s, one_minus_s = float(smoothing), 1.0 - float(smoothing)
-    u_low, u_high = system.u_low, system.u_high
-
-    in_x = _bounds_checker(system)
-    energy = _energy(system)
-    ones = np.ones(nx)
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        for k in range(1, n_steps + 1):
-            if idx.size == 0:
-                break
-            # |x_i| < 1e-30 -> 0 for the policy only (float32 nets slow ~100x on denormals)
-            tiny = np.abs(x) < TINY
-            u = _actions(policy, np.where(tiny, 0.0, x) if tiny.any() else x, nu)
-            if not np.isfinite(u @ np.ones(nu)).all():
-                bad_u = ~np.isfinite(u).all(axis=1)
-                reason[idx[bad_u]] = 3
-                steps_to_fail[idx[bad_u]] = k - 1
-                keep = ~bad_u
-                idx, x, v_bar, u = idx[keep], x[keep], v_bar[keep], u[keep]
-                if idx.size == 0:
-                    break
-            np.clip(u, u_low, u_high, out=u)
-            x = system.step(x, u)
-            ok = in_x(x)
-            maybe_inf = ~np.isfinite(x @ ones)  # cheap filter; exact test on flagged rows only
-            if maybe_inf.any():
-                rows = np.flatnonzero(maybe_inf)
-                nonfinite = rows[~np.isfinite(x[rows]).all(axis=1)]
-                ok[nonfinite] = False
-            else:
-                nonfinite = np.empty(0, dtype=np.int64)
-            if not ok.all():
-                failed = ~ok
-                reason[idx[failed]] = 1
-                reason[idx[nonfinite]] = 2
-                steps_to_fail[idx[failed]] = k
-                idx, x, v_bar = idx[ok], x[ok], v_bar[ok]
-            v_bar *= s
-            v_bar += one_minus_s * energy(x)
-
-    v_bar_out[idx] = v_bar
-    converged = v_bar <= v_threshold
-    reason[idx[~converged]] = 4
-    success = reason == 0
+    run = rollout(system, policy, starts, n_steps, v_threshold=v_threshold, v_init=v_init,
+                  smoothing=smoothing)
+    reason, success = run.reason, run.success
 
     inside_train = _in_box(starts, system.train_region, system.angle_indices)
     k_all = int(success.sum())
@@ -412,8 +339,8 @@ def estimate_roa(
         success=success,
         x0=starts,
         fail_reason=np.array(FAIL_REASONS, dtype=object)[reason].astype(str),
-        steps_to_fail=steps_to_fail,
-        v_bar=v_bar_out,
+        steps_to_fail=run.steps_to_fail,
+        v_bar=run.v_bar,
         inside_train=inside_train,
         fraction_inside_train=k_in / n_in if n_in else math.nan,
         ci95_inside_train=wilson_interval(k_in, n_in),
@@ -429,53 +356,6 @@ def estimate_roa(
         seconds=time.perf_counter() - t_start,
         grid_shape=grid_shape,
     )
-
-
-def _bounds_checker(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
-    """A fast ``x in X`` test on finite values: per bounded column, angle columns exempt.
-
-    Same verdict as ``system.in_bounds`` for finite rows (NaN rows also fail; infinities are
-    caught separately by the caller).
-    """
-    low, high = system.state_bounds
-    cols = [
-        (j, low[j], high[j])
-        for j in range(system.state_dim)
-        if j not in system.angle_indices and (np.isfinite(low[j]) or np.isfinite(high[j]))
-    ]
-
-    def check(x: np.ndarray) -> np.ndarray:
-        ok = np.ones(x.shape[0], dtype=bool)
-        for j, lo, hi in cols:
-            col = x[:, j]
-            ok &= col >= lo
-            ok &= col <= hi
-        return ok
-
-    return check
-
-
-def _energy(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
-    """``system.lyapunov`` for wrapped states, with the copies skipped where they are no-ops."""
-    err = list(system.error_indices)
-    ang = set(system.angle_indices) & set(err)
-    if any(system.x_eq[i] != 0.0 for i in ang):
-        return system.lyapunov  # angle errors need re-wrapping
-    full = err == list(range(system.state_dim))
-    x_eq = system.x_eq[err]
-    Q = system.Q
-    shift = bool(np.any(x_eq != 0.0))
-    diag = np.diag(Q).copy() if np.allclose(Q, np.diag(np.diag(Q))) else None
-
-    def energy(x: np.ndarray) -> np.ndarray:
-        e = x if full else x[:, err]
-        if shift:
-            e = e - x_eq
-        if diag is not None:
-            return (e * e) @ diag
-        return np.einsum("ij,ij->i", e @ Q, e)
-
-    return energy
 
 
 def _in_box(x: np.ndarray, box: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:

@@ -10,7 +10,7 @@ from test_ni4c_plants import double_integrator, inverted_pendulum, tracking_inte
 from ni4c_envs import ControlEnv, ControlSystem
 from ni4c_learn import NI4C
 from ni4c_learn.data import collect
-from ni4c_learn.trainer import compute_scales
+from ni4c_learn.model import compute_scales
 
 torch.set_num_threads(1)
 
@@ -158,27 +158,28 @@ def test_normalisation_survives_identically_zero_row():
     agent = NI4C(env, seed=0)
     data = collect(env, 500, seed=0)
     assert np.all(data.f0[:, 1] == 0.0)  # heading rate without steering
-    sc = compute_scales(env.unwrapped.system, data, agent.config)
+    sc = compute_scales(env.unwrapped.system, data, agent.model_config, agent.train_config)
     assert np.all(np.isfinite(sc["res_scale"])) and np.all(np.isfinite(sc["g_scale"]))
     # the zero row is scaled by the spread of its input effect, not by ~0
     assert sc["res_scale"][1] > 0.1 * sc["res_scale"].max()
     # a row that is zero everywhere (f0 and g) is floored, never divided by zero
     data.fu[:, 1] = data.f0[:, 1]
-    sc = compute_scales(env.unwrapped.system, data, agent.config)
-    assert sc["res_scale"][1] == pytest.approx(agent.config.scale_floor * sc["res_scale"].max())
+    sc = compute_scales(env.unwrapped.system, data, agent.model_config, agent.train_config)
+    floor = agent.train_config.scale_floor
+    assert sc["res_scale"][1] == pytest.approx(floor * sc["res_scale"].max())
     agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
     assert all(np.isfinite(c).all() for c in agent.learning_curves.values())
 
 
 def test_theorem1_holds_with_preconditioned_P_after_scales():
     """The balanced preconditioner D is data-dependent; P = D(ÃᵀÃ + B̃ − B̃ᵀ)D keeps Theorem 1."""
-    from ni4c_learn.trainer import NI4CModel
+    from ni4c_learn.model import NI4CModel
 
     env = _four_state_env((0.5, 0.35, 1e-3, 1e-3))
     sys_ = env.unwrapped.system
     agent = NI4C(env, seed=0)
-    sc = compute_scales(sys_, collect(env, 500, seed=0), agent.config)
-    m = NI4CModel(sys_, agent.config, sc).double()
+    sc = compute_scales(sys_, collect(env, 500, seed=0), agent.model_config, agent.train_config)
+    m = NI4CModel(sys_, agent.model_config, sc).double()
     assert float(m.p.d.max() / m.p.d.min()) > 5  # Q 1e-3 coordinates get a larger D
     x = torch.as_tensor(sys_.sample(np.random.default_rng(1), 10_000, "X"))
     with torch.no_grad():
@@ -208,10 +209,10 @@ def test_near_eq_box_is_v_balanced_and_inside_the_box():
 
 
 @pytest.mark.parametrize("weighting", ["none", "lyapunov", "distance"])
-def test_fast_training_losses_match_the_reference_modules(weighting):
-    from ni4c_learn.trainer import (
+def test_training_losses_match_the_reference_modules(weighting):
+    """The losses on precomputed per-sample tensors equal the plain modules' eq. 7 / eq. 11."""
+    from ni4c_learn.model import (
         NI4CModel,
-        _tensors,
         stage1_loss,
         stage1_tensors,
         stage2_loss,
@@ -221,151 +222,23 @@ def test_fast_training_losses_match_the_reference_modules(weighting):
     env = tracking_integrator()
     sys_ = env.unwrapped.system
     agent = NI4C(env, seed=0, weighting=weighting)
+    tc = agent.train_config
     data = collect(env, 256, seed=0)
-    m = NI4CModel(sys_, agent.config, compute_scales(sys_, data, agent.config)).double()
+    m = NI4CModel(sys_, agent.model_config, compute_scales(sys_, data, agent.model_config, tc))
+    m = m.double()
     m.eval()
-    t = [a.double() for a in _tensors(data, m)]
-    x, u, gn, f0e = t
+    x, u = torch.as_tensor(data.x), torch.as_tensor(data.u)
+    gn = torch.as_tensor(data.fu - data.f0) / m.g.out_scale
+    f0e = torch.as_tensor(data.f0)[:, list(sys_.error_indices)]
     with torch.no_grad():
         ref1 = ((m.g.normalised(x, u) - gn) ** 2).sum(-1).mean()
-        fast1 = stage1_loss(m)(*[a.double() for a in stage1_tensors(m, t)])
+        fast1 = stage1_loss(m)(*stage1_tensors(m, data))
         r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
         if weighting == "none":
             ref2 = r2.mean()
         else:
-            c = agent.config.weight_c
+            c = tc.weight_c
             ref2 = (r2 * (1 + c) / (m.weight_distance(x, weighting) + c)).mean()
-        fast2 = stage2_loss(m)(*[a.double() for a in stage2_tensors(m, t, agent.config)])
+        fast2 = stage2_loss(m)(*stage2_tensors(m, data, tc))
     assert float(fast1) == pytest.approx(float(ref1), rel=1e-9)
     assert float(fast2) == pytest.approx(float(ref2), rel=1e-9)
-
-
-def test_lean_adam_matches_torch_fused_adam():
-    from ni4c_learn.trainer import LeanAdam
-
-    torch.manual_seed(0)
-    nets = [
-        torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
-        for _ in range(2)
-    ]
-    nets[1].load_state_dict(nets[0].state_dict())
-    ref = torch.optim.Adam(nets[0].parameters(), lr=1e-2, weight_decay=1e-3, fused=True)
-    lean = LeanAdam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3)
-    x = torch.randn(32, 3)
-    for k in range(20):
-        for net, opt in zip(nets, (ref, lean), strict=True):
-            for g in opt.param_groups:
-                g["lr"] = 1e-2 * 0.9**k
-            loss = (net(x) ** 2).sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
-        assert torch.equal(a, b)
-
-
-@pytest.mark.parametrize(
-    "make, kw, p_gain",
-    [
-        (tracking_integrator, {"weighting": "lyapunov"}, 20.0),
-        (_four_state_env, {"weighting": "none", "p_rank": 2, "depth": 2, "hidden": 16}, 3.0),
-        (_four_state_env, {"weighting": "distance", "p_precondition": "none"}, 20.0),
-    ],
-)
-def test_manual_gradients_match_autograd(make, kw, p_gain):
-    """`stage1_step` / `stage2_step` (hand-written backward) equal autograd on the fast losses."""
-    from ni4c_learn.trainer import (
-        LeanAdam,
-        NI4CModel,
-        _tensors,
-        pair_order,
-        stage1_loss,
-        stage1_step,
-        stage1_tensors,
-        stage2_loss,
-        stage2_step,
-        stage2_tensors,
-    )
-
-    env = make()
-    sys_ = env.unwrapped.system
-    agent = NI4C(env, seed=0, **kw)
-    data = collect(env, 64, seed=0)
-    torch.manual_seed(3)
-    m = NI4CModel(sys_, agent.config, compute_scales(sys_, data, agent.config)).double()
-    m.eval()
-    with torch.no_grad():  # a larger P: both branches of the ReLU correction occur
-        m.p.mlp.out.weight.mul_(p_gain)
-    t = [a.double() for a in _tensors(data, m)]
-    for stage in (1, 2):
-        if stage == 1:
-            params = list(m.g.parameters())
-            batch = stage1_tensors(m, t)
-            loss_fn, step_fn = stage1_loss(m), stage1_step(m)
-        else:
-            for p in m.g.parameters():
-                p.requires_grad_(False)
-            params = list(m.p.parameters()) + list(m.pi.parameters())
-            batch = stage2_tensors(m, t, agent.config)
-            loss_fn, step_fn = stage2_loss(m), stage2_step(m)
-            # both branches of Theorem 1's ReLU correction occur in the batch
-            _, grad, v, *_ = batch
-            with torch.no_grad():
-                gap = (grad * m.fs(t[0])).sum(-1) + m.fs.alpha * v.squeeze(-1)
-            assert (gap < -1e-6 * v.squeeze(-1)).any()  # correction inactive
-            assert (gap.abs() <= 1e-9 * v.squeeze(-1)).any()  # correction active
-        ref_loss = loss_fn(*batch)
-        ref = torch.autograd.grad(ref_loss, params)
-        named = [(n, q) for n, q in m.named_parameters() if any(q is x for x in params)]
-        for p in params:
-            p.grad.fill_(7.0)  # overwritten, not accumulated
-        loss = step_fn(*step_fn.prepare(batch, len(batch[0])))
-        assert float(loss) == pytest.approx(float(ref_loss.detach()), rel=1e-10)
-        scale = max(float(r.abs().max()) for r in ref)
-        for (name, p), r in zip(named, ref, strict=True):
-            assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
-        if stage == 2:  # again with NN_P and π run as one batched MLP (flat, paired layout)
-            LeanAdam(pair_order(m.p.mlp, m.pi.m), flat=True)
-            fused = stage2_step(m)
-            for p in params:
-                p.grad.fill_(7.0)
-            assert float(fused(*fused.prepare(batch, len(batch[0])))) == pytest.approx(
-                float(ref_loss.detach()), rel=1e-10
-            )
-            for (name, p), r in zip(named, ref, strict=True):
-                assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
-            # the Python version of the step (no TorchScript) computes the same
-            plain = stage2_step(m, script=False)
-            for p in params:
-                p.grad.fill_(7.0)
-            plain(*plain.prepare(batch, len(batch[0])))
-            for (name, p), r in zip(named, ref, strict=True):
-                assert torch.allclose(p.grad, r, rtol=1e-8, atol=1e-10 * scale), name
-
-
-def test_flat_lean_adam_matches_per_parameter_adam():
-    from ni4c_learn.trainer import LeanAdam
-
-    torch.manual_seed(0)
-    nets = [
-        torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
-        for _ in range(2)
-    ]
-    nets[1].load_state_dict(nets[0].state_dict())
-    ref = LeanAdam(nets[0].parameters(), lr=1e-2, weight_decay=1e-3)
-    flat = LeanAdam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3, flat=True)
-    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
-        assert torch.equal(a, b)  # flattening keeps the values
-    x = torch.randn(32, 3)
-    for _ in range(20):
-        loss = (nets[0](x) ** 2).sum()
-        ref.zero_grad()
-        loss.backward()
-        ref.step()
-        grads = torch.autograd.grad((nets[1](x) ** 2).sum(), list(nets[1].parameters()))
-        for p, g in zip(nets[1].parameters(), grads, strict=True):
-            p.grad.copy_(g)  # in place, into the flat gradient buffer
-        flat.step()
-    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
-        assert torch.allclose(a, b, rtol=1e-6, atol=1e-7)
-        assert not torch.equal(a, torch.zeros_like(a))

@@ -11,7 +11,8 @@ from test_ni4c_plants import double_integrator, inverted_pendulum, tracking_inte
 
 from ni4c_learn import NI4C, TrainingDivergedError, failure_probability
 from ni4c_learn.data import Dataset, collect
-from ni4c_learn.trainer import closed_loop_jacobian, simple_roa
+from ni4c_learn.linearize import closed_loop_jacobian
+from ni4c_learn.roa import estimate_roa
 
 torch.set_num_threads(1)
 TINY = dict(n_train=1000, n_val=300, epochs=8, progress=False)
@@ -43,7 +44,7 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
 
 
 def test_double_integrator_policy_reaches_origin(di_agent):
-    res = simple_roa(di_agent.env, di_agent.policy, n=100, seed=0, horizon=20.0, region="train")
+    res = estimate_roa(di_agent.env, di_agent.policy, n=100, seed=0, horizon=20.0, region="train")
     assert res.fraction > 0.9
 
 
@@ -64,7 +65,7 @@ def test_same_seed_same_weights_and_save_load_round_trip(di_agent, tmp_path):
     assert loaded.samples_used == di_agent.samples_used
     assert loaded.learning_curves == di_agent.learning_curves
     cfg = json.loads((tmp_path / "m" / "config.json").read_text())
-    assert cfg["config"]["epochs"] == 8 and cfg["method"] == "ni4c"
+    assert cfg["train"]["epochs"] == 8 and cfg["method"] == "ni4c"
 
 
 def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
@@ -92,22 +93,18 @@ def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
         NI4C.load(tmp_path / "m", di_agent.env)
 
 
-def test_nan_loss_names_stage_and_epoch_and_keeps_checkpoint(tmp_path, monkeypatch):
-    import ni4c_learn.trainer as trainer
-
+def test_nan_loss_names_stage_and_epoch_and_keeps_checkpoint(tmp_path):
     env = double_integrator()
     data = collect(env, 300, seed=0)
     val = collect(env, 100, seed=1)
-    agent = NI4C(env, seed=0, checkpoint_dir=str(tmp_path), progress=False)
-    orig = trainer.stage2_loss
+    agent = NI4C(env, seed=0)
 
-    def poisoned(m):  # stage 2 diverges
-        loss = orig(m)
-        return lambda *batch: loss(*batch) * float("nan")
+    def poisoned(r, w):  # the training step itself diverges in stage 2
+        return (w * (r * r).sum(-1)).mean() * float("nan")
 
-    monkeypatch.setattr(trainer, "stage2_loss", poisoned)
     with pytest.raises(TrainingDivergedError, match=r"stage2.*epoch 1/2"):
-        agent.fit(dataset=data, val_dataset=val, epochs=2)
+        agent.fit(dataset=data, val_dataset=val, epochs=2, checkpoint_dir=str(tmp_path),
+                  quiet=True, stage2_loss=poisoned)
     assert (tmp_path / "stage1_best.pt").exists()
     state = torch.load(tmp_path / "stage1_best.pt", weights_only=True)
     assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
@@ -117,9 +114,7 @@ def test_tensorboard_tags(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     env = double_integrator()
-    NI4C(env, seed=0, tensorboard=str(tmp_path)).fit(
-        n_train=200, n_val=50, epochs=2, progress=False
-    )
+    NI4C(env, seed=0).fit(n_train=200, n_val=50, epochs=2, progress=False, log_dir=str(tmp_path))
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
@@ -189,9 +184,59 @@ def test_cli_smoke(tmp_path, capsys):
     ):
         assert (out / rel).exists(), rel
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["env_kwargs"] == {"n": 2} and cfg["seed"] == 3 and cfg["config"]["epochs"] == 1
+    assert cfg["env_kwargs"] == {"n": 2} and cfg["seed"] == 3 and cfg["train"]["epochs"] == 1
     assert main(argv + ["--resume"]) == 0
     assert "resumed stage 1" in capsys.readouterr().out
+
+
+def _cli_argv(out, *extra):
+    return ["--env", "NLinkPendulum-v0", "--env-kwargs", "n=2", "--epochs", "2", "--n-train",
+            "200", "--n-val", "50", "--seed", "3", "--out", str(out), *extra]
+
+
+def test_cli_resume_equals_an_uninterrupted_run_and_keeps_counts_and_curves(tmp_path, capsys):
+    from ni4c_learn.cli import main
+
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(_cli_argv(full)) == 0
+    assert main(_cli_argv(cut)) == 0
+    # the interrupted run: stage 1 had finished, stage 2 and the model are lost
+    import shutil
+
+    shutil.rmtree(cut / "model")
+    (cut / "checkpoints" / "stage2_best.pt").unlink()
+    capsys.readouterr()
+    assert main(_cli_argv(cut, "--resume")) == 0
+    text = capsys.readouterr().out
+    assert "resumed stage 1" in text
+    a = torch.load(full / "model" / "model.pt", weights_only=True)
+    b = torch.load(cut / "model" / "model.pt", weights_only=True)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    ma, mb = (json.loads((d / "model" / "config.json").read_text()) for d in (full, cut))
+    assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50)
+    assert mb["learning_curves"] == ma["learning_curves"]
+    assert f"samples used {ma['samples_used']}" in text
+
+
+def test_cli_resume_refuses_other_settings_and_usage_errors_make_no_folders(tmp_path, capsys):
+    from ni4c_learn.cli import main
+
+    out = tmp_path / "run"
+    assert main(_cli_argv(out, "--set", "weighting='none'")) == 0
+    capsys.readouterr()
+    assert main(_cli_argv(out, "--resume")) == 2  # without the --set: other options
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and "options" in err
+    argv = _cli_argv(out, "--resume", "--set", "weighting='none'")
+    argv[argv.index("--seed") + 1] = "4"
+    assert main(argv) == 2
+    assert "seed: saved 3, requested 4" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    assert main(_cli_argv(bad, "--set", "no_such_option=1")) == 2
+    assert "no_such_option" in capsys.readouterr().err and not bad.exists()
+    with pytest.raises(SystemExit):
+        main(_cli_argv(bad, "--seed=-1"))
+    assert not bad.exists()
 
 
 def test_fit_iterative_with_pluggable_roa():
@@ -200,11 +245,12 @@ def test_fit_iterative_with_pluggable_roa():
 
     def roa_fn(env_, policy, n, seed, horizon, **kw):
         calls.append(n)
-        return simple_roa(env_, policy, n=n, seed=seed, horizon=horizon, region="train")
+        return estimate_roa(env_, policy, n=n, seed=seed, horizon=horizon, region="train")
 
-    agent = NI4C(env, seed=0, progress=False)
+    agent = NI4C(env, seed=0)
     hist = agent.fit_iterative(
-        rounds=2, n_per_round=300, n_val=100, epochs=3, roa_fn=roa_fn, roa_n=50, roa_horizon=5.0
+        rounds=2, n_per_round=300, n_val=100, epochs=3, roa_fn=roa_fn, roa_n=50, roa_horizon=5.0,
+        quiet=True,
     )
     assert len(hist) == 2 and calls == [50, 50]
     assert hist[1]["n_samples"] == 600 and hist[0]["n_samples"] == 300
@@ -231,30 +277,19 @@ def test_mc_dropout_samples_and_failure_probability():
 
 
 def test_fit_restores_thread_and_subnormal_settings(di_agent):
-    from ni4c_learn.trainer import _denormals_flushed
+    from ni4c_learn.training import denormals_flushed
 
-    # fit flushes subnormals while training (speed) and must leave the process as it found it
-    assert not _denormals_flushed()
+    # fit trains on 1 thread with subnormals flushed (speed) and must leave the process as it
+    # found it: 2 threads and flushing on before, so a fit that reset either would fail here
+    assert not denormals_flushed()
     torch.set_flush_denormal(True)
+    torch.set_num_threads(2)
     try:
         NI4C(di_agent.env, seed=0).fit(n_train=64, n_val=32, epochs=1, progress=False)
-        assert _denormals_flushed()
+        assert denormals_flushed()
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_flush_denormal(False)
-    assert torch.get_num_threads() == 1
-
-
-def test_python_fallback_of_the_manual_steps_trains_the_same(di_agent):
-    """``torchscript=False`` (the plain-Python steps) follows the TorchScript run closely."""
-    env = di_agent.env
-    data = collect(env, 256, seed=0)
-    val = collect(env, 128, seed=1)
-    runs = [
-        NI4C(env, seed=0, torchscript=ts, progress=False).fit(
-            dataset=data, val_dataset=val, epochs=3
-        )
-        for ts in (True, False)
-    ]
-    for key in ("stage1/val_loss", "stage2/val_loss"):
-        a, b = (np.array(r.learning_curves[key]) for r in runs)
-        assert np.allclose(a, b, rtol=1e-3), key
+        torch.set_num_threads(1)
+    NI4C(di_agent.env, seed=0).fit(n_train=64, n_val=32, epochs=1, progress=False)
+    assert not denormals_flushed()

@@ -239,7 +239,8 @@ def test_fast_energy_and_bounds_match_system_methods():
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401
-    from ni4c_learn.roa import _bounds_checker, _energy
+    from ni4c_learn.rollout import bounds_checker as _bounds_checker
+    from ni4c_learn.rollout import energy_function as _energy
 
     rng = np.random.default_rng(0)
     track = gym.make("NLinkPendulumTrack-v0").unwrapped.system

@@ -1,0 +1,238 @@
+"""The NI4C model: the three networks, V and f_s, the data scales, and the two losses.
+
+Stage 1 fits ĝ (eq. 7) on ``f(x, u) − f(x, 0)`` in per-row normalised units. Stage 2 fits NN_P
+and π (eq. 11) on the error rows, ``f(x, 0) + ĝ(x, π(x)) − f_s(x)``, with ĝ frozen. Each loss is
+written once, in torch, on per-sample tensors that do not depend on trained weights and are
+built once per stage (`stage1_tensors`, `stage2_tensors`); autograd differentiates it.
+`NI4CModel.closed_loop_residual` is the plain reference of the stage-2 residual (a test checks
+that the loss on the precomputed tensors equals it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ni4c_learn.config import ModelConfig, TrainConfig
+from ni4c_learn.data import Dataset
+from ni4c_learn.nets import BoundedPolicy, ErrorMap, InputEffectNet, PNet, StableHypothesis
+
+__all__ = [
+    "NI4CModel",
+    "compute_scales",
+    "lyapunov_weight",
+    "stage1_tensors",
+    "stage1_loss",
+    "stage2_tensors",
+    "stage2_loss",
+    "squared_residual",
+]
+
+ResidualLoss = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def lyapunov_weight(system, cfg: ModelConfig) -> np.ndarray:
+    """The learner's Q: ``cfg.Q`` (a matrix or its diagonal) or the system's; validated."""
+    ne = len(system.error_indices)
+    Q = system.Q if cfg.Q is None else np.asarray(cfg.Q, dtype=np.float64)
+    if Q.ndim == 1:
+        Q = np.diag(Q)
+    if Q.shape != (ne, ne) or not np.allclose(Q, Q.T) or np.linalg.eigvalsh(Q).min() <= 0:
+        raise ValueError(f"Q must be a symmetric positive-definite ({ne}, {ne}) matrix")
+    return Q
+
+
+def _half_widths(system, region: str) -> tuple[np.ndarray, np.ndarray]:
+    box = system.region(region)
+    half = 0.5 * (box[1] - box[0])
+    return 0.5 * (box[0] + box[1]), np.where(half > 0, half, 1.0)
+
+
+class NI4CModel(nn.Module):
+    """The three NI4C networks plus all normalisation constants (buffers).
+
+    Parameters
+    ----------
+    system : ControlSystem
+        Plant description (facts only).
+    cfg : ModelConfig
+    scales : dict of arrays, optional
+        ``g_scale`` (nx,), ``res_scale`` (ne,), ``v_mean``, ``d_mean`` from the data
+        (`compute_scales`); unit defaults.
+    """
+
+    def __init__(self, system, cfg: ModelConfig, scales: dict[str, Any] | None = None):
+        super().__init__()
+        nx, nu = system.state_dim, system.action_dim
+        ne = len(system.error_indices)
+        center, half = _half_widths(system, cfg.region)
+        self.emap = ErrorMap(system.x_eq, center, half, system.error_indices, system.angle_indices)
+        uc = 0.5 * (system.u_low + system.u_high)
+        us = 0.5 * (system.u_high - system.u_low)
+        scales = scales or {}
+        kw = dict(hidden=cfg.hidden, depth=cfg.depth, dropout=cfg.dropout)
+        self.g = InputEffectNet(self.emap, nx, nu, uc, us, scales.get("g_scale", np.ones(nx)), **kw)
+        Q = lyapunov_weight(system, cfg)
+        d = None
+        if cfg.p_precondition == "balanced":
+            # D_i = sqrt(s_i / (2 Q_ii h_i)): −P∇V of order s_i (the row's spread) for e_i ~ h_i
+            s_res = np.asarray(scales.get("res_scale", np.ones(ne)), dtype=np.float64)
+            d = np.sqrt(s_res / (2.0 * np.diag(Q) * half[list(system.error_indices)]))
+        self.p = PNet(self.emap, nx, ne, cfg.p_rank, d=d, **kw)
+        alpha = system.alpha if cfg.alpha is None else float(cfg.alpha)
+        self.fs = StableHypothesis(self.p, Q, alpha, cfg.eps)
+        self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw)
+        res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
+        self.register_buffer("res_scale", res_scale)
+        self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
+        self.register_buffer("d_mean", torch.as_tensor(float(scales.get("d_mean", 1.0))))
+
+    def weight_distance(self, x: torch.Tensor, kind: str) -> torch.Tensor:
+        """Distance-to-x_eq measure of the loss weighting, normalised to mean 1 over the data:
+        ``V(x)/mean V`` ("lyapunov") or ``‖e/h‖²/mean`` with h the box half-widths ("distance")."""
+        e = self.emap.error(x)
+        if kind == "lyapunov":
+            return self.fs.lyapunov(e) / self.v_mean
+        h = self.emap.x_scale.index_select(-1, self.emap.err_idx)
+        return ((e / h) ** 2).sum(-1) / self.d_mean
+
+    def closed_loop_residual(self, x: torch.Tensor, f0e: torch.Tensor) -> torch.Tensor:
+        """Eq. 11 residual ``f(x,0) + ĝ(x, π(x)) − f_s(x)`` on error rows, divided by res_scale."""
+        u = self.pi(x)
+        g = self.g(x, u).index_select(-1, self.emap.err_idx)
+        return (f0e + g - self.fs(x)) / self.res_scale
+
+
+def _row_scale(*arrays: np.ndarray, floor: float) -> np.ndarray:
+    s = np.max(np.stack([a.std(axis=0) for a in arrays]), axis=0)
+    top = s.max() if s.size and np.isfinite(s).all() and s.max() > 0 else 1.0
+    return np.maximum(s, floor * top)
+
+
+def compute_scales(system, data: Dataset, cfg: ModelConfig, tc: TrainConfig) -> dict[str, Any]:
+    """Per-row output scales and the mean V of the data (see `TrainConfig.scale_floor`)."""
+    g = data.fu - data.f0
+    err = list(system.error_indices)
+    g_scale = _row_scale(g, floor=tc.scale_floor)
+    if tc.normalise_residual:
+        res_scale = _row_scale(data.f0[:, err], g[:, err], floor=tc.scale_floor)
+    else:
+        res_scale = np.ones(len(err))
+    Q = lyapunov_weight(system, cfg)
+    e = system.error(data.x)
+    v_mean = float(np.einsum("bi,ij,bj->b", e, Q, e).mean())
+    half = _half_widths(system, cfg.region)[1][err]
+    d_mean = float(((e / half) ** 2).sum(axis=1).mean())
+    return {
+        "g_scale": g_scale,
+        "res_scale": res_scale,
+        "v_mean": max(v_mean, 1e-12),
+        "d_mean": max(d_mean, 1e-12),
+    }
+
+
+# ----------------------------------------------------------------------------- stage 1 (eq. 7)
+def stage1_tensors(m: NI4CModel, data: Dataset) -> list[torch.Tensor]:
+    """[(N, 2, nx+nu) stacked inputs (x̃, ũ) and (x̃, 0̃), (N, nx) normalised targets]."""
+    g = m.g
+    dt = m.emap.x_eq.dtype  # the model's float type
+    x = torch.as_tensor(data.x, dtype=dt)
+    u = torch.as_tensor(data.u, dtype=dt)
+    with torch.no_grad():
+        gn = torch.as_tensor(data.fu - data.f0, dtype=dt) / g.out_scale
+        xn = m.emap.normalise(x)
+        un = (u - g.u_center) / g.u_scale
+        u0 = (-g.u_center / g.u_scale).expand_as(un)
+        inp = torch.stack([torch.cat([xn, un], -1), torch.cat([xn, u0], -1)], 1).contiguous()
+    return [inp, gn]
+
+
+def stage1_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
+    """Eq. 7 in normalised output units: ``mean ‖(h(x̃,ũ) − h(x̃,0̃)) − (f(x,u) − f(x,0))/s‖²``."""
+    h = m.g.h
+
+    def loss(inp: torch.Tensor, gn: torch.Tensor) -> torch.Tensor:
+        b, _, k = inp.shape
+        out = h(inp.reshape(2 * b, k)).reshape(b, 2, -1)
+        return ((out[:, 0] - out[:, 1] - gn) ** 2).sum(-1).mean()
+
+    return loss
+
+
+# ---------------------------------------------------------------------------- stage 2 (eq. 11)
+def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.Tensor]:
+    """[x̃, ∇V, V, ‖∇V‖² (guarded), loss weight, f(x,0)_err / r, h(x̃, 0̃)_err, ĝ's first-layer
+    state part] per sample: everything of eq. 11 that the trained weights do not change."""
+    g, fs = m.g, m.fs
+    err = m.emap.err_idx
+    dt = m.emap.x_eq.dtype  # the model's float type
+    x = torch.as_tensor(data.x, dtype=dt)
+    with torch.no_grad():
+        f0e = torch.as_tensor(data.f0, dtype=dt).index_select(-1, err)
+        xn = m.emap.normalise(x)
+        e = m.emap.error(x)
+        grad = 2.0 * e @ fs.Q
+        v = (e * (e @ fs.Q)).sum(-1, keepdim=True)
+        g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
+        if tc.weighting == "none":
+            w = torch.ones(len(x), dtype=dt)
+        else:
+            c = float(tc.weight_c)
+            w = (1.0 + c) / (m.weight_distance(x, tc.weighting) + c)
+        u0 = (-g.u_center / g.u_scale).expand(len(x), -1)
+        was = g.h.training
+        g.h.eval()
+        h0 = g.h(torch.cat([xn, u0], -1)).index_select(-1, err)
+        g.h.train(was)
+        first = g.h.hidden[0]  # frozen: its state part is a constant per sample
+        hx = xn @ first.weight[:, : xn.shape[1]].T + first.bias
+    return [xn, grad, v, g2, w, f0e / m.res_scale, h0, hx]
+
+
+def squared_residual(r: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Eq. 11's reduction: ``mean_b w_b ‖r_b‖²`` (the default stage-2 loss of a residual)."""
+    return (w * (r * r).sum(-1)).mean()
+
+
+def stage2_loss(
+    m: NI4CModel, reduce: ResidualLoss = squared_residual
+) -> Callable[..., torch.Tensor]:
+    """Eq. 11 (weighted, row-normalised): ``reduce(r, w)`` of the residual
+    ``r = (f0 + ĝ(x, π(x)) − f_s(x)) / res_scale`` (``reduce`` is `squared_residual` unless a
+    study passes its own, see `NI4C.fit`'s ``stage2_loss``)."""
+    pi, g, p, fs = m.pi, m.g, m.p, m.fs
+    err = m.emap.err_idx
+    xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
+    g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
+    inv_r = (1.0 / m.res_scale).detach()
+    ne, rank, alpha = p.ne, p.rank, fs.alpha
+    nx = xn_eq.shape[1]
+    h_rest = list(g.h.hidden)[1:]
+    w_out = g.h.out.weight.index_select(0, err).detach()
+    b_out = g.h.out.bias.index_select(0, err).detach()
+
+    def loss(xn, grad, v, g2, w, f0r, h0, hx):
+        b = xn.shape[0]
+        z_all = pi.m(torch.cat([xn, xn_eq], 0))
+        z = z_all[:b] - z_all[b:]
+        u = pi.u_eq + pi.span * (torch.sigmoid(z + pi.bias) - torch.sigmoid(pi.bias))
+        un = (u - g.u_center) / g.u_scale
+        # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
+        hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
+        for layer in h_rest:
+            hid = torch.relu(layer(hid))
+        gerr = (torch.addmm(b_out, hid, w_out.T) - h0) * g_fac
+        out = p.mlp(xn)
+        a = out[:, : rank * ne].reshape(b, rank, ne)
+        bb = out[:, rank * ne :].reshape(b, ne, ne)
+        core = a.transpose(1, 2) @ a + bb - bb.transpose(1, 2)
+        pg = p.d * (core @ (p.d * grad).unsqueeze(-1)).squeeze(-1)
+        wv = (grad * pg).sum(-1, keepdim=True)
+        f_s = -pg - torch.relu(alpha * v - wv) / g2 * grad
+        return reduce(f0r + gerr - f_s * inv_r, w)
+
+    return loss

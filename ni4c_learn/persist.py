@@ -1,0 +1,137 @@
+"""NI4C model files: ``model.pt`` (a state dict of tensors) and ``config.json``.
+
+Loading uses ``torch.load(..., weights_only=True)``, so a file cannot run code. The JSON holds
+the structural `ModelConfig` (restored), the last fit's `TrainConfig` (a record, not restored),
+counts, curves and the plant's signature: a model is refused for a plant with other dimensions,
+indices, equilibrium or bounds, and loaded with a warning when only the plant's constants, dt,
+regions, Q or α differ.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json, to_jsonable
+
+__all__ = ["save", "load", "system_signature", "PlantMismatchWarning"]
+
+MODEL_FILE = "model.pt"
+CONFIG_FILE = "config.json"
+FORMAT_VERSION = 2
+
+# signature entries a model cannot be used without (network shapes, what π(x_eq) is, the bound)
+_STRUCTURAL = ("name", "state_dim", "action_dim", "error_indices", "angle_indices", "x_eq",
+               "u_eq", "u_low", "u_high")
+
+
+class PlantMismatchWarning(UserWarning):
+    """A model is loaded for a plant whose constants, dt, regions, Q or α differ from its own."""
+
+
+def _rounded(a: Any) -> Any:
+    return np.round(np.asarray(a, dtype=np.float64), 12).tolist()
+
+
+def system_signature(system) -> dict[str, Any]:
+    """Everything about a plant a model depends on, JSON-able (floats rounded to 1e-12)."""
+    return to_jsonable({
+        "name": system.name,
+        "state_dim": system.state_dim,
+        "action_dim": system.action_dim,
+        "error_indices": list(system.error_indices),
+        "angle_indices": list(system.angle_indices),
+        "x_eq": _rounded(system.x_eq),
+        "u_eq": _rounded(system.u_eq),
+        "u_low": _rounded(system.u_low),
+        "u_high": _rounded(system.u_high),
+        "dt": float(system.dt),
+        "state_bounds": _rounded(np.nan_to_num(system.state_bounds, posinf=1e300, neginf=-1e300)),
+        "train_region": _rounded(system.train_region),
+        "roa_region": _rounded(system.roa_region),
+        "Q": _rounded(system.Q),
+        "alpha": float(system.alpha),
+        "params": {str(k): to_jsonable(v) for k, v in sorted(system.params.items())},
+    })
+
+
+def save(agent, path: str | os.PathLike) -> Path:
+    """Write ``path/model.pt`` and ``path/config.json`` for ``agent`` (atomic)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save({k: v.detach().clone() for k, v in agent.model.state_dict().items()}, buf)
+    atomic_write_bytes(path / MODEL_FILE, buf.getvalue())
+    atomic_write_json(path / CONFIG_FILE, {
+        "format_version": FORMAT_VERSION,
+        "method": "ni4c",
+        "seed": agent.seed,
+        "preset": agent.preset,
+        "model": to_jsonable(dataclasses.asdict(agent.model_config)),
+        "train": to_jsonable(agent.last_fit.get("train", dataclasses.asdict(agent.train_config))),
+        "fit": to_jsonable({k: v for k, v in agent.last_fit.items() if k != "train"}),
+        "system": system_signature(agent.system),
+        "samples_used": int(agent.samples_used),
+        "fit_seconds": float(agent.fit_seconds),
+        "learning_curves": agent.learning_curves,
+        "history": to_jsonable(agent.history),
+    })
+    return path
+
+
+def load(cls, path: str | os.PathLike, env):
+    """Rebuild an agent of class ``cls`` from ``path`` for ``env`` (see `save`)."""
+    from ni4c_learn.trainer import env_system
+
+    path = Path(path)
+    cfg_path, model_path = path / CONFIG_FILE, path / MODEL_FILE
+    if not cfg_path.exists() or not model_path.exists():
+        raise FileNotFoundError(f"{path}: expected {CONFIG_FILE} and {MODEL_FILE}")
+    try:
+        meta = json.loads(cfg_path.read_text())
+        model_cfg = dict(meta["model"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{cfg_path}: corrupt NI4C config ({exc})") from exc
+    if meta.get("method") != "ni4c" or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{cfg_path}: not an NI4C model of format {FORMAT_VERSION}")
+    _, system = env_system(env)
+    want, got = system_signature(system), meta.get("system") or {}
+    hard = sorted(k for k in _STRUCTURAL if want.get(k) != got.get(k))
+    if hard:
+        raise ValueError(f"{path}: model was trained for a different system (differs in {hard})")
+    soft = sorted(k for k in want if k not in _STRUCTURAL and want[k] != got.get(k))
+    if soft:
+        warnings.warn(
+            f"{path}: the plant differs from the one the model was trained on in {soft}",
+            PlantMismatchWarning,
+            stacklevel=3,
+        )
+    try:
+        state = torch.load(model_path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{model_path}: corrupt or unreadable weights ({exc})") from exc
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{model_path}: expected a state dict of tensors")
+    # the saved model fields override the preset's; the preset's training options are the
+    # defaults of a later refit (training options are never restored)
+    agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"), **model_cfg)
+    try:
+        agent.model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"{model_path}: weights do not match the config ({exc})") from exc
+    agent.model.eval()
+    agent.samples_used = int(meta.get("samples_used", 0))
+    agent.fit_seconds = float(meta.get("fit_seconds", 0.0))
+    agent.learning_curves = {k: list(v) for k, v in meta.get("learning_curves", {}).items()}
+    agent.history = list(meta.get("history", []))
+    curves = agent.learning_curves
+    agent._lr_steps = sum(len(v) for k, v in curves.items() if k.endswith("val_loss"))
+    return agent

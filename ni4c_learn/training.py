@@ -1,0 +1,181 @@
+"""One training-stage runner for both NI4C stages: batch, loss, ``backward()``, ``step()``, log.
+
+A `Stage` says what to train (parameters, a loss on per-sample tensors, the modules to put in
+training mode) and on which data; `run_stage` runs it with `torch.optim.Adam`, the paper's
+per-epoch learning-rate decay (with a floor), validation after every epoch, the best weights
+kept (and written to a checkpoint folder when one is given) and a `TrainingDivergedError` naming
+the stage and epoch when a loss turns NaN/inf.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ni4c_learn.io import atomic_write_bytes
+
+__all__ = ["Stage", "TrainingLog", "TrainingDivergedError", "run_stage", "denormals_flushed"]
+
+
+class TrainingDivergedError(RuntimeError):
+    """A training loss became NaN or infinite (the message names the stage and epoch)."""
+
+
+@dataclass
+class Stage:
+    """What one stage trains.
+
+    Attributes
+    ----------
+    name : str
+        "stage1" or "stage2" (the learning-curve and TensorBoard prefix).
+    params : list of nn.Parameter
+    loss : callable
+        ``loss(*batch) -> scalar`` on row-slices of ``train`` / ``val``.
+    train, val : list of torch.Tensor
+        Per-sample tensors (first dimension = samples).
+    modules : list of nn.Module
+        Set to training mode during epochs (dropout), evaluation mode for validation.
+    epochs, batch_size : int
+    lr, lr_decay, lr_min, weight_decay : float
+        Adam's learning rate ``max(lr · lr_decay^epoch, lr_min)`` and L2 weight decay.
+    """
+
+    name: str
+    params: list[nn.Parameter]
+    loss: Callable[..., torch.Tensor]
+    train: list[torch.Tensor]
+    val: list[torch.Tensor]
+    modules: list[nn.Module]
+    epochs: int
+    batch_size: int
+    lr: float
+    lr_decay: float = 1.0
+    lr_min: float = 0.0
+    weight_decay: float = 0.0
+
+
+@dataclass
+class TrainingLog:
+    """Learning curves of an agent (``stage1/train_loss`` ...) and an optional TensorBoard writer.
+
+    Curves grow across fits, and TensorBoard steps are the curve positions (``lr`` uses a
+    counter over every epoch of every stage), so a second fit never overwrites the first's
+    steps.
+    """
+
+    curves: dict[str, list[float]] = field(default_factory=dict)
+    writer: Any = None
+    lr_steps: int = 0
+
+    def epoch(self, stage: str, train_loss: float, val_loss: float, lr: float) -> None:
+        tr = self.curves.setdefault(f"{stage}/train_loss", [])
+        va = self.curves.setdefault(f"{stage}/val_loss", [])
+        tr.append(train_loss)
+        va.append(val_loss)
+        if self.writer is not None:
+            self.writer.add_scalar(f"{stage}/train_loss", train_loss, len(tr) - 1)
+            self.writer.add_scalar(f"{stage}/val_loss", val_loss, len(va) - 1)
+            self.writer.add_scalar("lr", lr, self.lr_steps)
+        self.lr_steps += 1
+
+
+def run_stage(
+    stage: Stage,
+    gen: torch.Generator,
+    log: TrainingLog,
+    checkpoint: Callable[[str], None] | None = None,
+    progress: bool = False,
+) -> float:
+    """Train ``stage`` and leave its best (lowest validation loss) weights in place.
+
+    Parameters
+    ----------
+    stage : Stage
+    gen : torch.Generator
+        Shuffles the samples every epoch.
+    log : TrainingLog
+    checkpoint : callable, optional
+        ``checkpoint(stage.name)`` after every new best epoch (writes the weights to disk).
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    float
+        The best validation loss.
+    """
+    from tqdm.auto import tqdm
+
+    opt = torch.optim.Adam(stage.params, lr=stage.lr, weight_decay=stage.weight_decay, fused=True)
+    n = stage.train[0].shape[0]
+    bs = min(int(stage.batch_size), n)
+    best, best_state = math.inf, None
+    bar = tqdm(range(stage.epochs), desc=f"NI4C {stage.name}", disable=not progress, leave=False)
+    for epoch in bar:
+        lr = max(stage.lr * stage.lr_decay**epoch, stage.lr_min)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        _mode(stage.modules, train=True)
+        perm = torch.randperm(n, generator=gen)
+        total, n_batches = torch.zeros(()), 0
+        for k in range(0, n - bs + 1, bs):
+            rows = perm[k : k + bs]
+            loss = stage.loss(*(t[rows] for t in stage.train))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.detach()
+            n_batches += 1
+        _mode(stage.modules, train=False)
+        with torch.no_grad():
+            val_loss = float(stage.loss(*stage.val))
+        train_loss = float(total) / max(n_batches, 1)
+        if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+            if best_state is not None:
+                _restore(stage.params, best_state)
+            raise TrainingDivergedError(
+                f"NI4C {stage.name}: loss became non-finite at epoch {epoch + 1}/{stage.epochs} "
+                f"(train {train_loss}, val {val_loss}); best weights restored"
+            )
+        log.epoch(stage.name, train_loss, val_loss, lr)
+        if val_loss < best:
+            best = val_loss
+            best_state = [p.detach().clone() for p in stage.params]
+            if checkpoint is not None:
+                checkpoint(stage.name)
+        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}", refresh=False)
+    bar.close()
+    if best_state is not None:
+        _restore(stage.params, best_state)
+    return best
+
+
+def _mode(modules: Sequence[nn.Module], train: bool) -> None:
+    for mod in modules:
+        mod.train(train)
+
+
+def _restore(params: Sequence[nn.Parameter], state: Sequence[torch.Tensor]) -> None:
+    with torch.no_grad():
+        for p, s in zip(params, state, strict=True):
+            p.copy_(s)
+
+
+def save_state(module: nn.Module, path: Path) -> None:
+    """Write ``module``'s state dict (tensors only) to ``path`` atomically."""
+    buf = io.BytesIO()
+    torch.save({k: v.detach().clone() for k, v in module.state_dict().items()}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def denormals_flushed() -> bool:
+    """Whether this thread currently flushes subnormal float32 values to zero."""
+    return bool(torch.tensor(1e-40, dtype=torch.float32).mul(1.0).item() == 0.0)
