@@ -289,42 +289,48 @@ class _Level:
         x = np.concatenate(out)[:n]
         return x
 
-    def ray(self, x, t):
-        """Points x_eq + t (x - x_eq) on error coordinates (exogenous kept): (len(t), nx)."""
-        e = self.ck.sys.error(x[None])[0]
-        exo = np.repeat(x[None, self.ck.exo], len(t), axis=0)
-        return self.ck.embed(t[:, None] * e[None], exo)
+    def rays(self, x, t):
+        """Points x_eq + t_k (x_k - x_eq) on error coordinates, exogenous kept: t (m, K)."""
+        e, exo = self.ck.sys.error(x), x[:, self.ck.exo]
+        m, k = t.shape
+        pts = self.ck.embed((t[:, :, None] * e[:, None, :]).reshape(m * k, -1),
+                            np.repeat(exo, k, axis=0))
+        return pts.reshape(m, k, -1)
 
-    def first_violation(self, x, lo, hi, n=24, iters=14):
-        """Smallest level of a violation on x's ray between levels lo and hi (inf if none)."""
-        V, ck = self.V, self.ck
-        t = np.linspace(0.0, 1.0, 4 * n + 1)[1:]
+    def first_violations(self, x, lo, hi, n=24, iters=14):
+        """Per row of x: the smallest level on its ray from x_eq, within [lo, hi], at which g > 0
+        (bracketed on n points, then bisected); (levels (m,), points (m, nx)); inf if none."""
+        V, ck, m = self.V, self.ck, len(x)
         if V.S is not None:
-            vx = float(V(x[None])[0])
-            t = np.linspace(math.sqrt(lo / vx), math.sqrt(hi / vx), n + 1)
-        pts = self.ray(x, t)
-        v = V(pts)
-        keep = (v >= lo) & (v <= hi)
-        if not keep.any():
-            return math.inf, None
-        t, pts, v = t[keep], pts[keep], v[keep]
-        bad = ck.violation(pts, V) > 0
-        if not bad.any():
-            return math.inf, None
-        k = int(np.argmax(bad))
-        a, b = (t[k - 1] if k > 0 else t[0] * 0.0), t[k]
-        if k == 0 and V.S is not None:
-            return float(v[0]), pts[0]
-        for _ in range(iters):
-            m = 0.5 * (a + b)
-            p = self.ray(x, np.array([m]))
-            vm = float(V(p)[0])
-            if vm >= lo and ck.violation(p, V)[0] > 0:
-                b = m
-            else:
-                a = m
-        p = self.ray(x, np.array([b]))
-        return float(V(p)[0]), p[0]
+            vx = np.maximum(V(x), 1e-300)[:, None]
+            t = np.sqrt(lo / vx) + (np.sqrt(hi / vx) - np.sqrt(lo / vx)) * np.linspace(0, 1, n)
+        else:
+            t = np.repeat(np.linspace(0.0, 1.0, 4 * n + 1)[None, 1:], m, axis=0)
+        pts = self.rays(x, t)
+        flat = pts.reshape(-1, x.shape[1])
+        v = V(flat).reshape(t.shape)
+        ok = (v >= lo * (1 - 1e-12)) & (v <= hi * (1 + 1e-12))
+        bad = np.zeros(t.shape, dtype=bool)
+        if ok.any():
+            bad[ok] = ck.violation(flat[ok.ravel()], V) > 0
+        has = bad.any(axis=1)
+        levels, out = np.full(m, math.inf), np.full(x.shape, np.nan)
+        if not has.any():
+            return levels, out
+        rows = np.flatnonzero(has)
+        k = np.argmax(bad[rows], axis=1)
+        b_t = t[rows, k]
+        a_t = np.where(k > 0, t[rows, np.maximum(k - 1, 0)], t[rows, 0] * (V.S is None))
+        xr = x[rows]
+        for _ in range(iters if V.S is None or (k > 0).any() else 0):
+            mid = 0.5 * (a_t + b_t)
+            p = self.rays(xr, mid[:, None])[:, 0]
+            vm = V(p)
+            viol = (vm >= lo) & (ck.violation(p, V) > 0)
+            b_t, a_t = np.where(viol, mid, b_t), np.where(viol, a_t, mid)
+        p = self.rays(xr, b_t[:, None])[:, 0]
+        levels[rows], out[rows] = V(p), p
+        return levels, out
 
     def project(self, x, lo, hi):
         v = self.V(x)
@@ -332,16 +338,15 @@ class _Level:
             tgt = np.clip(v, lo, hi)
             e = self.ck.sys.error(x) * np.sqrt(tgt / np.maximum(v, 1e-300))[:, None]
             return self.ck.embed(e, x[:, self.ck.exo])
-        out = x.copy()
-        for i in np.flatnonzero(v > hi):  # bisect back along the ray
-            a, b = 0.0, 1.0
+        out, i = x.copy(), np.flatnonzero(v > hi)
+        if i.size:  # bisect back along the rays, all at once
+            e, exo = self.ck.sys.error(x[i]), x[i][:, self.ck.exo]
+            a, b = np.zeros(i.size), np.ones(i.size)
             for _ in range(30):
                 m = 0.5 * (a + b)
-                if self.V(self.ray(x[i], np.array([m])))[0] > hi:
-                    b = m
-                else:
-                    a = m
-            out[i] = self.ray(x[i], np.array([a]))[0]
+                over = self.V(self.ck.embed(m[:, None] * e, exo)) > hi
+                b, a = np.where(over, m, b), np.where(over, a, m)
+            out[i] = self.ck.embed(a[:, None] * e, exo)
         return out
 
 
@@ -438,7 +443,7 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
     info["residual"] = r0
     # radius: start at the box's scale, shrink until the measured M is consistent
     e_box = np.min(np.minimum(-lv.dom[0], lv.dom[1]) ** 2 / np.diag(np.linalg.inv(P)))
-    rad = math.sqrt(e_box)
+    rad = 0.5 * math.sqrt(e_box)  # leave an annulus for the decrease check
     M = 0.0
     for _ in range(12):
         ratios = []
@@ -494,12 +499,13 @@ class _Search:
         self.levels: list[float] = []
 
     def add(self, xs: np.ndarray) -> None:
-        for x in xs[:64]:
-            lev, p = self.lv.first_violation(x, self.rho_in, self.c)
-            if p is not None and lev < self.c:
+        levels, pts = self.lv.first_violations(xs[:64], self.rho_in, self.c)
+        for lev, p in zip(levels, pts, strict=True):
+            if lev < self.c:
                 self.cex.append(p)
-                self.levels.append(lev)
-                self.c = lev * (1.0 - 1e-6)
+                self.levels.append(float(lev))
+        if np.isfinite(levels).any():
+            self.c = min(self.c, float(levels.min()) * (1.0 - 1e-6))
 
     def pool(self, n: int) -> None:
         lv = self.lv
