@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ni4c_envs.env import DEFAULT_HORIZON, ControlEnv, ControlVectorEnv
+from ni4c_envs.env import PlantEnv, PlantVectorEnv
 from ni4c_envs.system import ControlSystem
 
 __all__ = [
@@ -199,7 +199,7 @@ def cartpole_energy(system: ControlSystem, x: np.ndarray) -> np.ndarray:
     return kinetic + m * g * length * np.cos(th)
 
 
-class CartPoleEnv(ControlEnv):
+class CartPoleEnv(PlantEnv):
     """Balance an inverted pendulum on a laterally sliding cart.
 
     ## Description
@@ -260,8 +260,7 @@ class CartPoleEnv(ControlEnv):
     * v0: initial version (NI4C reproduction).
     """
 
-    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        super().__init__(make_cartpole_system(**kwargs), render_mode=render_mode)
+    make_system = staticmethod(make_cartpole_system)
 
     def draw(self, ax: Any, state: np.ndarray) -> None:
         """Draw the track, the cart and the pole for ``state`` on a matplotlib axes."""
@@ -287,19 +286,7 @@ class CartPoleEnv(ControlEnv):
         ax.set_axis_off()
 
 
-class CartPoleVectorEnv(ControlVectorEnv):
+class CartPoleVectorEnv(PlantVectorEnv):
     """``num_envs`` cart-poles stepped in one batched numpy call (see `CartPoleEnv`)."""
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = DEFAULT_HORIZON,
-        render_mode: str | None = None,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_cartpole_system(**kwargs),
-            num_envs=num_envs,
-            max_episode_steps=max_episode_steps,
-            render_mode=render_mode,
-        )
+    make_system = staticmethod(make_cartpole_system)

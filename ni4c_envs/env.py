@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,7 @@ from gymnasium.vector.utils import batch_space
 
 from ni4c_envs.system import ControlSystem, as_batch, rk4_step, wrap_angles
 
-__all__ = ["ControlEnv", "ControlVectorEnv"]
+__all__ = ["ControlEnv", "ControlVectorEnv", "PlantEnv", "PlantVectorEnv"]
 
 DEFAULT_HORIZON = 200  # the paper's RL episode length (steps); also the registered limit
 
@@ -285,3 +286,83 @@ class ControlVectorEnv(_ControlCore, VectorEnv):
         self.prev_done = terminated | truncated
         self.state = x_next
         return self._observe(x_next), reward, terminated, truncated, {"state": x_next.copy()}
+
+
+def _plant_factory(cls: type) -> Callable[..., ControlSystem]:
+    make = getattr(cls, "make_system", None)
+    if make is None:
+        raise TypeError(
+            f"{cls.__name__} must set make_system = staticmethod(<the plant's make_*_system>)"
+        )
+    return make
+
+
+class PlantEnv(ControlEnv):
+    """A registered plant's env: the `ControlEnv` of ``make_system(**kwargs)``.
+
+    A plant module sets ``make_system = staticmethod(make_<plant>_system)`` on its subclass
+    (and overrides `draw`); every keyword other than ``render_mode`` and ``penalty_horizon``
+    is a physical constant that goes to ``make_system``, where invalid values raise.
+
+    Parameters
+    ----------
+    render_mode : {None, "rgb_array"}
+    penalty_horizon : int, keyword-only
+        Steps used to size the terminal penalty (see `ControlEnv`).
+    **kwargs
+        The plant's constants, passed to ``make_system``.
+    """
+
+    make_system: ClassVar[Callable[..., ControlSystem]]
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        penalty_horizon: int = DEFAULT_HORIZON,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            _plant_factory(type(self))(**kwargs),
+            render_mode=render_mode,
+            penalty_horizon=penalty_horizon,
+        )
+
+
+class PlantVectorEnv(ControlVectorEnv):
+    """A registered plant's batched env: ``num_envs`` copies of ``make_system(**kwargs)``.
+
+    The ``vector_entry_point`` of every registered id is a subclass that only sets
+    ``make_system = staticmethod(make_<plant>_system)``; keywords are those of the plant's
+    `PlantEnv` plus ``num_envs`` and ``max_episode_steps``.
+
+    Parameters
+    ----------
+    num_envs : int
+        Number of copies stepped together.
+    max_episode_steps : int
+        Truncation limit of every sub-env (default 200, the registered limit).
+    render_mode : None
+        The vector env does not render.
+    penalty_horizon, **kwargs
+        As for `PlantEnv`.
+    """
+
+    make_system: ClassVar[Callable[..., ControlSystem]]
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int = DEFAULT_HORIZON,
+        render_mode: str | None = None,
+        *,
+        penalty_horizon: int = DEFAULT_HORIZON,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            _plant_factory(type(self))(**kwargs),
+            num_envs=num_envs,
+            max_episode_steps=max_episode_steps,
+            penalty_horizon=penalty_horizon,
+            render_mode=render_mode,
+        )

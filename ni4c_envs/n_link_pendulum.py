@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs._kane import PendulumDynamics
-from ni4c_envs.env import DEFAULT_HORIZON, ControlEnv, ControlVectorEnv
+from ni4c_envs.env import PlantEnv, PlantVectorEnv
 from ni4c_envs.system import ControlSystem
 
 __all__ = [
@@ -219,7 +219,7 @@ def _setup_axes(ax: Any, total_length: float, title: str) -> None:
     ax.text(0.02, 0.98, title, transform=ax.transAxes, va="top", ha="left")
 
 
-class NLinkPendulumEnv(ControlEnv):
+class NLinkPendulumEnv(PlantEnv):
     """Balance an n-link pendulum upright with one torque per link.
 
     ## Description
@@ -280,18 +280,7 @@ class NLinkPendulumEnv(ControlEnv):
     * v0: initial version (NI4C 2-link/3-link configuration; any n up to 8).
     """
 
-    def __init__(
-        self,
-        render_mode: str | None = None,
-        n: int = 2,
-        penalty_horizon: int = DEFAULT_HORIZON,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_n_link_pendulum_system(n=n, **kwargs),
-            render_mode=render_mode,
-            penalty_horizon=penalty_horizon,
-        )
+    make_system = staticmethod(make_n_link_pendulum_system)
 
     def draw(self, ax: Any, state: np.ndarray) -> None:
         """Draw the links (lines) and masses (discs) of ``state`` on a matplotlib axes."""
@@ -301,22 +290,7 @@ class NLinkPendulumEnv(ControlEnv):
         draw_links(ax, state[:n], p["lengths"], p["masses"])
 
 
-class NLinkPendulumVectorEnv(ControlVectorEnv):
+class NLinkPendulumVectorEnv(PlantVectorEnv):
     """``num_envs`` n-link pendulums stepped in one numpy call (see `NLinkPendulumEnv`)."""
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = DEFAULT_HORIZON,
-        render_mode: str | None = None,
-        n: int = 2,
-        penalty_horizon: int = DEFAULT_HORIZON,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_n_link_pendulum_system(n=n, **kwargs),
-            num_envs=num_envs,
-            max_episode_steps=max_episode_steps,
-            penalty_horizon=penalty_horizon,
-            render_mode=render_mode,
-        )
+    make_system = staticmethod(make_n_link_pendulum_system)

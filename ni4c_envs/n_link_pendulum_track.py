@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ni4c_envs.env import DEFAULT_HORIZON, ControlEnv, ControlVectorEnv
+from ni4c_envs.env import PlantEnv, PlantVectorEnv
 from ni4c_envs.n_link_pendulum import (
     OMEGA_MAX,
     TRAIN_OMEGA,
@@ -310,7 +310,7 @@ def make_n_link_pendulum_track_system(
     )
 
 
-class NLinkPendulumTrackEnv(ControlEnv):
+class NLinkPendulumTrackEnv(PlantEnv):
     """Make both links of a 2-link pendulum follow smooth reference trajectories.
 
     ## Description
@@ -368,17 +368,7 @@ class NLinkPendulumTrackEnv(ControlEnv):
     * v0: initial version.
     """
 
-    def __init__(
-        self,
-        render_mode: str | None = None,
-        penalty_horizon: int = DEFAULT_HORIZON,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_n_link_pendulum_track_system(**kwargs),
-            render_mode=render_mode,
-            penalty_horizon=penalty_horizon,
-        )
+    make_system = staticmethod(make_n_link_pendulum_track_system)
 
     @property
     def reference(self) -> Reference:
@@ -396,21 +386,7 @@ class NLinkPendulumTrackEnv(ControlEnv):
         ax.legend(loc="lower right", fontsize=8)
 
 
-class NLinkPendulumTrackVectorEnv(ControlVectorEnv):
+class NLinkPendulumTrackVectorEnv(PlantVectorEnv):
     """``num_envs`` tracking tasks stepped in one numpy call (see `NLinkPendulumTrackEnv`)."""
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = DEFAULT_HORIZON,
-        render_mode: str | None = None,
-        penalty_horizon: int = DEFAULT_HORIZON,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_n_link_pendulum_track_system(**kwargs),
-            num_envs=num_envs,
-            max_episode_steps=max_episode_steps,
-            penalty_horizon=penalty_horizon,
-            render_mode=render_mode,
-        )
+    make_system = staticmethod(make_n_link_pendulum_track_system)

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ni4c_envs.env import DEFAULT_HORIZON, ControlEnv, ControlVectorEnv
+from ni4c_envs.env import PlantEnv, PlantVectorEnv
 from ni4c_envs.system import ControlSystem
 
 __all__ = ["make_vehicle_path_system", "VehiclePathEnv", "VehiclePathVectorEnv"]
@@ -157,7 +157,7 @@ def make_vehicle_path_system(
     )
 
 
-class VehiclePathEnv(ControlEnv):
+class VehiclePathEnv(PlantEnv):
     """Steer a kinematic bicycle onto a straight or circular path.
 
     ## Description
@@ -213,8 +213,10 @@ class VehiclePathEnv(ControlEnv):
     * v0: initial version (NI4C reproduction).
     """
 
+    make_system = staticmethod(make_vehicle_path_system)
+
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        super().__init__(make_vehicle_path_system(**kwargs), render_mode=render_mode)
+        super().__init__(render_mode=render_mode, **kwargs)
         self.last_action = self.system.u_eq.copy()
 
     def reset(
@@ -266,19 +268,7 @@ class VehiclePathEnv(ControlEnv):
         ax.set_axis_off()
 
 
-class VehiclePathVectorEnv(ControlVectorEnv):
+class VehiclePathVectorEnv(PlantVectorEnv):
     """``num_envs`` vehicles stepped in one batched numpy call (see `VehiclePathEnv`)."""
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        max_episode_steps: int = DEFAULT_HORIZON,
-        render_mode: str | None = None,
-        **kwargs: Any,
-    ) -> None:
-        super().__init__(
-            make_vehicle_path_system(**kwargs),
-            num_envs=num_envs,
-            max_episode_steps=max_episode_steps,
-            render_mode=render_mode,
-        )
+    make_system = staticmethod(make_vehicle_path_system)

@@ -357,3 +357,58 @@ def test_package_root_exports_the_black_box_helpers():
     exec("from ni4c_envs import *", namespace)
     env = namespace["ZeroInputQuery"](gym.make("CartPole-NI4C-v0"))
     assert env.f0(np.zeros(4)).shape == (4,)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), CASES[1:2] + CASES[4:], ids=CASE_IDS[1:2] + CASE_IDS[4:]
+)
+def test_plant_envs_share_one_constructor_and_keep_their_entry_points(env_id, kwargs):
+    from gymnasium.envs.registration import load_env_creator
+
+    from ni4c_envs.env import PlantEnv, PlantVectorEnv
+
+    spec = gym.spec(env_id)
+    module = spec.entry_point.split(":")[0]
+    assert spec.vector_entry_point == spec.entry_point.replace("Env", "VectorEnv")
+    assert module.startswith("ni4c_envs.") and module == spec.vector_entry_point.split(":")[0]
+    single_cls, vector_cls = (
+        load_env_creator(spec.entry_point),
+        load_env_creator(spec.vector_entry_point),
+    )
+    assert issubclass(single_cls, PlantEnv) and issubclass(vector_cls, PlantVectorEnv)
+    assert single_cls.make_system is vector_cls.make_system
+    # the same keywords reach the same system description in both
+    env = gym.make(env_id, penalty_horizon=7, **kwargs).unwrapped
+    venv = gym.make_vec(
+        env_id, num_envs=2, vectorization_mode="vector_entry_point", penalty_horizon=7, **kwargs
+    ).unwrapped
+    assert (
+        env.terminal_penalty
+        == venv.terminal_penalty
+        == pytest.approx(env.system.worst_step_cost() * env.system.dt * 7)
+    )
+    np.testing.assert_array_equal(env.system.train_region, venv.system.train_region)
+    assert env.system.name == venv.system.name
+    with pytest.raises(TypeError):
+        gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", bogus=1)
+
+
+def test_a_plant_class_without_make_system_says_so():
+    from ni4c_envs.env import PlantEnv, PlantVectorEnv
+
+    class NoFactory(PlantVectorEnv):
+        pass
+
+    class NoFactoryEnv(PlantEnv):
+        pass
+
+    with pytest.raises(TypeError, match="must set make_system"):
+        NoFactory(num_envs=2)
+    with pytest.raises(TypeError, match="must set make_system"):
+        NoFactoryEnv()
+
+    class Mine(PlantVectorEnv):
+        make_system = staticmethod(double_integrator)
+
+    venv = Mine(num_envs=3, dt=0.1)
+    assert venv.num_envs == 3 and venv.system.dt == 0.1
