@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from stable_baselines3.common.callbacks import BaseCallback
 
 import ni4c_envs  # noqa: F401  (registers the ids)
 from baselines import LQR, PPO, get_method
+from baselines.callbacks import ROACheckpoint
 from baselines.lqr import linearize
 from baselines.ppo import PPO_DEFAULTS, RegionReset, ppo_settings
 from ni4c_envs import ControlEnv, ControlSystem
@@ -256,3 +260,195 @@ def test_ppo_defaults_and_bad_input():
         PPO("NLinkPendulum-v0", select_every=0)
     with pytest.raises(ValueError, match="lr_schedule"):
         PPO("NLinkPendulum-v0", lr_schedule="cosine").fit(total_timesteps=10)
+
+
+# ------------------------------------------------------------------------- shared method protocol
+def _stable_env(episode_steps: int = 50) -> gym.Env:
+    """1-D plant x' = -x + u: with u = 0 every start converges, with u = u_high = 1 none does
+    (x settles at 1); starts within [-2, 2] never leave X = [-5, 5] under any bounded input."""
+    sysm = ControlSystem(
+        name="stable",
+        state_dim=1,
+        action_dim=1,
+        dt=0.05,
+        f=lambda x, u: -x + u,
+        state_bounds=[[-5.0], [5.0]],
+        train_region=[[-1.0], [1.0]],
+        roa_region=[[-2.0], [2.0]],
+        Q=[1.0],
+        alpha=0.5,
+        u_low=[-1.0],
+        u_high=[1.0],
+    )
+    return gym.wrappers.TimeLimit(ControlEnv(sysm), episode_steps)
+
+
+SMALL = {"n_steps": 200, "batch_size": 100}  # short rollouts: cheap PPO runs on the 1-D plant
+
+
+@pytest.mark.parametrize("cls", [LQR, PPO])
+def test_method_protocol_signatures(cls):
+    P = inspect.Parameter
+    init = list(inspect.signature(cls.__init__).parameters.values())
+    assert [p.name for p in init[:3]] == ["self", "env", "seed"] and init[2].default == 0
+    assert len(init) == 4 and init[3].kind is P.VAR_KEYWORD
+    fit = inspect.signature(cls.fit).parameters
+    assert fit["log_dir"].kind is P.KEYWORD_ONLY and fit["log_dir"].default is None
+    assert fit["quiet"].kind is P.KEYWORD_ONLY and fit["quiet"].default is False
+    assert list(fit.values())[-1].kind is P.VAR_KEYWORD
+    assert set(inspect.signature(cls.load).parameters) >= {"path", "env"}
+    assert isinstance(inspect.getattr_static(cls, "load"), classmethod)
+    names = cls.option_names()
+    assert isinstance(names, set) and all(isinstance(n, str) for n in names)
+    assert {"env", "seed"}.isdisjoint(names)
+
+
+def test_option_names_are_what_the_constructors_accept(pendulum):
+    assert LQR.option_names() == {
+        "R", "r_grid", "n_select", "horizon", "fd_step", "feedforward", "n_phase",
+    }
+    ppo_names = PPO.option_names()
+    # run options (the bench's old keyword tensorboard_log included) and hyper-parameters
+    assert {"total_timesteps", "max_episodes", "env_kwargs", "tensorboard_log", "verbose",
+            "torch_threads", "select_every", "n_select", "select_horizon"} <= ppo_names
+    assert set(ppo_settings("NLinkPendulum-v0")) | {"lr_schedule", "ortho_init"} <= ppo_names
+    assert {"clip_range_vf", "target_kl", "use_sde"} <= ppo_names  # other SB3 PPO keywords
+    with pytest.raises(ValueError, match=r"unknown LQR option\(s\) \['bogus'\]"):
+        LQR(pendulum, bogus=1)
+    with pytest.raises(ValueError, match=r"unknown PPO option\(s\) \['bogus'\].*select_every"):
+        PPO(pendulum, bogus=1)
+    with pytest.raises(ValueError, match=r"unknown LQR\.fit budget key\(s\) \['epochs'\]"):
+        LQR(pendulum).fit(epochs=3)
+    with pytest.raises(ValueError, match=r"unknown PPO\.fit budget key\(s\) \['epochs'\]"):
+        PPO(pendulum).fit(epochs=3)
+
+
+def test_plant_samples_count_tuning(fitted_lqr, tmp_path):
+    m = fitted_lqr
+    assert m.plant_samples == m.samples_used + m.tuning_steps
+    assert m.plant_samples > m.samples_used and m.tuning_steps > 0
+    env = _stable_env()
+    p = PPO(env, seed=0, total_timesteps=400, select_every=200, n_select=20, select_horizon=1.0,
+            **SMALL)
+    p.fit(quiet=True)
+    assert p.tuning_steps > 0
+    assert p.plant_samples == p.samples_used + p.tuning_steps > p.samples_used
+    p.save(tmp_path / "p")
+    assert PPO.load(tmp_path / "p", env).plant_samples == p.plant_samples
+    fixed = LQR(m.env, R=0.01).fit()
+    assert fixed.plant_samples == fixed.samples_used  # no R search: nothing simulated
+
+
+def test_lqr_log_dir_records_the_r_search(tmp_path, pendulum):
+    m = LQR(pendulum, r_grid=[1e-2, 1e-1], n_select=20, horizon=2.0)
+    m.fit(log_dir=str(tmp_path / "tb"), quiet=True)
+    assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
+    assert m.learning_curves["select/r"] == [1e-2, 1e-1]
+
+
+def test_ppo_log_dir_and_quiet(tmp_path, capsys):
+    env = _stable_env()
+    p = PPO(env, seed=0, total_timesteps=200, select_every=None, verbose=1, **SMALL)
+    p.fit(log_dir=str(tmp_path / "tb"), quiet=True)
+    assert list((tmp_path / "tb").rglob("events.out.tfevents*"))
+    assert capsys.readouterr().out == ""
+    p.fit(total_timesteps=200)  # not quiet: SB3's verbose=1 output
+    assert capsys.readouterr().out != ""
+    with pytest.raises(ValueError, match="disagree"):
+        p.fit(log_dir="a", tensorboard_log="b")
+
+
+def test_ppo_max_episodes_stop_is_exact():
+    # Episodes of the stable plant never terminate early: each is exactly 50 steps.
+    m = PPO(_stable_env(50), seed=0, total_timesteps=5000, max_episodes=3, select_every=None)
+    m.fit(quiet=True)
+    assert m.episodes == 3 and m.samples_used == 3 * 50
+    m2 = PPO(_stable_env(50), seed=0, total_timesteps=5000, select_every=None)
+    m2.fit(max_episodes=2, quiet=True)  # the fit budget overrides the constructor's cap
+    assert m2.episodes == 2 and m2.samples_used == 2 * 50 and m2.max_episodes == 2
+
+
+def test_ppo_linear_lr_schedule_is_sb3s():
+    from stable_baselines3.common.utils import LinearSchedule
+
+    m = PPO(_stable_env(), seed=0, lr_schedule="linear", learning_rate=1e-3, select_every=None)
+    m.model = m._build()
+    assert isinstance(m.model.learning_rate, LinearSchedule)
+    assert m.model.lr_schedule(1.0) == pytest.approx(1e-3)
+    assert m.model.lr_schedule(0.25) == pytest.approx(0.25e-3)
+
+
+class _Count(BaseCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def _on_step(self) -> bool:
+        self.calls += 1
+        return True
+
+
+def test_roa_checkpoint_keeps_the_best_weights():
+    env = _stable_env()
+    m = PPO(env, seed=0, select_every=None)
+    m.model = m._build()
+    count = _Count()
+    n, horizon = 40, 10.0  # 200 steps: Vbar from 100 decays below 1e-3 when x -> 0
+    cb = ROACheckpoint(env, m.policy, select_every=1000, n_select=n, seed=3, horizon=horizon,
+                       callback_on_new_best=count)
+    cb.init_callback(m.model)
+    head = m.model.policy.action_net
+
+    def act(a: float) -> None:  # deterministic PPO action a everywhere
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias.fill_(a)
+
+    act(5.0)  # clipped to 1 -> u = u_high: no start converges
+    cb.evaluate(1000)
+    act(0.0)  # u = 0: every start converges
+    cb.evaluate(2000)
+    good = {k: v.clone() for k, v in m.model.policy.state_dict().items()}
+    act(5.0)
+    m.model.num_timesteps = 3000
+    cb.on_training_end()  # judges the final (bad) policy, then restores the best
+    roa = cb.curves["select/roa"]
+    assert cb.curves["select/timesteps"] == [1000.0, 2000.0, 3000.0]
+    assert roa[1] == 1.0 and roa[0] == roa[2] == 0.0
+    assert cb.best_timesteps == 2000 and cb.best_score == cb.scores[1]
+    for k, v in m.model.policy.state_dict().items():
+        torch.testing.assert_close(v, good[k])
+    assert count.calls == 2  # new bests at 1000 (first) and 2000
+    steps = round(horizon / env.unwrapped.system.dt)
+    assert cb.tuning_steps == 3 * n * steps  # nobody leaves X: every start runs the horizon
+
+
+def test_ppo_fit_selects_the_best_checkpoint_on_the_selection_sample():
+    env = _stable_env()
+    m = PPO(env, seed=0, total_timesteps=600, select_every=200, n_select=50,
+            select_horizon=10.0, **SMALL)
+    m.fit(quiet=True)
+    ts, roas = m.learning_curves["select/timesteps"], m.learning_curves["select/roa"]
+    assert ts == [200.0, 400.0, 600.0]
+    assert m.selected_timesteps in (200, 400, 600)
+    assert roas[ts.index(float(m.selected_timesteps))] == max(roas)
+    # the kept policy reproduces the best estimate on the selection sample
+    res = estimate_roa(env, m.policy, n=50, seed=m.seed + 10_007, horizon=10.0)
+    assert res.fraction == pytest.approx(max(roas))
+
+
+def test_ppo_search_records_come_from_the_json():
+    import baselines.ppo as ppo_module
+
+    records = json.loads(ppo_module.SEARCH_FILE.read_text())
+    assert ppo_module.ppo_search_records() == records
+    grouped = ppo_module.PPO_SEARCH
+    assert sum(len(v) for v in grouped.values()) == len(records)
+    for env_id, recs in grouped.items():
+        assert recs == ppo_module.ppo_search_records(env_id)
+        assert all(r["env_id"] == env_id for r in recs)
+    # no copy of the records in the code
+    source = Path(ppo_module.__file__).read_text()
+    assert "final_ep_rew_mean" not in source and "selected_at" not in source
+    with pytest.raises(ValueError, match="cannot read the PPO search records"):
+        ppo_module.ppo_search_records(path="/nonexistent/ppo_search.json")
