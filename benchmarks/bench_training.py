@@ -1,23 +1,26 @@
-"""Training-speed benchmark of NI4C (issue 3): the paper config vs a plain DataLoader loop.
+"""Training speed of NI4C: hand-written gradients vs autograd vs autograd on stacked seeds.
 
-Paper config: 2-link pendulum, 10K train / 5K validation samples, 300 epochs per stage, batch 32,
-Adam lr 1e-3 × 0.99 per epoch. Measures, in the same process and on the same data:
+Paper config by default: 2-link pendulum, 10K train / 5K validation samples, 300 epochs per
+stage, batch 32, Adam lr 1e-3 × 0.99 per epoch, one torch thread. Three paths, in one run, on the
+same data (seed 0's), each in its own fresh process so they do not share warm caches or threads:
 
-* ``ni4c``: `NI4C.fit` (pre-built tensors, randperm + contiguous slicing, hand-written
-  backward in TorchScript with NN_P and π as one batched MLP, one fused Adam call on a flat
-  parameter buffer, subnormals flushed, ``torch.set_num_threads(1)``), both stages, wall and
-  process-CPU time and µs per optimiser step (CPU time is what other jobs on a shared machine
-  cannot inflate);
-* ``dataloader``: the same model, losses and schedule driven by a plain
-  ``torch.utils.data.DataLoader(TensorDataset(...), batch_size=32, shuffle=True)`` loop with the
-  default (for-each) Adam, at ``--baseline-threads`` torch threads (default 1, the fair
-  comparison; 0 = torch's default thread count).
+* ``hand-written``: the trainer as it was before the autograd refactor (commit ``LEGACY_REV``:
+  hand-derived backward passes in TorchScript, a fused flat Adam through a private torch API),
+  extracted from git into a temporary folder and imported from there;
+* ``autograd``: today's `NI4C.fit` (losses written once, ``loss.backward()``,
+  ``torch.optim.Adam(fused=True)``);
+* ``autograd-stacked``: the same two losses for ``--stack`` seeds (default 3) at once, the
+  models stacked with ``torch.func.stack_module_state`` and the per-seed losses mapped with
+  ``torch.func.vmap`` (per seed = total / K).
 
-Prints a table and writes ``benchmarks/results/training.json`` (atomic). Not a test.
+Reports wall and process-CPU seconds per seed, µs per optimiser step and the best validation
+losses; writes ``benchmarks/results/training.json`` (atomic). Not a test; ``--epochs`` shortens
+the run (the per-step figures are what compare).
 
 Usage::
 
     python -m benchmarks.bench_training [--epochs 300] [--n-train 10000] [--n-val 5000]
+                                        [--stack 3] [--paths hand-written,autograd,...]
 """
 
 from __future__ import annotations
@@ -26,152 +29,211 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-
 RESULTS = Path(__file__).resolve().parent / "results" / "training.json"
+REPO = Path(__file__).resolve().parents[1]
+LEGACY_REV = "0300ddc"  # the last commit with the hand-written training steps
+PATHS = ("hand-written", "autograd", "autograd-stacked")
 
 
-def _dataloader_fit(agent, data, val, epochs: int, batch_size: int, lr: float, decay: float):
-    """Reference loop: DataLoader over a TensorDataset, default Adam, same losses/schedule."""
-    from torch.utils.data import DataLoader, TensorDataset
+def _data(n_train: int, n_val: int, seed: int):
+    import gymnasium as gym
 
-    from ni4c_learn.trainer import NI4CModel, _tensors, compute_scales
+    import ni4c_envs  # noqa: F401
+    from ni4c_learn.data import collect
 
-    cfg = agent.config
-    torch.manual_seed(agent.seed + 1)
-    agent.model = NI4CModel(agent.system, cfg, compute_scales(agent.system, data, cfg))
-    m = agent.model
-    t, v = _tensors(data, m), _tensors(val, m)
-    c = float(cfg.weight_c)
+    env = gym.make("NLinkPendulum-v0", n=2)
+    return env, collect(env, n_train, seed=seed), collect(env, n_val, seed=seed + 1)
 
-    def loss1(x, u, gn, f0e):
-        return ((m.g.normalised(x, u) - gn) ** 2).sum(-1).mean()
 
-    def loss2(x, u, gn, f0e):
-        r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
-        if cfg.weighting == "none":
-            return r2.mean()
-        return (r2 * ((1.0 + c) / (m.weight_distance(x, cfg.weighting) + c))).mean()
-
-    out = {}
-    steps = 0
+def _timed(fn) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
-    for name, params, loss_fn in (
-        ("stage1", list(m.g.parameters()), loss1),
-        ("stage2", list(m.p.parameters()) + list(m.pi.parameters()), loss2),
-    ):
-        if name == "stage2":
-            for p in m.g.parameters():
-                p.requires_grad_(False)
-        opt = torch.optim.Adam(params, lr=lr)
-        loader = DataLoader(TensorDataset(*t), batch_size=batch_size, shuffle=True, drop_last=True)
-        best = float("inf")
-        for epoch in range(epochs):
-            for g in opt.param_groups:
-                g["lr"] = max(lr * decay**epoch, cfg.lr_min)
-            for batch in loader:
-                loss = loss_fn(*batch)
-                opt.zero_grad()
+    extra = fn() or {}
+    return {"seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0, **extra}
+
+
+def run_hand_written(args) -> dict:
+    """The legacy trainer (manual backward) from git, in this process."""
+    import ni4c_learn
+    from ni4c_learn import NI4C  # the legacy package: PYTHONPATH points at its extraction
+
+    if not hasattr(ni4c_learn, "NI4CConfig"):
+        raise RuntimeError(f"expected the legacy ni4c_learn, imported {ni4c_learn.__file__}")
+    env, data, val = _data(args.n_train, args.n_val, 0)
+    agent = NI4C(env, seed=0, progress=False)
+    out = _timed(lambda: agent.fit(dataset=data, val_dataset=val, epochs=args.epochs) and None)
+    c = agent.learning_curves
+    return {**out, "stage1_best_val": min(c["stage1/val_loss"]),
+            "stage2_best_val": min(c["stage2/val_loss"])}
+
+
+def run_autograd(args) -> dict:
+    from ni4c_learn import NI4C
+
+    env, data, val = _data(args.n_train, args.n_val, 0)
+    agent = NI4C(env, seed=0)
+    out = _timed(lambda: agent.fit(dataset=data, val_dataset=val, epochs=args.epochs,
+                                   quiet=True) and None)
+    c = agent.learning_curves
+    return {**out, "stage1_best_val": min(c["stage1/val_loss"]),
+            "stage2_best_val": min(c["stage2/val_loss"])}
+
+
+def run_stacked(args) -> dict:
+    """K seeds' models trained as one: stacked parameters, vmapped losses, one Adam."""
+    import copy
+
+    import torch
+    from torch.func import functional_call, stack_module_state, vmap
+
+    from ni4c_learn import NI4C
+    from ni4c_learn.model import (
+        NI4CModel,
+        compute_scales,
+        stage1_loss,
+        stage1_tensors,
+        stage2_loss,
+        stage2_tensors,
+    )
+
+    class LossOf(torch.nn.Module):
+        """A module whose forward is a stage loss of its model (for `functional_call`)."""
+
+        def __init__(self, model, make_loss):
+            super().__init__()
+            self.model, self.make_loss = model, make_loss
+
+        def forward(self, *batch):
+            return self.make_loss(self.model)(*batch)
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    k = int(args.stack)
+    models, datas = [], []
+    for s in range(k):
+        env, data, val = _data(args.n_train, args.n_val, 2 * s)
+        agent = NI4C(env, seed=s)
+        mc, tc = agent.model_config, agent.train_config
+        torch.manual_seed(s + 1)
+        models.append(NI4CModel(agent.system, mc, compute_scales(agent.system, data, mc, tc)))
+        datas.append((data, val))
+    best = {}
+
+    def stage(name, make_loss, tensors, trained):
+        wrapped = [LossOf(m, make_loss) for m in models]
+        params, buffers = stack_module_state(wrapped)
+        state = {**params, **buffers}
+        train_names = [n for n in params if n.split(".")[1] in trained]
+        for n in params:
+            state[n] = params[n].detach().requires_grad_(n in train_names)
+        template = copy.deepcopy(wrapped[0]).to("meta")
+        pairs = list(zip(models, datas, strict=True))
+        tr = [torch.stack(t) for t in zip(*[tensors(m, d) for m, (d, _) in pairs], strict=True)]
+        va = [torch.stack(t) for t in zip(*[tensors(m, v) for m, (_, v) in pairs], strict=True)]
+        vloss = vmap(lambda st, *batch: functional_call(template, st, batch))
+        opt = torch.optim.Adam([state[n] for n in train_names], lr=tc.lr, fused=True)
+        n_rows, bs = tr[0].shape[1], tc.batch_size
+        gen = torch.Generator().manual_seed(0)
+        best[name] = [float("inf")] * k
+        for epoch in range(args.epochs):
+            lr = max(tc.lr * tc.lr_decay**epoch, min(tc.lr_min, tc.lr))
+            for group in opt.param_groups:
+                group["lr"] = lr
+            perm = torch.randperm(n_rows, generator=gen)
+            for i in range(0, n_rows - bs + 1, bs):
+                rows = perm[i:i + bs]
+                loss = vloss(state, *(t[:, rows] for t in tr)).sum()
+                opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                steps += 1
             with torch.no_grad():
-                best = min(best, float(loss_fn(*v)))
-        out[f"{name}_best_val"] = best
-    out["seconds"] = time.perf_counter() - t0
-    out["cpu_seconds"] = time.process_time() - c0
-    out["steps"] = steps
-    out["us_per_step"] = out["seconds"] / steps * 1e6
-    out["cpu_us_per_step"] = out["cpu_seconds"] / steps * 1e6
-    return out
+                v = vloss(state, *va)
+            best[name] = [min(a, float(b)) for a, b in zip(best[name], v, strict=True)]
+        for i, m in enumerate(models):  # back into the per-seed models for stage 2
+            with torch.no_grad():
+                for n in train_names:
+                    m.get_parameter(n.removeprefix("model.")).copy_(state[n][i])
+
+    def run():
+        stage("stage1", stage1_loss, stage1_tensors, {"g"})
+        stage("stage2", stage2_loss, lambda m, d: stage2_tensors(m, d, tc), {"p", "pi"})
+
+    out = _timed(run)
+    out["seconds"] /= k
+    out["cpu_seconds"] /= k
+    return {**out, "seeds": k, "stage1_best_val": best["stage1"][0],
+            "stage2_best_val": best["stage2"][0]}
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _child(path: str, args: argparse.Namespace) -> dict:
+    """Run one path in a fresh interpreter (the legacy one from a git extraction)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as tmp:
+        if path == "hand-written":
+            archive = subprocess.run(["git", "-C", str(REPO), "archive", LEGACY_REV, "ni4c_learn",
+                                      "ni4c_envs"], check=True, capture_output=True).stdout
+            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+            env["PYTHONPATH"] = tmp
+        argv = [sys.executable, "-m", "benchmarks.bench_training", "--child", path,
+                "--epochs", str(args.epochs), "--n-train", str(args.n_train),
+                "--n-val", str(args.n_val), "--stack", str(args.stack)]
+        cwd = tmp if path == "hand-written" else str(REPO)
+        if path == "hand-written":  # import `benchmarks` from the repo, the rest from tmp
+            os.symlink(REPO / "benchmarks", Path(tmp) / "benchmarks")
+        res = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"{path} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--epochs", type=int, default=300)
     p.add_argument("--n-train", type=int, default=10_000)
     p.add_argument("--n-val", type=int, default=5_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--skip-baseline", action="store_true")
-    p.add_argument(
-        "--baseline-threads",
-        type=int,
-        default=1,
-        help="torch threads of the DataLoader loop (0: torch's default, the cores; "
-        "on a busy 2-core machine that is 20x slower, so the default is the fair 1)",
-    )
+    p.add_argument("--stack", type=int, default=3)
+    p.add_argument("--paths", default=",".join(PATHS))
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
+    if args.child:
+        import torch
 
-    import gymnasium as gym
+        torch.set_num_threads(1)
+        fn = {"hand-written": run_hand_written, "autograd": run_autograd,
+              "autograd-stacked": run_stacked}[args.child]
+        print(json.dumps(fn(args)))
+        return 0
+    from ni4c_learn.io import atomic_write_json
 
-    import ni4c_envs  # noqa: F401
-    from ni4c_learn import NI4C
-    from ni4c_learn.data import atomic_write_json
-
-    env = gym.make("NLinkPendulum-v0", n=2)
-    agent = NI4C(env, seed=args.seed, progress=False)
-    ss = np.random.SeedSequence(args.seed).spawn(2)
-    t0 = time.perf_counter()
-    data = agent.collect_data(args.n_train, int(ss[0].generate_state(1)[0]))
-    val = agent.collect_data(args.n_val, int(ss[1].generate_state(1)[0]))
-    t_data = time.perf_counter() - t0
-
-    threads_default = torch.get_num_threads()
-    t0, c0 = time.perf_counter(), time.process_time()
-    agent.fit(dataset=data, val_dataset=val, epochs=args.epochs)
-    t_fit, c_fit = time.perf_counter() - t0, time.process_time() - c0
-    steps = 2 * args.epochs * (len(data) // agent.config.batch_size)
-    res = {
-        "config": {
-            "env": "NLinkPendulum-v0",
-            "n": 2,
-            "n_train": args.n_train,
-            "n_val": args.n_val,
-            "epochs": args.epochs,
-            "batch_size": 32,
-            "seed": args.seed,
-        },
-        "machine": {
-            "cpus": os.cpu_count(),
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-            "load_avg": os.getloadavg(),
-        },
-        "data_seconds": t_data,
-        "ni4c": {
-            "seconds": t_fit,
-            "steps": steps,
-            "us_per_step": t_fit / steps * 1e6,
-            "cpu_seconds": c_fit,
-            "cpu_us_per_step": c_fit / steps * 1e6,
-            "stage1_best_val": min(agent.learning_curves["stage1/val_loss"]),
-            "stage2_best_val": min(agent.learning_curves["stage2/val_loss"]),
-            "threads": agent.config.threads,
-        },
-    }
-    if not args.skip_baseline:
-        bt = args.baseline_threads or threads_default
-        torch.set_num_threads(bt)
-        base_agent = NI4C(env, seed=args.seed, progress=False)
-        res["dataloader"] = _dataloader_fit(base_agent, data, val, args.epochs, 32, 1e-3, 0.99)
-        res["dataloader"]["threads"] = bt
-        torch.set_num_threads(threads_default)
-        b, n = res["dataloader"], res["ni4c"]
-        res["speedup"] = b["seconds"] / n["seconds"]
-        res["speedup_cpu"] = b["cpu_seconds"] / n["cpu_seconds"]
-        res["val_ratio_stage1"] = n["stage1_best_val"] / b["stage1_best_val"]
-        res["val_ratio_stage2"] = n["stage2_best_val"] / b["stage2_best_val"]
-    res["machine"]["load_avg_end"] = os.getloadavg()
-    atomic_write_json(args.out, res)
-    print(json.dumps(res, indent=2))
+    steps = 2 * args.epochs * (args.n_train // 32)
+    results = {"config": {"env": "NLinkPendulum-v0", "n": 2, "n_train": args.n_train,
+                          "n_val": args.n_val, "epochs": args.epochs, "batch_size": 32,
+                          "legacy_rev": LEGACY_REV, "steps_per_seed": steps},
+               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                           "load_avg": os.getloadavg()}}
+    for path in args.paths.split(","):
+        r = _child(path, args)
+        r["us_per_step"] = 1e6 * r["seconds"] / steps
+        r["cpu_us_per_step"] = 1e6 * r["cpu_seconds"] / steps
+        results[path] = r
+        print(f"{path:17s} {r['seconds']:8.1f} s/seed wall {r['cpu_seconds']:8.1f} s/seed CPU "
+              f"{r['cpu_us_per_step']:7.0f} µs/step  best val {r['stage1_best_val']:.3g} / "
+              f"{r['stage2_best_val']:.3g}", flush=True)
+    fastest = min(results[q]["cpu_seconds"] for q in PATHS if q in results)
+    for q in PATHS:
+        if q in results:
+            results[q]["cpu_ratio_to_fastest"] = results[q]["cpu_seconds"] / fastest
+    results["machine"]["load_avg_end"] = os.getloadavg()
+    atomic_write_json(Path(args.out), results)
     print(f"wrote {args.out}")
-    return res
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

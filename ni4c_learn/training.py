@@ -125,10 +125,10 @@ def run_stage(
             group["lr"] = lr
         _mode(stage.modules, train=True)
         perm = torch.randperm(n, generator=gen)
+        shuffled = [t[perm] for t in stage.train]  # one gather per epoch, then slices (views)
         total, n_batches = torch.zeros(()), 0
         for k in range(0, n - bs + 1, bs):
-            rows = perm[k : k + bs]
-            loss = stage.loss(*(t[rows] for t in stage.train))
+            loss = stage.loss(*(t[k : k + bs] for t in shuffled))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
