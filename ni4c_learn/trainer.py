@@ -348,10 +348,10 @@ class NI4C:
                                                  if k in option_names()})
         run = {k: v for k, v in fit_options.items() if k not in option_names()}
         rng = np.random.default_rng(self.seed + 1000)
-        box = sys_.region(region)
-        half = 0.5 * (box[1] - box[0])
         x_tr = sample_states(sys_, rng, int(n_per_round), region, 1.0, initial_scale)
         x_va = sample_states(sys_, rng, int(n_val), region, 1.0, initial_scale)
+        # validation grows with the data: each round adds n_val/n_per_round of its new states
+        n_val_round = max(1, int(round(int(n_val) * int(n_per_round) / max(len(x_tr), 1))))
         data = self.collect_data(len(x_tr), int(rng.integers(2**31)), tc, x=x_tr)
         val = self.collect_data(len(x_va), int(rng.integers(2**31)), tc, x=x_va)
         self.history = []
@@ -379,17 +379,26 @@ class NI4C:
                 warnings.warn("Algorithm 2: empty ROA estimate; sampling from the initial region",
                               stacklevel=2)
                 ok = sample_states(sys_, rng, 100, region, 1.0, initial_scale)
-            pick = ok[rng.integers(len(ok), size=int(n_per_round))]
-            x_new = np.clip(pick + 0.05 * half * rng.uniform(-1, 1, size=pick.shape),
-                            box[0], box[1])
-            span = 0.5 * (sys_.u_high - sys_.u_low)
-            noise = rng.uniform(-1, 1, size=(len(x_new), sys_.action_dim))
-            u_new = sys_.clip_action(self.policy(x_new) + explore * span * noise)
-            new = self.collect_data(len(x_new), int(rng.integers(2**31)), tc, x=x_new, u=u_new)
-            data = _concat(data, new)
+            data = _concat(data, self._grow(ok, int(n_per_round), explore, rng, tc))
+            val = _concat(val, self._grow(ok, n_val_round, explore, rng, tc))
         self.dataset, self.val_dataset = data, val
         self.fit_seconds = time.perf_counter() - t0
         return self.history
+
+    def _grow(self, ok: np.ndarray, n: int, explore: float, rng, tc: TrainConfig) -> Dataset:
+        """Algorithm 2's new samples: ``n`` states jittered (5% of the sampling box) around the
+        stabilised starts ``ok``, kept inside X (not the training box: the data follow the ROA
+        outwards), with ``π(x)`` plus ``explore`` × the half-range of uniform input noise."""
+        sys_ = self.system
+        box = sys_.region(self.model_config.region)
+        half = 0.5 * (box[1] - box[0])
+        pick = ok[rng.integers(len(ok), size=n)]
+        x = pick + 0.05 * half * rng.uniform(-1, 1, size=pick.shape)
+        x = _inside_X(sys_, x)
+        span = 0.5 * (sys_.u_high - sys_.u_low)
+        noise = rng.uniform(-1, 1, size=(n, sys_.action_dim))
+        u = sys_.clip_action(self.policy(x) + explore * span * noise)
+        return self.collect_data(n, int(rng.integers(2**31)), tc, x=x, u=u)
 
     # ------------------------------------------------------------------ policy
     def _as_tensor(self, x: Any) -> tuple[np.ndarray, torch.Tensor, bool]:
@@ -465,6 +474,16 @@ def _stderr_is_terminal() -> bool:
     import sys
 
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+def _inside_X(system, x: np.ndarray) -> np.ndarray:
+    """``x`` with angles wrapped and the other coordinates clipped to X (where X is finite)."""
+    from ni4c_envs.system import wrap_angles
+
+    low, high = system.state_bounds
+    x = np.clip(x, np.where(np.isfinite(low), low, -np.inf), np.where(np.isfinite(high), high,
+                                                                         np.inf))
+    return wrap_angles(x, system.angle_indices)
 
 
 def _concat(a: Dataset, b: Dataset) -> Dataset:

@@ -257,6 +257,25 @@ def test_fit_iterative_with_pluggable_roa():
     assert all(0.0 <= h["roa_fraction"] <= 1.0 for h in hist)
     assert agent.samples_used > hist[0]["samples_used"]
     assert hist[0]["roa_steps"] > 0  # the ROA simulations count as samples spent learning
+    assert len(agent.val_dataset) == 200  # validation grows with the data (100 per round)
+    assert agent.train_config.epochs == 300  # Algorithm 2's epochs were this fit's, not kept
+
+
+def test_algorithm2_data_follow_the_roa_outside_the_training_box():
+    env = double_integrator()
+    sys_ = env.unwrapped.system
+    agent = NI4C(env, seed=0)
+
+    def everything_converges(env_, policy, n, seed, horizon, **kw):  # a stand-in ROA answer
+        return estimate_roa(env_, lambda x: np.zeros((len(x), 1)), n=n, seed=seed,
+                            horizon=0.01, region="roa", v_threshold=1e9)
+
+    agent.fit_iterative(rounds=2, n_per_round=400, n_val=100, epochs=1, initial_scale=1.0,
+                        roa_fn=everything_converges, roa_n=400, quiet=True)
+    x = agent.dataset.x
+    outside = ~((x >= sys_.train_region[0]) & (x <= sys_.train_region[1])).all(axis=1)
+    assert outside.mean() > 0.2  # round 2 samples around ROA-box starts, beyond the train box
+    assert sys_.in_bounds(x).all()  # but never outside X
 
 
 def test_mc_dropout_samples_and_failure_probability():
