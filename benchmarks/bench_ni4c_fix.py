@@ -2,14 +2,13 @@
 
 For each env and seed, NI4C is fitted twice on the same budget:
 
-* ``paper``: plain eq. 11 MSE, uniform samples, no P preconditioning
-  (``weighting="none", near_eq_fraction=0, p_precondition="none"``);
-* ``default``: this package's defaults (Lyapunov-weighted residuals, V-balanced near-x_eq
-  samples, balanced P preconditioner; Theorem 1 holds for both).
+* ``paper``: ``preset="paper"`` (plain eq. 11 MSE, uniform samples, no P preconditioning);
+* ``default``: ``preset="near-eq"``, this package's default (Lyapunov-weighted residuals,
+  V-balanced near-x_eq samples, balanced P preconditioner; Theorem 1 holds for both).
 
 Reported per fit: max real part of the true closed loop's Jacobian eigenvalues at x_eq (finite
-differences of f(x, π(x))), and the ROA fraction from `ni4c_learn.roa.estimate_roa`. Writes
-``benchmarks/results/ni4c_fix.json`` (atomic).
+differences of f(x, π(x)), `ni4c_learn.linearize.closed_loop_jacobian`), and the ROA fraction
+from `ni4c_learn.roa.estimate_roa`. Writes ``benchmarks/results/ni4c_fix.json`` (atomic).
 
 Usage::
 
@@ -34,9 +33,10 @@ ENVS = [
     ("VehiclePath-v0", {}),
     ("NLinkPendulumTrack-v0", {}),
 ]
+# variant name in the record -> NI4C preset
 VARIANTS = {
-    "paper": dict(weighting="none", near_eq_fraction=0.0, p_precondition="none"),
-    "default": {},
+    "paper": "paper",
+    "default": "near-eq",
 }
 
 
@@ -55,19 +55,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
-    from ni4c_learn.data import atomic_write_json
+    from ni4c_learn.io import atomic_write_json
+    from ni4c_learn.linearize import closed_loop_jacobian
     from ni4c_learn.roa import estimate_roa
-    from ni4c_learn.trainer import closed_loop_jacobian
 
     torch.set_num_threads(1)
     rows = []
     for env_id, kw in ENVS:
         env = gym.make(env_id, **kw)
         for seed in args.seeds:
-            for name, opts in VARIANTS.items():
+            for name, preset in VARIANTS.items():
                 t0 = time.perf_counter()
-                agent = NI4C(env, seed=seed, progress=False, **opts)
-                agent.fit(n_train=args.n_train, n_val=args.n_val, epochs=args.epochs)
+                agent = NI4C(env, seed=seed, preset=preset)
+                agent.fit(n_train=args.n_train, n_val=args.n_val, epochs=args.epochs, quiet=True)
                 eig = np.linalg.eigvals(closed_loop_jacobian(env, agent.policy))
                 roa = estimate_roa(
                     env, agent.policy, n=args.roa_n, seed=100 + seed, horizon=args.horizon

@@ -3,19 +3,22 @@
 Every variant fits NI4C with the test's budget (2000 / 500 samples, 20 epochs) on
 ``CartPole-NI4C-v0`` and, as a control, on the 2-link pendulum, for 3 seeds, and reports
 
-* ``max_re``: max real eigenvalue of `ni4c_learn.trainer.closed_loop_jacobian` (the test's
-  metric: central differences, h = 1e-5, through the float32 policy);
+* ``max_re``: max real eigenvalue of `ni4c_learn.linearize.closed_loop_jacobian` (the test's
+  metric: central differences with its default step, through the float32 policy);
 * ``max_re64``: the same Jacobian through a float64 copy of the policy (the float32 policy's
-  output is quantised to ~1e-7, which at h = 1e-5 puts noise of ~0.1 on the feedback gains);
+  output is quantised to ~1e-7, which at a step of 1e-5 puts noise of ~0.1 on the gains);
 * ``K``: the policy's linear gains at x_eq (float64 copy), so the sign pattern can be read off
   (the cart-pole needs ``k1 > 0`` and ``k3 > 0``, see below);
 * ``roa``: `ni4c_learn.roa.estimate_roa` fraction (n = 2000, horizon 10 s).
 
 Variants only change the loss, the data or fixed factors (never f_s's Theorem-1 form), using the
-public ``NI4C(env, seed, **config)`` API; where the config has no knob, ``stage2_loss`` of
-`ni4c_learn.trainer` is swapped for a copy with a residual transform ``r -> M r`` (row weights,
+public ``NI4C(env, seed, preset=None, **options)`` API; where the options have no knob, the
+variant uses `NI4C.fit`'s extension points: a ``stage2_loss`` hook that maps eq. 11's
+row-normalised residual by ``r -> M r`` before `ni4c_learn.model.squared_residual` (row weights,
 or a weight on the part of the residual that the input can not change, both estimated from the
-data only) while the variant runs. Nothing in ``ni4c_learn`` is edited.
+training data only), or an ``on_stage_end`` callback that warm-starts π at a black-box LQR law
+after stage 1 (``warm_lqr``). The black-box linearisation is `ni4c_learn.linearize.linearize`.
+Nothing in ``ni4c_learn`` is edited or patched.
 
 Why the cart-pole fails (derivation in the report; the numbers here confirm it): with a
 *diagonal* Q, on the cart-velocity axis ``e = (0, 0, v, 0)`` Theorem 1 gives
@@ -48,7 +51,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import json
 import time
@@ -114,71 +116,23 @@ def make_transform(kind: str, lam: float) -> Callable:
     return build
 
 
-def stage2_loss_transformed(m, M: torch.Tensor):
-    """Copy of `ni4c_learn.trainer.stage2_loss` with the row-normalised residual mapped by M."""
-    pi, g, p, fs = m.pi, m.g, m.p, m.fs
-    err = m.emap.err_idx
-    xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
-    g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
-    inv_r = (1.0 / m.res_scale).detach()
-    ne, rank, alpha = p.ne, p.rank, fs.alpha
-    d = p.d
-    nx = xn_eq.shape[1]
-    h_rest = list(g.h.hidden)[1:]
-    w_out = g.h.out.weight.index_select(0, err).detach()
-    b_out = g.h.out.bias.index_select(0, err).detach()
-    Mt = M.T.contiguous()
+def transformed_stage2_loss(agent, build_M: Callable) -> Callable:
+    """A ``fit(stage2_loss=...)`` hook: eq. 11's reduction of the residual mapped by ``M``,
+    ``squared_residual(r @ Mᵀ, w)``. ``M = build_M(agent, agent.dataset)`` is built on the first
+    call of each fit (`NI4C.fit` sets ``agent.dataset`` and the model's scales before stage 2),
+    so it sees the training data and the residual scales of that fit only."""
+    from ni4c_learn.model import squared_residual
 
-    def loss(xn, grad, v, g2, w, f0r, h0, hx):
-        b = xn.shape[0]
-        z_all = pi.m(torch.cat([xn, xn_eq], 0))
-        z = z_all[:b] - z_all[b:]
-        u = pi.u_eq + pi.span * (torch.sigmoid(z + pi.bias) - torch.sigmoid(pi.bias))
-        un = (u - g.u_center) / g.u_scale
-        hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
-        for layer in h_rest:
-            hid = torch.relu(layer(hid))
-        gerr = (torch.addmm(b_out, hid, w_out.T) - h0) * g_fac
-        out = p.mlp(xn)
-        a = out[:, : rank * ne].reshape(b, rank, ne)
-        bb = out[:, rank * ne :].reshape(b, ne, ne)
-        core = a.transpose(1, 2) @ a + bb - bb.transpose(1, 2)
-        pg = d * (core @ (d * grad).unsqueeze(-1)).squeeze(-1)
-        wv = (grad * pg).sum(-1, keepdim=True)
-        f_s = -pg - torch.relu(alpha * v - wv) / g2 * grad
-        r = (f0r + gerr - f_s * inv_r) @ Mt
-        return (w * (r * r).sum(-1)).mean()
+    cache: dict = {}
+
+    def loss(r: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        if cache.get("data") is not agent.dataset or cache.get("dtype") != r.dtype:
+            M = build_M(agent, agent.dataset)
+            cache.update(data=agent.dataset, dtype=r.dtype,
+                         Mt=torch.as_tensor(M, dtype=r.dtype).T.contiguous())
+        return squared_residual(r @ cache["Mt"], w)
 
     return loss
-
-
-@contextlib.contextmanager
-def patched_stage2(agent, build_M: Callable | None):
-    """Swap `trainer.stage2_loss` for the transformed copy while a fit runs (no edit on disk)."""
-    from ni4c_learn import trainer
-
-    if build_M is None:
-        yield
-        return
-    orig = trainer.stage2_loss
-
-    def factory(m):
-        M = build_M(agent, agent.dataset)
-        agent._study_M = M
-        return stage2_loss_transformed(m, torch.as_tensor(M, dtype=torch.float32))
-
-    # a trainer with hand-written stage-2 gradients (``stage2_step``) would only use the loss
-    # for validation: switch that path off so the transformed loss is what is trained
-    orig_step = getattr(trainer, "stage2_step", None)
-    trainer.stage2_loss = factory
-    if orig_step is not None:
-        trainer.stage2_step = None
-    try:
-        yield
-    finally:
-        trainer.stage2_loss = orig
-        if orig_step is not None:
-            trainer.stage2_step = orig_step
 
 
 # ------------------------------------------------------------------ black-box LQR weight
@@ -212,66 +166,50 @@ def blackbox_lqr_gain(env, h: float = 1e-5) -> np.ndarray:
 
 
 def blackbox_linearisation(env, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
-    """Central differences of the black-box f at (x_eq, u_eq)."""
-    base = env.unwrapped
-    sys_ = base.system
-    x0, u0 = sys_.x_eq.copy(), sys_.u_eq.copy()
-    nx, nu = sys_.state_dim, sys_.action_dim
-    A = np.zeros((nx, nx))
-    B = np.zeros((nx, nu))
-    for i in range(nx):
-        d = np.zeros(nx)
-        d[i] = h
-        A[:, i] = (base.f((x0 + d)[None], u0[None]) - base.f((x0 - d)[None], u0[None]))[0] / (2 * h)
-    for j in range(nu):
-        d = np.zeros(nu)
-        d[j] = h
-        B[:, j] = (base.f(x0[None], (u0 + d)[None]) - base.f(x0[None], (u0 - d)[None]))[0] / (2 * h)
+    """Central differences of the black-box f at (x_eq, u_eq) (`ni4c_learn.linearize.linearize`,
+    relative step ``h``; f queries only)."""
+    from ni4c_learn.linearize import linearize
+
+    sys_ = env.unwrapped.system
+    A, B, _ = linearize(env.unwrapped.f, sys_.x_eq, sys_.u_eq, fd_step=h)
     return A, B
 
 
-@contextlib.contextmanager
-def warm_started_policy(agent, env, steps: int = 1500):
-    """Before stage 2, fit π by MSE to a stabilising linear law (black-box LQR gain, clipped) on
-    the training states; stage 2 then starts from a stabilising π. Tests whether the eq.-11 loss
-    keeps a stabilising solution once it has one (it does not, see the report)."""
-    from ni4c_learn import trainer
-
+def lqr_warm_start(env, record: dict, steps: int = 1500) -> Callable:
+    """A ``fit(on_stage_end=...)`` callback: after stage 1, fit π by MSE to a stabilising linear
+    law (black-box LQR gain, clipped) on the training states, so stage 2 starts from a
+    stabilising π. Tests whether the eq.-11 loss keeps a stabilising solution once it has one
+    (it does not, see the report). The warm-started π's gains go to ``record["K_warm_start"]``."""
     K = torch.as_tensor(blackbox_lqr_gain(env), dtype=torch.float32)
-    sys_ = agent.system
-    orig = trainer.NI4C._stage2
 
-    def _stage2(self, t, v, gen, writer):
-        if self is agent:
-            x = t[0]
-            m = self.model
-            lo = torch.as_tensor(sys_.u_low, dtype=torch.float32)
-            hi = torch.as_tensor(sys_.u_high, dtype=torch.float32)
-            e = m.emap.error(x)
-            target = torch.clamp(m.pi.u_eq + e @ K.T, lo * 0.95, hi * 0.95)
-            opt = torch.optim.Adam(m.pi.parameters(), lr=1e-3)
-            g = torch.Generator().manual_seed(self.seed)
-            for _ in range(steps):
-                idx = torch.randint(len(x), (128,), generator=g)
-                loss = (((m.pi(x[idx]) - target[idx]) / m.pi.span) ** 2).mean()
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            agent._study_warm_gain = policy_gains(agent)[0]
-        return orig(self, t, v, gen, writer)
+    def on_stage_end(stage: str, agent) -> None:
+        if stage != "stage1":
+            return
+        sys_ = agent.system
+        m = agent.model
+        x = torch.as_tensor(agent.dataset.x, dtype=torch.float32)
+        lo = torch.as_tensor(sys_.u_low, dtype=torch.float32)
+        hi = torch.as_tensor(sys_.u_high, dtype=torch.float32)
+        with torch.no_grad():
+            target = torch.clamp(m.pi.u_eq + m.emap.error(x) @ K.T, lo * 0.95, hi * 0.95)
+        opt = torch.optim.Adam(m.pi.parameters(), lr=1e-3)
+        g = torch.Generator().manual_seed(agent.seed)
+        for _ in range(steps):
+            idx = torch.randint(len(x), (128,), generator=g)
+            loss = (((m.pi(x[idx]) - target[idx]) / m.pi.span) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        record["K_warm_start"] = policy_gains(agent)[0]
 
-    trainer.NI4C._stage2 = _stage2
-    try:
-        yield
-    finally:
-        trainer.NI4C._stage2 = orig
+    return on_stage_end
 
 
 # ------------------------------------------------------------------ variants
 # name -> (NI4C config overrides, residual transform builder or None, extra)
 VARIANTS: dict[str, tuple[dict, Callable | None, dict]] = {
     "default": ({}, None, {}),
-    "paper": (dict(weighting="none", near_eq_fraction=0.0, p_precondition="none"), None, {}),
+    "paper": (dict(preset="paper"), None, {}),
     "w_distance": (dict(weighting="distance"), None, {}),
     "w_none": (dict(weighting="none"), None, {}),
     "w_c0.01": (dict(weight_c=0.01), None, {}),
@@ -343,8 +281,8 @@ def run_one(env_name: str, variant: str, seed: int, roa_n: int, horizon: float) 
 
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
+    from ni4c_learn.linearize import closed_loop_jacobian
     from ni4c_learn.roa import estimate_roa
-    from ni4c_learn.trainer import closed_loop_jacobian
 
     env_id, kw = ENVS[env_name]
     env = gym.make(env_id, **kw)
@@ -353,16 +291,20 @@ def run_one(env_name: str, variant: str, seed: int, roa_n: int, horizon: float) 
     if extra.get("lqr_q"):
         overrides["Q"] = blackbox_lqr_Q(env)
     t0 = time.perf_counter()
-    agent = NI4C(env, seed=seed, progress=False, **overrides)
-    warm = warm_started_policy(agent, env) if extra.get("warm") else contextlib.nullcontext()
-    with patched_stage2(agent, build_M), warm:
-        if extra.get("iterative"):
-            # Algorithm 2 on a budget like the test's: 2 rounds x 1000 samples, 20 epochs
-            agent.fit_iterative(
-                rounds=2, n_per_round=1000, n_val=500, epochs=20, roa_n=500, roa_horizon=5.0
-            )
-        else:
-            agent.fit(**BUDGET)
+    agent = NI4C(env, seed=seed, **overrides)
+    record: dict = {}
+    hooks: dict = {"quiet": True}
+    if build_M is not None:
+        hooks["stage2_loss"] = transformed_stage2_loss(agent, build_M)
+    if extra.get("warm"):
+        hooks["on_stage_end"] = lqr_warm_start(env, record)
+    if extra.get("iterative"):
+        # Algorithm 2 on a budget like the test's: 2 rounds x 1000 samples, 20 epochs
+        agent.fit_iterative(
+            rounds=2, n_per_round=1000, n_val=500, epochs=20, roa_n=500, roa_horizon=5.0, **hooks
+        )
+    else:
+        agent.fit(**BUDGET, **hooks)
     fit_s = time.perf_counter() - t0
     eig = np.linalg.eigvals(closed_loop_jacobian(env, agent.policy))
     K, pol64 = policy_gains(agent)
@@ -383,9 +325,7 @@ def run_one(env_name: str, variant: str, seed: int, roa_n: int, horizon: float) 
         "stage2_val": float(min(agent.learning_curves.get("stage2/val_loss", [np.nan]))),
         "fit_s": round(fit_s, 2),
         "K_warm_start": (
-            np.round(agent._study_warm_gain, 3).tolist()
-            if hasattr(agent, "_study_warm_gain")
-            else None
+            np.round(record["K_warm_start"], 3).tolist() if "K_warm_start" in record else None
         ),
         "changes_system_spec": bool(extra.get("changes_system_spec", False)),
     }
@@ -401,10 +341,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--horizon", type=float, default=10.0)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
-    try:
-        from ni4c_learn.io import atomic_write_json
-    except ImportError:  # older tree
-        from ni4c_learn.data import atomic_write_json
+    from ni4c_learn.io import atomic_write_json
 
     torch.set_num_threads(1)
     rows = []
