@@ -2,7 +2,11 @@
 
 ``from baselines import LQR, PPO`` (imported lazily: PPO pulls in stable-baselines3 and torch).
 Add your own method with ``register_method("name", factory)``; ``get_method("lqr")`` returns the
-class the bench uses.
+class the bench uses. Both baselines follow `baselines.registry.Method`:
+``Method(env, seed=0, **options)`` (``Method.option_names()`` lists the options),
+``fit(*, log_dir=None, quiet=False, **budget)``, ``policy``, ``save`` / ``load`` (pickle-free
+files) and ``samples_used``, ``plant_samples``, ``fit_seconds``, ``learning_curves``.
+`baselines.callbacks` holds PPO's SB3 callbacks, `baselines.ppo_files` its file format.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 Design
 ------
 1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` (``u_ff`` at x_eq's
-   phase with the tracking feed-forward below) by central finite
-   differences of the black-box vector field ``env.unwrapped.f``: one batched query of
+   phase with the tracking feed-forward below) by central finite differences of the black-box
+   vector field ``env.unwrapped.f`` (`ni4c_learn.linearize.linearize`, the project's one
+   linearisation, re-exported here as ``baselines.lqr.linearize``): one batched query of
    ``2 * (nx + nu)`` points (counted in ``samples_used``), step ``h_i = fd_step * max(1, |z_i|)``.
 2. **Gain.** ``K = control.lqr(A_e, B_e, Q, R)`` with the system's Lyapunov weight ``Q``. For a
    plant whose V weighs only some coordinates (``system.error_indices``, e.g. the tracking env,
@@ -28,7 +29,10 @@ Design
    horizon ``horizon`` seconds) wins; ties go to the smaller ``r``. This makes the baseline as
    strong as an LQR with a scalar input weight can be. The simulated closed-loop steps of this
    search are recorded as ``tuning_steps`` (a tuning cost like a hyper-parameter search, not part
-   of ``samples_used``).
+   of ``samples_used``; ``plant_samples`` is their sum).
+
+Files: ``lqr.json`` (settings, counts, curves) and ``lqr.npz`` (numeric arrays only, read with
+``allow_pickle=False``); a missing, truncated or corrupt file raises ValueError.
 """
 
 from __future__ import annotations

@@ -54,7 +54,6 @@ __all__ = [
     "PPO",
     "PPO_DEFAULTS",
     "PPO_COMMON",
-    "PPO_SEARCH",  # noqa: F822  (module __getattr__: read from the search JSON)
     "RegionReset",
     "ppo_settings",
     "ppo_search_records",
@@ -169,7 +168,9 @@ def ppo_search_records(
 
 
 def __getattr__(name: str) -> Any:
-    if name == "PPO_SEARCH":  # read from the JSON on access, never copied into the code
+    # ``PPO_SEARCH``: the search records grouped by env id, read from the JSON on each access
+    # (never copied into the code; not in __all__, so a star import reads no file).
+    if name == "PPO_SEARCH":
         grouped: dict[str, list[dict[str, Any]]] = {}
         for rec in ppo_search_records():
             grouped.setdefault(str(rec.get("env_id")), []).append(rec)
