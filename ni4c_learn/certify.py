@@ -77,6 +77,32 @@ class Certificate:
     seconds: float = 0.0
     V: Callable = field(default=None, repr=False)
     system: Any = field(default=None, repr=False)
+    level: Any = field(default=None, repr=False)
+
+    def sample(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` states uniform in the certified set (rejection from X for a non-quadratic V)."""
+        if self.c <= 0:
+            return np.zeros((0, self.system.state_dim))
+        saved, self.level.rng = self.level.rng, np.random.default_rng(seed)
+        try:
+            return self.level.sample(int(n), 0.0, self.c)
+        finally:
+            self.level.rng = saved
+
+    def recheck(self, n: int, seed: int = 0) -> tuple[int, int]:
+        """Independent check: (points, violations) of the decrease at ``n`` fresh uniform points
+        of ``{rho_in <= V <= c}`` (queries added to ``plant_queries``)."""
+        if self.c <= 0:
+            return 0, 0
+        saved, self.level.rng = self.level.rng, np.random.default_rng(seed)
+        q0 = self.level.ck.queries
+        try:
+            x = self.level.sample(int(n), self.rho_in, self.c)
+            bad = int((self.level.ck.violation(x, self.V) > 0).sum())
+        finally:
+            self.level.rng = saved
+        self.plant_queries += self.level.ck.queries - q0
+        return len(x), bad
 
     @property
     def certified(self) -> bool:
@@ -403,7 +429,12 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
             float(np.abs(eig).max() if disc else eig.real.max()), "ok": False}
     if not stable:
         notes.append("the closed loop's linearisation at x_eq is not "
-                     + ("Schur" if disc else "Hurwitz") + " stable: certifies nothing")
+                     + ("Schur" if disc else "Hurwitz") + " stable ("
+                     + ("spectral radius " if disc else "max real part ")
+                     + f"{list(info.values())[1]:.4g}"
+                     + (f", frozen at {len(exo)} sampled exogenous states: no quadratic of the"
+                        " error decreases in one step at all of them" if ck.exo else "")
+                     + "): certifies nothing")
         return info
 
     def margin(P):
@@ -455,7 +486,7 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
             lin = np.einsum("bij,bj->bi", np.array(Js)[idx], e)
             rem = F(ck.embed(e, exo[idx])) - lin - F0[idx]
             ratios.append(float(pnorm(rem).max()) / (q * rad) ** 2)
-        M = 2.0 * max(ratios)
+        M = max(2.0 * max(ratios), 1e-300)
         disc_ = et * et - 4.0 * M * r0
         hi = (et + math.sqrt(disc_)) / (2 * M) if disc_ > 0 else 0.0
         if hi >= 0.999 * rad:
@@ -471,6 +502,9 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
     rad = min(rad, (et + math.sqrt(disc_)) / (2 * M))
     info.update(M=float(M), radius=float(rad), ultimate_radius=float(lo), ok=True,
                 P_matrix=P.tolist())
+    if ck.exo:
+        notes.append(f"the local argument uses {len(exo)} sampled values of the exogenous "
+                     "coordinates (Jacobians, residuals and remainder shells)")
     if r0 > 1e-12:
         notes.append(f"x_eq is not a fixed point of the closed loop (residual {r0:.2e} in the "
                      f"P-norm): trajectories are only shown to enter and stay in "
@@ -788,7 +822,7 @@ def certify_roa(
         counterexample_levels=np.array(search.levels), plant_queries=0, v_source=Vf.source,
         rho_in=float(rho_in), rho_out=float(rho_out), c_box=float(c_box), gamma=float(gamma),
         notes=notes, local={k: v for k, v in local.items() if k != "P_matrix"},
-        settings=settings, V=Vf, system=s)
+        settings=settings, V=Vf, system=s, level=lv)
     xs = s.sample(np.random.default_rng(seed + 1), int(n_volume), "roa")
     k = int(cert.contains(xs).sum())
     cert.fraction, cert.fraction_ci95 = k / max(int(n_volume), 1), wilson_interval(k, n_volume)

@@ -43,13 +43,12 @@ def di_wide():
     return env, LQR(env, R=1.0).fit()
 
 
-def _converge(env, cert, policy, n=2000, seed=3):
+def _converge(env, cert, policy, n=1000, seed=3):
+    """States drawn uniformly from the certified set, simulated by the ROA rule for 20 s."""
     s = env.unwrapped.system
-    x = s.sample(np.random.default_rng(seed), n, "roa")
-    x = x[cert.contains(x)]
-    assert len(x) > 20
-    res = rollout(s, policy, x, n_steps=2000)
-    return res.success
+    x = cert.sample(n, seed=seed)
+    assert len(x) == n and cert.contains(x).all()
+    return rollout(s, policy, x, n_steps=2000).success
 
 
 def test_lqr_linear_plant_saturation_free_level_is_analytic(di_wide):
@@ -61,6 +60,7 @@ def test_lqr_linear_plant_saturation_free_level_is_analytic(di_wide):
     assert abs(cert.c / min(c_x, c_sat) - 1.0) < 0.01
     assert cert.plant_queries > 0 and cert.confidence == pytest.approx(0.999)
     assert cert.violation_bound == pytest.approx(np.log(1e3) / cert.n_checked)
+    assert cert.recheck(20_000, seed=5) == (20_000, 0)
     # the continuous-time variant finds the same saturation-free level
     cont = certify_roa(env, lqr, avoid_saturation=True, condition="continuous", **FAST)
     assert abs(cont.c / c_sat - 1.0) < 0.01
