@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.save_util import json_to_data
 
 import ni4c_envs  # noqa: F401  (registers the ids)
 import ni4c_learn.linearize
@@ -148,15 +149,20 @@ def test_ppo_payload_in_sb3_zip_data_is_refused(tmp_path, ppo_dir, pendulum):
     # plant a cloudpickled payload as SB3 stores its objects (":serialized:" in the data entry)
     with zipfile.ZipFile(d / "ppo.zip") as z:
         entries = {name: z.read(name) for name in z.namelist()}
-    data = json.loads(entries["data"])
-    serialized = base64.b64encode(cloudpickle.dumps(Payload(marker))).decode()
-    data["policy_class"][":serialized:"] = serialized
-    entries["data"] = json.dumps(data).encode()
+
+    def planted(target: Path) -> str:
+        data = json.loads(entries["data"])
+        data["policy_class"][":serialized:"] = base64.b64encode(
+            cloudpickle.dumps(Payload(target))
+        ).decode()
+        return json.dumps(data)
+
+    entries["data"] = planted(marker).encode()
     with zipfile.ZipFile(d / "ppo.zip", "w") as z:
         for name, blob in entries.items():
             z.writestr(name, blob)
     control = tmp_path / "control"
-    cloudpickle.loads(cloudpickle.dumps(Payload(control)))  # the payload kind is live
+    json_to_data(planted(control))  # SB3's own reader of the data entry runs the payload
     assert control.exists()
     with pytest.raises(ValueError, match=r"trust_pickle=True"):
         PPO.load(d, pendulum)
