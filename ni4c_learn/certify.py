@@ -645,7 +645,10 @@ def _choose_V(env, obj, V, grad_V, ck: _Checker, notes: list):
         return _VFun(s, fn=V, grad=grad_V, source="user callable")
     lf = getattr(obj, "lyapunov_function", None)
     if lf is not None:
-        fn = lf() if callable(lf) else lf
+        try:  # a method returning V, or V itself as an attribute
+            fn = lf()
+        except TypeError:
+            fn = lf
         S = getattr(fn, "S", None)
         if S is not None:
             return _VFun(s, S=S, source="method's lyapunov_function() (quadratic)")
