@@ -314,3 +314,52 @@ def test_readme_quick_command_runs_all_three_methods(tmp_path):
     by_method = {r["method"]: r for r in rows}
     assert float(by_method["lqr"]["roa_inside_train"]) > 0.9
     assert float(by_method["ni4c"]["roa_inside_train"]) > 0.9
+
+
+def test_run_cell_is_pure_and_pickles(tmp_path):
+    """`run_cell` returns the record, arrays and model files and writes nothing under --out;
+    the driver's `write_cell` writes them; tasks and `run_cell` pickle (by reference)."""
+    import pickle
+
+    from benchmarks import cells, store
+
+    args = bench.parse_args(["--env", ENV_ID, "--method", "bgain", "--seeds", "0", "--budget",
+                             "tiny", "--jobs", "1", "--out", str(tmp_path)])
+    (task,) = bench.make_tasks(args, tmp_path)
+    assert pickle.loads(pickle.dumps(cells.run_cell)) is cells.run_cell
+    again = pickle.loads(pickle.dumps(task))
+    assert again == task and again.cell_key == task.cell_key
+    before = sorted(tmp_path.rglob("*"))
+    output = cells.run_cell(task)
+    assert sorted(tmp_path.rglob("*")) == before
+    assert output.ok and output.record["cell_key"] == task.cell_key
+    assert set(output.model_files) == {"model.json"}
+    assert {"x0", "success", "map_success", "resp_x", "resp_u"} <= set(output.arrays)
+    assert output.record["plant_samples"] == output.record["samples_used"] + 5
+    rec = store.write_cell(task, output)
+    assert store.finished(task) and Path(rec["model_path"] + ".json").is_file()
+    # every part of the configuration changes the key
+    import dataclasses
+
+    for change in ({"seed": 1}, {"budget": {"steps": 4}}, {"options": {"scale": 2.0}},
+                   {"versions": {**task.versions, "numpy": "0"}}, {"budget_level": "quick"},
+                   {"eval": dataclasses.replace(task.eval, horizon=1.0)},
+                   {"env_kwargs": {"a": 2.0}}):
+        assert dataclasses.replace(task, **change).cell_key != task.cell_key, change
+    assert dataclasses.replace(task, quiet=False, out_dir="x").cell_key == task.cell_key
+
+
+def test_simulate_is_the_project_rollout():
+    from ni4c_learn.rollout import rollout
+
+    system = make_system()
+    policy = GainMethod(None).policy
+    x0 = np.array([0.5, -0.2])
+    xs, us = bench.simulate(system, policy, x0, 40)
+    ref = rollout(system, policy, x0[None], 40, record=True)
+    np.testing.assert_array_equal(xs, ref.states[:, 0])
+    np.testing.assert_array_equal(us, ref.actions[:, 0])
+    assert xs.shape == (41, 2) and us.shape == (40, 1)
+    # a start that leaves X: NaN after the failure
+    xs, _ = bench.simulate(make_system(a=4.0), ZeroMethod(None).policy, np.array([2.5, 2.5]), 40)
+    assert np.isnan(xs[-1]).all() and np.isfinite(xs[0]).all()
