@@ -130,8 +130,10 @@ class ControlSystem:
     Q : array_like
         Positive-definite Lyapunov weight of ``V = e^T Q e`` over the error coordinates
         ``e = (x - x_eq)[error_indices]``.
-    alpha : float
-        Exponential decay rate of V in the stable hypothesis (Theorem 1), > 0.
+    alpha : float, optional
+        Exponential decay rate of V in the stable hypothesis (Theorem 1), > 0. None (the
+        default): the plant prescribes none and a learner chooses one (NI4C derives it from a
+        black-box linearisation, see `ni4c_learn.design`).
     error_indices : sequence of int, optional
         Coordinates V and Q weigh. Default: all. The remaining coordinates are exogenous (for
         example a reference phase in a tracking task): policies see them, V ignores them.
@@ -172,9 +174,9 @@ class ControlSystem:
     state_bounds: Any
     train_region: Any
     Q: Any
-    alpha: float
     u_low: Any
     u_high: Any
+    alpha: float | None = None
     x_eq: Any = None
     u_eq: Any = None
     angle_indices: Sequence[int] = ()
@@ -235,7 +237,8 @@ class ControlSystem:
             raise ValueError(f"error_indices must be non-empty and lie in [0, {nx})")
         ne = len(self.error_indices)
         self.Q = self._check_pd(self.Q, "Q", ne)
-        self.alpha = _positive_number(self.alpha, "alpha", " (decay rate of V)")
+        if self.alpha is not None:
+            self.alpha = _positive_number(self.alpha, "alpha", " (decay rate of V)")
         if self.R is None:
             ubar = 0.5 * (self.u_high - self.u_low)
             self.R = np.diag(1e-3 / ubar**2)

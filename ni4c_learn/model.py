@@ -83,7 +83,10 @@ class NI4CModel(nn.Module):
             s_res = np.asarray(scales.get("res_scale", np.ones(ne)), dtype=np.float64)
             d = np.sqrt(s_res / (2.0 * np.diag(Q) * half[list(system.error_indices)]))
         self.p = PNet(self.emap, nx, ne, cfg.p_rank, d=d, **kw)
-        alpha = system.alpha if cfg.alpha is None else float(cfg.alpha)
+        alpha = cfg.alpha if cfg.alpha is not None else system.alpha
+        # a plant without α and no choice made yet (an unfitted agent): a placeholder that
+        # `NI4C.fit` replaces by its black-box choice before training
+        alpha = 1.0 if alpha is None else float(alpha)
         self.fs = StableHypothesis(self.p, Q, alpha, cfg.eps)
         self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw)
         res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)

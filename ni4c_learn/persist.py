@@ -58,7 +58,7 @@ def system_signature(system) -> dict[str, Any]:
         "train_region": _rounded(system.train_region),
         "roa_region": _rounded(system.roa_region),
         "Q": _rounded(system.Q),
-        "alpha": float(system.alpha),
+        "alpha": None if system.alpha is None else float(system.alpha),
         "params": {str(k): to_jsonable(v) for k, v in sorted(system.params.items())},
     })
 

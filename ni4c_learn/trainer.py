@@ -26,6 +26,7 @@ from ni4c_learn.io import to_jsonable
 from ni4c_learn.model import (
     NI4CModel,
     compute_scales,
+    lyapunov_weight,
     squared_residual,
     stage1_loss,
     stage1_tensors,
@@ -210,12 +211,27 @@ class NI4C:
         elif val_dataset is None:
             raise ValueError("pass val_dataset together with dataset")
         self.dataset, self.val_dataset = dataset, val_dataset
+        self._choose_alpha()
         show = False if quiet else (_stderr_is_terminal() if progress is None else bool(progress))
         run = dict(log_dir=log_dir, progress=show, threads=threads, checkpoint_dir=checkpoint_dir,
                    stage2_loss=stage2_loss, on_stage_end=on_stage_end)
         self._train(dataset, val_dataset, tc, skip_stage1=skip_stage1, **run)
         self.fit_seconds = time.perf_counter() - t0
         return self
+
+    def _choose_alpha(self) -> None:
+        """A plant without α: take it from the black-box linear design (`ni4c_learn.design`,
+        ``2(nx + nu)`` counted queries) and record it in the model's config (saved with it)."""
+        if self.model_config.alpha is not None or self.system.alpha is not None:
+            return
+        from ni4c_learn.design import decay_alpha, linear_design
+
+        design = linear_design(self.env, Q=lyapunov_weight(self.system, self.model_config),
+                               region=self.model_config.region)
+        self.samples_used += design.queries
+        Q = lyapunov_weight(self.system, self.model_config)
+        self.model_config = dataclasses.replace(self.model_config,
+                                                alpha=decay_alpha(design, Q))
 
     def _fit_config(self, **overrides: Any) -> TrainConfig:
         """This fit's TrainConfig: the agent's with ``overrides`` (None values ignored)."""

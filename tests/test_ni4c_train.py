@@ -312,3 +312,29 @@ def test_fit_restores_thread_and_subnormal_settings(di_agent):
         torch.set_num_threads(1)
     NI4C(di_agent.env, seed=0).fit(n_train=64, n_val=32, epochs=1, progress=False)
     assert not denormals_flushed()
+
+
+def test_plant_without_alpha_gets_one_from_the_black_box_design_and_keeps_it(tmp_path):
+    from ni4c_envs import ControlEnv, ControlSystem
+
+    def pendulum(x, u):
+        return np.stack([x[:, 1], 9.81 * np.sin(x[:, 0]) - 0.1 * x[:, 1] + u[:, 0]], axis=1)
+
+    system = ControlSystem(
+        name="no-alpha", state_dim=2, action_dim=1, dt=0.01, f=pendulum, u_low=[-5.0],
+        u_high=[5.0], state_bounds=[[-np.pi, -8.0], [np.pi, 8.0]], angle_indices=(0,),
+        train_region=[[-1.0, -2.0], [1.0, 2.0]], roa_region=[[-2.0, -4.0], [2.0, 4.0]],
+        Q=np.diag([1.0, 0.1]),
+    )
+    assert system.alpha is None
+    env = ControlEnv(system)
+    agent = NI4C(env, seed=0).fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    alpha = agent.model_config.alpha
+    assert alpha is not None and alpha > 0 and agent.model.fs.alpha == alpha
+    # the linearisation's queries are counted: 2 (nx + nu) beyond the data's 2 per sample
+    assert agent.samples_used == 2 * (200 + 50) + 2 * (2 + 1)
+    agent.save(tmp_path / "m")
+    assert NI4C.load(tmp_path / "m", env).model.fs.alpha == alpha
+    # a given alpha is used as is, no queries spent on a design
+    fixed = NI4C(env, seed=0, alpha=0.3).fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    assert fixed.model.fs.alpha == 0.3 and fixed.samples_used == 2 * (200 + 50)

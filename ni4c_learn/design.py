@@ -1,0 +1,141 @@
+"""A black-box linear design at x_eq: linearisation, an LQR gain, its Riccati V and a decay rate.
+
+NI4C uses it to choose α when a plant gives none, to seed its policy and to fit its Lyapunov
+function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries of
+``env.unwrapped.f`` (counted in ``query_count`` and in the design's ``queries``):
+
+1. ``A = ∂f/∂x``, ``B = ∂f/∂u`` at ``(x_eq, u_eq)`` by central differences
+   (`ni4c_learn.linearize.linearize`), restricted to the error coordinates;
+2. ``K = lqr(A_e, B_e, Q, R)`` with the system's ``Q`` and ``R = r · diag(1/ū²)`` (``ū`` the
+   half-range of the bound); ``r`` is the smallest value of a log grid whose gain keeps
+   ``|K e| ≤ ū`` on at least half of the training region (2000 fixed pseudo-random states; no
+   queries), i.e. the most aggressive design that does not saturate over most of where the
+   data are (the LQR baseline instead tunes ``r`` by simulated ROA, which costs rollouts);
+3. ``S``: the Riccati solution, so ``V_S = eᵀSe`` is a Lyapunov function of the linear closed
+   loop with ``V̇_S = −eᵀ(Q + KᵀRK)e ≤ −λ V_S``, ``λ = λ_min(S^{-1/2}(Q + KᵀRK)S^{-1/2})``;
+   ``decay_rate`` is that λ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import eigvalsh, solve_continuous_are
+
+from ni4c_learn.linearize import linearize
+
+__all__ = ["LinearDesign", "linear_design", "decay_alpha", "R_SCALES"]
+
+R_SCALES = tuple(10.0**k for k in np.arange(-6.0, 3.01, 0.5))
+UNSATURATED = 0.5  # fraction of the region where the chosen gain must stay inside the bound
+
+
+@dataclass
+class LinearDesign:
+    """Outcome of `linear_design` (all matrices over the error coordinates).
+
+    Attributes
+    ----------
+    A, B : numpy.ndarray
+        ``(ne, ne)`` and ``(ne, nu)`` linearisation of the black box at ``(x_eq, u_eq)``.
+    K : numpy.ndarray, shape (nu, ne)
+        LQR gain, ``u = u_eq − K e``.
+    S : numpy.ndarray, shape (ne, ne)
+        Riccati solution (``V_S = eᵀSe``).
+    r : float
+        The chosen input-weight scale (``R = r · diag(1/ū²)``).
+    decay_rate : float
+        ``λ`` with ``V̇_S ≤ −λ V_S`` on the linear closed loop.
+    closed_loop_eigenvalues : numpy.ndarray
+    queries : int
+        Black-box queries spent.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    K: np.ndarray
+    S: np.ndarray
+    r: float
+    decay_rate: float
+    closed_loop_eigenvalues: np.ndarray
+    queries: int
+
+
+def _region_errors(system, region: str, n: int = 2000) -> np.ndarray:
+    """Error coordinates of ``n`` fixed pseudo-random states of ``region`` (no queries)."""
+    x = system.sample(np.random.default_rng(0), n, region)
+    return system.error(x)
+
+
+def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> LinearDesign:
+    """The black-box LQR design of ``env``'s plant at x_eq (see the module docstring).
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An ni4c env (``env.unwrapped.f`` is queried, ``env.unwrapped.system`` read).
+    Q : array_like, optional
+        State weight (default ``system.Q``).
+    region : str
+        The box on most of which the gain must not saturate.
+    fd_step : float
+        Relative finite-difference step.
+
+    Returns
+    -------
+    LinearDesign
+
+    Raises
+    ------
+    ValueError
+        If the error block is not stabilisable for any input weight of the grid.
+    """
+    base = env.unwrapped
+    system = base.system
+    err = list(system.error_indices)
+    q0 = int(getattr(base, "query_count", 0))
+    A, B, n_q = linearize(base.f, system.x_eq, system.u_eq, fd_step)
+    queries = int(getattr(base, "query_count", q0 + n_q)) - q0 or n_q
+    Ae, Be = A[np.ix_(err, err)], B[err]
+    Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
+    ubar = 0.5 * (system.u_high - system.u_low)
+    e = _region_errors(system, region)
+    design = None
+    for r in R_SCALES:
+        R = r * np.diag(1.0 / ubar**2)
+        try:
+            S = solve_continuous_are(Ae, Be, Q, R)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        K = np.linalg.solve(R, Be.T @ S)
+        if not np.all(np.isfinite(K)):
+            continue
+        design = (r, R, S, K)
+        if np.mean(np.all(np.abs(e @ K.T) <= ubar, axis=1)) >= UNSATURATED:
+            break  # the most aggressive gain inside the bound on most of the data's box
+    if design is None:
+        raise ValueError(f"{system.name}: no LQR design found (is (A, B) stabilisable at x_eq?)")
+    r, R, S, K = design
+    S = 0.5 * (S + S.T)
+    M = Q + K.T @ R @ K
+    L = np.linalg.cholesky(S)
+    Li = np.linalg.inv(L)
+    decay = float(eigvalsh(Li @ M @ Li.T).min())
+    return LinearDesign(Ae, Be, K, S, float(r), decay, np.linalg.eigvals(Ae - Be @ K), queries)
+
+
+def decay_alpha(design: LinearDesign, Q) -> float:
+    """An α for ``V = eᵀQe`` that the linear closed loop ``A − BK`` of ``design`` can meet.
+
+    Half the slowest decay rate of V along that loop, ``λ = λ_min(Q^{-1/2}(−A_clᵀQ − QA_cl)
+    Q^{-1/2})``, when V is a Lyapunov function of it (λ > 0); otherwise (a V the loop does not
+    decrease everywhere, e.g. a diagonal Q on a cart-pole) the loop's slowest eigenvalue rate
+    ``−max Re λ(A_cl)``, half of V's asymptotic decay rate along it.
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    acl = design.A - design.B @ design.K
+    lam = float(eigvalsh(-(acl.T @ Q + Q @ acl), Q).min())
+    if lam > 0:
+        return 0.5 * lam
+    return float(-np.max(design.closed_loop_eigenvalues.real))

@@ -1,0 +1,66 @@
+"""The black-box linear design: linearisation, LQR gain, Riccati V, decay rate and α choice."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+import pytest
+from scipy.linalg import eigvalsh
+
+from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn.design import decay_alpha, linear_design
+
+A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # an unstable linear plant
+B_TRUE = np.array([[0.0], [1.0]])
+
+
+def _linear_env(u_max: float, Q=(1.0, 0.1)) -> ControlEnv:
+    system = ControlSystem(
+        name="linear", state_dim=2, action_dim=1, dt=0.01,
+        f=lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
+        u_low=[-u_max], u_high=[u_max], state_bounds=[[-5, -5], [5, 5]],
+        train_region=[[-1, -1], [1, 1]], Q=np.diag(Q),
+    )
+    return ControlEnv(system)
+
+
+def test_design_is_the_lqr_of_the_exact_linearisation_and_counts_its_queries():
+    env = _linear_env(u_max=10.0)
+    d = linear_design(env)
+    np.testing.assert_allclose(d.A, A_TRUE, atol=1e-8)
+    np.testing.assert_allclose(d.B, B_TRUE, atol=1e-8)
+    assert d.queries == 2 * (2 + 1) == env.unwrapped.query_count
+    R = d.r * np.diag(1.0 / np.array([10.0]) ** 2)
+    K, S, _ = control.lqr(A_TRUE, B_TRUE, np.diag([1.0, 0.1]), R)
+    np.testing.assert_allclose(d.K, K, rtol=1e-6)
+    np.testing.assert_allclose(d.S, S, rtol=1e-6)
+    # V_S decays at exactly decay_rate along the linear loop: V̇ = -eᵀ(Q + KᵀRK)e >= ... V
+    acl = A_TRUE - B_TRUE @ d.K
+    lam = eigvalsh(-(acl.T @ d.S + d.S @ acl), d.S).min()
+    assert d.decay_rate == pytest.approx(lam, rel=1e-6)
+    assert np.all(d.closed_loop_eigenvalues.real < 0)
+
+
+def test_gain_is_the_most_aggressive_that_stays_inside_the_bound_on_most_of_the_box():
+    strong, weak = linear_design(_linear_env(10.0)), linear_design(_linear_env(0.5))
+    assert np.abs(weak.K).max() < np.abs(strong.K).max()  # a smaller bound, a gentler gain
+    x = np.random.default_rng(0).uniform(-1, 1, (2000, 2))
+    assert np.mean(np.abs(x @ strong.K.T) <= 10.0) >= 0.5
+
+
+def test_decay_alpha_is_met_by_the_linear_loop_or_falls_back_to_its_eigenvalues():
+    env = _linear_env(10.0)
+    d = linear_design(env)
+    acl = A_TRUE - B_TRUE @ d.K
+    e = np.random.default_rng(1).standard_normal((1000, 2))
+    # V = V_S is a Lyapunov function of the loop: alpha is half its decay rate along it
+    alpha = decay_alpha(d, d.S)
+    assert alpha == pytest.approx(0.5 * d.decay_rate, rel=1e-6)
+    vdot = np.einsum("bi,ij,bj->b", e, acl.T @ d.S + d.S @ acl, e)
+    v = np.einsum("bi,ij,bj->b", e, d.S, e)
+    assert np.all(vdot <= -2 * alpha * v * (1 - 1e-9))
+    # a V the loop does not decrease everywhere: the loop's slowest eigenvalue rate
+    Q_bad = np.diag([1.0, 1e-4])
+    lam = eigvalsh(-(acl.T @ Q_bad + Q_bad @ acl), Q_bad).min()
+    assert lam <= 0
+    assert decay_alpha(d, Q_bad) == pytest.approx(-np.linalg.eigvals(acl).real.max())
