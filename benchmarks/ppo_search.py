@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from ni4c_learn.io import atomic_write_json
 
 CONFIGS: dict[str, dict[str, Any]] = {
     "base": {},
@@ -55,11 +55,7 @@ OUT = Path(__file__).resolve().parent / "results" / "ppo_search.json"
 
 
 def _write(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2)
-    os.replace(tmp, path)
+    atomic_write_json(path, data)  # atomic, and the file mode respects the umask
 
 
 def run(

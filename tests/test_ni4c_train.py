@@ -338,3 +338,32 @@ def test_plant_without_alpha_gets_one_from_the_black_box_design_and_keeps_it(tmp
     # a given alpha is used as is, no queries spent on a design
     fixed = NI4C(env, seed=0, alpha=0.3).fit(n_train=200, n_val=50, epochs=1, quiet=True)
     assert fixed.model.fs.alpha == 0.3 and fixed.samples_used == 2 * (200 + 50)
+
+
+def test_policy_is_finite_and_bounded_for_huge_inputs(di_agent):
+    sys_ = di_agent.env.unwrapped.system
+    x = np.array([[1e30, -1e30], [1e300, 3.0], [-1e12, 1e15]])
+    u = di_agent.policy(x)
+    assert np.all(np.isfinite(u))
+    assert np.all((u >= sys_.u_low) & (u <= sys_.u_high))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        di_agent.policy(np.array([[np.inf, 0.0]]))
+
+
+def test_load_warns_when_the_plant_constants_or_dt_changed(di_agent, tmp_path):
+    import dataclasses
+
+    from ni4c_envs import ControlEnv
+    from ni4c_learn.persist import PlantMismatchWarning
+
+    di_agent.save(tmp_path / "m")
+    sys_ = di_agent.env.unwrapped.system
+    slower = ControlEnv(dataclasses.replace(sys_, dt=0.02))
+    with pytest.warns(PlantMismatchWarning, match="dt"):
+        NI4C.load(tmp_path / "m", slower)
+    heavier = ControlEnv(dataclasses.replace(sys_, params={**sys_.params, "mass": 2.0}))
+    with pytest.warns(PlantMismatchWarning, match="params"):
+        NI4C.load(tmp_path / "m", heavier)
+    wider = ControlEnv(dataclasses.replace(sys_, u_low=sys_.u_low * 2, u_high=sys_.u_high * 2))
+    with pytest.raises(ValueError, match="different system"):
+        NI4C.load(tmp_path / "m", wider)

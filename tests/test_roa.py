@@ -248,7 +248,7 @@ def test_fast_energy_and_bounds_match_system_methods():
         -1.0, nx=3, x_eq=[0.5, -1.0, 0.2], Q=[[2.0, 0.3], [0.3, 0.5]],
         error_indices=(0, 2), angle_indices=(1,),
     )
-    angled = _linear_system(-1.0, nx=2, x_eq=[1.0, 0.0], angle_indices=(0,))
+    angled = _linear_system(-1.0, nx=2, x_eq=[1.0, 0.0], u_eq=[1.0, 0.0], angle_indices=(0,))
     for sysm in (track, shifted, angled, _cubic_system()):
         x = rng.uniform(-12, 12, size=(500, sysm.state_dim))
         if sysm.angle_indices:
