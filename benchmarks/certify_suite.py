@@ -35,9 +35,11 @@ OUT = Path(__file__).resolve().parent / "results" / "certified"
 
 
 def _controller(method: str, env: Any, tag: str, args: argparse.Namespace) -> Any:
-    if method == "lqr" and not args.model_dir:
+    if method.startswith("lqr") and not args.model_dir:
         from baselines.lqr import LQR
 
+        if args.lqr_r is not None:  # a fixed R = r I instead of the ROA-selected one
+            return LQR(env, seed=args.seed, R=args.lqr_r).fit()
         return LQR(env, seed=args.seed, n_select=args.n_select).fit()
     if not args.model_dir:
         raise SystemExit(f"--method {method} needs --model-dir")
@@ -71,16 +73,18 @@ def run_one(tag: str, method: str, args: argparse.Namespace) -> dict[str, Any]:
     if len(xs):
         steps = int(round(args.horizon / env.unwrapped.system.dt))
         sim_ok = int(rollout(env.unwrapped.system, ctrl.policy, xs, steps).success.sum())
-    n_re, bad_re = cert.recheck(args.n_recheck, seed=args.seed + 11)
-    d = cert.to_dict()
+    d = cert.to_dict()  # before the recheck: plant_queries are the certificate's own
     d.pop("counterexamples", None)
+    q0 = cert.plant_queries
+    n_re, bad_re = cert.recheck(args.n_recheck, seed=args.seed + 11)
     return {
         "plant": tag, "env_id": env_id, "env_kwargs": kw, "method": method,
         "model_dir": args.model_dir, "simulated": roa.to_dict(), "certified": d,
-        "classifier": cls, "recheck": {"n": n_re, "violations": bad_re},
+        "classifier": cls,
+        "recheck": {"n": n_re, "violations": bad_re, "plant_queries": cert.plant_queries - q0},
         "certified_samples_simulated": len(xs),
         "certified_samples_converged": sim_ok, "fit_seconds": t_fit, "certify_seconds": t_cert,
-        "lqr_R": np.diag(ctrl.R).tolist() if method == "lqr" else None,
+        "lqr_R": np.diag(ctrl.R).tolist() if method.startswith("lqr") else None,
     }
 
 
@@ -134,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="lqr", help="lqr (fitted here), ni4c or ppo (loaded)")
     p.add_argument("--model-dir", default=None)
     p.add_argument("--trust-pickle", action="store_true")
+    p.add_argument("--lqr-r", type=float, default=None,
+                   help="fixed LQR R = r I (rows labelled lqr(R=r)); default: ROA-selected")
     p.add_argument("--n", type=int, default=20_000, help="final-check points")
     p.add_argument("--beta", type=float, default=1e-3)
     p.add_argument("--gamma", type=float, default=0.01)
@@ -152,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
+    if a.lqr_r is not None and a.method == "lqr":
+        a.method = f"lqr(R={a.lqr_r:g})"
     for tag in a.plant or list(PLANTS):
         t = time.perf_counter()
         row = run_one(tag, a.method, a)

@@ -475,8 +475,8 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
     # radius: start at the box's scale, shrink until the measured M is consistent
     e_box = np.min(np.minimum(-lv.dom[0], lv.dom[1]) ** 2 / np.diag(np.linalg.inv(P)))
     rad = 0.5 * math.sqrt(e_box)  # leave an annulus for the decrease check
-    M = 0.0
-    for _ in range(12):
+    M, ok, lo = 0.0, False, 0.0
+    for _ in range(40):  # shrink the ball until the M measured inside it admits it
         ratios = []
         for q in (1.0, 0.5, 0.25, 0.125):
             z = lv.rng.standard_normal((n_shell, ne))
@@ -488,18 +488,20 @@ def _local(lv: _Level, n_shell: int, n_exo: int, notes: list) -> dict:
             ratios.append(float(pnorm(rem).max()) / (q * rad) ** 2)
         M = max(2.0 * max(ratios), 1e-300)
         disc_ = et * et - 4.0 * M * r0
-        hi = (et + math.sqrt(disc_)) / (2 * M) if disc_ > 0 else 0.0
-        if hi >= 0.999 * rad:
-            break
-        rad = hi
-        if rad <= 0:
-            break
-    disc_ = et * et - 4.0 * M * r0
-    if disc_ <= 0 or rad <= 0:
+        if disc_ > 0:  # balls with lo <= radius <= hi are invariant and contracting to lo
+            lo = 2.0 * r0 / (et + math.sqrt(disc_))
+            hi = (et + math.sqrt(disc_)) / (2 * M)
+            if rad < lo:
+                break
+            if rad <= hi:
+                ok = True
+                break
+            rad = max(hi, lo * 1.0001)
+        else:
+            rad *= 0.25
+    if not ok:
         notes.append("the linearisation's error bound leaves no invariant ball")
         return info
-    lo = 2.0 * r0 / (et + math.sqrt(disc_))
-    rad = min(rad, (et + math.sqrt(disc_)) / (2 * M))
     info.update(M=float(M), radius=float(rad), ultimate_radius=float(lo), ok=True,
                 P_matrix=P.tolist())
     if ck.exo:
