@@ -7,10 +7,11 @@ function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries o
 1. ``A = ∂f/∂x``, ``B = ∂f/∂u`` at ``(x_eq, u_eq)`` by central differences
    (`ni4c_learn.linearize.linearize`), restricted to the error coordinates;
 2. ``K = lqr(A_e, B_e, Q, R)`` with the system's ``Q`` and ``R = r · diag(1/ū²)`` (``ū`` the
-   half-range of the bound); ``r`` is the smallest value of a log grid whose gain keeps
-   ``|K e| ≤ ū`` on at least half of the training region (2000 fixed pseudo-random states; no
-   queries), i.e. the most aggressive design that does not saturate over most of where the
-   data are (the LQR baseline instead tunes ``r`` by simulated ROA, which costs rollouts);
+   half-range of the bound); ``r`` is the value of a log grid (1e-6 … 1e3) whose largest
+   sublevel set of ``V_S`` that lies inside both the saturation-free set ``|K e| ≤ ū`` and the
+   training region has the largest volume: the classical certified region of a saturated LQR
+   loop, computed from the linearisation alone (the LQR baseline instead tunes ``r`` by
+   simulated ROA, which costs plant rollouts);
 3. ``S``: the Riccati solution, so ``V_S = eᵀSe`` is a Lyapunov function of the linear closed
    loop with ``V̇_S = −eᵀ(Q + KᵀRK)e ≤ −λ V_S``, ``λ = λ_min(S^{-1/2}(Q + KᵀRK)S^{-1/2})``;
    ``decay_rate`` is that λ.
@@ -25,10 +26,9 @@ from scipy.linalg import eigvalsh, solve_continuous_are
 
 from ni4c_learn.linearize import linearize
 
-__all__ = ["LinearDesign", "linear_design", "decay_alpha", "R_SCALES"]
+__all__ = ["LinearDesign", "linear_design", "decay_alpha", "linear_region_level", "R_SCALES"]
 
 R_SCALES = tuple(10.0**k for k in np.arange(-6.0, 3.01, 0.5))
-UNSATURATED = 0.5  # fraction of the region where the chosen gain must stay inside the bound
 
 
 @dataclass
@@ -62,10 +62,17 @@ class LinearDesign:
     queries: int
 
 
-def _region_errors(system, region: str, n: int = 2000) -> np.ndarray:
-    """Error coordinates of ``n`` fixed pseudo-random states of ``region`` (no queries)."""
-    x = system.sample(np.random.default_rng(0), n, region)
-    return system.error(x)
+def linear_region_level(system, S: np.ndarray, K: np.ndarray, region: str) -> float:
+    """The largest ``c`` with ``{eᵀSe ≤ c}`` inside both the saturation-free set ``|K e| ≤ ū``
+    and the box ``region`` (its half-widths around x_eq)."""
+    ubar = 0.5 * (system.u_high - system.u_low)
+    box = system.region(region)
+    err = list(system.error_indices)
+    half = np.minimum(box[1] - system.x_eq, system.x_eq - box[0])[err]
+    Si = np.linalg.inv(S)
+    c_sat = min(ubar[i] ** 2 / float(K[i] @ Si @ K[i]) for i in range(len(ubar)))
+    c_box = min(half[j] ** 2 / Si[j, j] for j in range(len(err)))
+    return float(min(c_sat, c_box))
 
 
 def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> LinearDesign:
@@ -78,7 +85,7 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> 
     Q : array_like, optional
         State weight (default ``system.Q``).
     region : str
-        The box on most of which the gain must not saturate.
+        The box the saturation-free ellipsoid must stay in (where the data are).
     fd_step : float
         Relative finite-difference step.
 
@@ -100,8 +107,7 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> 
     Ae, Be = A[np.ix_(err, err)], B[err]
     Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
     ubar = 0.5 * (system.u_high - system.u_low)
-    e = _region_errors(system, region)
-    design = None
+    design, best = None, -np.inf
     for r in R_SCALES:
         R = r * np.diag(1.0 / ubar**2)
         try:
@@ -109,11 +115,14 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> 
         except (np.linalg.LinAlgError, ValueError):
             continue
         K = np.linalg.solve(R, Be.T @ S)
-        if not np.all(np.isfinite(K)):
+        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(S))):
             continue
-        design = (r, R, S, K)
-        if np.mean(np.all(np.abs(e @ K.T) <= ubar, axis=1)) >= UNSATURATED:
-            break  # the most aggressive gain inside the bound on most of the data's box
+        # log volume of the largest V_S-ellipsoid free of saturation inside the region: a set
+        # the saturated loop provably keeps and shrinks (the linear loop decreases V_S in it)
+        c = linear_region_level(system, S, K, region)
+        log_volume = 0.5 * len(err) * np.log(c) - 0.5 * np.linalg.slogdet(S)[1]
+        if log_volume > best:
+            design, best = (r, R, S, K), log_volume
     if design is None:
         raise ValueError(f"{system.name}: no LQR design found (is (A, B) stabilisable at x_eq?)")
     r, R, S, K = design

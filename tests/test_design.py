@@ -41,11 +41,30 @@ def test_design_is_the_lqr_of_the_exact_linearisation_and_counts_its_queries():
     assert np.all(d.closed_loop_eigenvalues.real < 0)
 
 
-def test_gain_is_the_most_aggressive_that_stays_inside_the_bound_on_most_of_the_box():
-    strong, weak = linear_design(_linear_env(10.0)), linear_design(_linear_env(0.5))
-    assert np.abs(weak.K).max() < np.abs(strong.K).max()  # a smaller bound, a gentler gain
-    x = np.random.default_rng(0).uniform(-1, 1, (2000, 2))
-    assert np.mean(np.abs(x @ strong.K.T) <= 10.0) >= 0.5
+def test_input_weight_maximises_the_saturation_free_ellipsoid_inside_the_region():
+    from scipy.linalg import solve_continuous_are
+
+    from ni4c_learn.design import R_SCALES, linear_region_level
+
+    env = _linear_env(2.0)
+    sys_ = env.unwrapped.system
+    d = linear_design(env)
+
+    def log_volume(r):
+        R = r * np.diag(1.0 / np.array([2.0]) ** 2)
+        S = solve_continuous_are(A_TRUE, B_TRUE, sys_.Q, R)
+        K = np.linalg.solve(R, B_TRUE.T @ S)
+        return np.log(linear_region_level(sys_, S, K, "train")) - 0.5 * np.linalg.slogdet(S)[1]
+
+    assert d.r in R_SCALES and log_volume(d.r) >= max(log_volume(r) for r in R_SCALES) - 1e-9
+    # that ellipsoid is saturation-free and inside the training box: check on its boundary
+    c = linear_region_level(sys_, d.S, d.K, "train")
+    t = np.linspace(0, 2 * np.pi, 721)
+    L = np.linalg.cholesky(np.linalg.inv(d.S))
+    e = np.sqrt(c) * (L @ np.stack([np.cos(t), np.sin(t)])).T
+    assert np.all(np.abs(e @ d.K.T) <= 2.0 + 1e-9) and np.all(np.abs(e) <= 1.0 + 1e-9)
+    # a smaller bound gives a gentler gain
+    assert np.abs(linear_design(_linear_env(0.2)).K).max() < np.abs(d.K).max()
 
 
 def test_decay_alpha_is_met_by_the_linear_loop_or_falls_back_to_its_eigenvalues():
