@@ -26,6 +26,7 @@ the worker when its parent pid changes.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -33,7 +34,7 @@ import sys
 import threading
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Protocol
 
 from benchmarks.cells import CellOutput, Task, error_output, run_cell
@@ -95,6 +96,21 @@ def _pool(jobs: int) -> cf.ProcessPoolExecutor:
                                   initializer=worker_init, initargs=(os.getpid(),))
 
 
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """SIGINT ignored while workers are spawned (in `submit`): an ignored signal stays ignored
+    across exec, so a terminal's Ctrl-C (sent to the whole process group) cannot interrupt a
+    worker that is still starting up (before `worker_init`); the driver stops them instead."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _stop(pool: cf.ProcessPoolExecutor) -> None:
     """Cancel queued cells and kill the workers now (Ctrl-C)."""
     procs = list((getattr(pool, "_processes", None) or {}).values())
@@ -140,7 +156,8 @@ class LocalBackend:
         broken: list[Task] = []
         pool = _pool(jobs)
         try:
-            futs = {pool.submit(run_cell, t): t for t in tasks}
+            with _workers_ignore_sigint():
+                futs = {pool.submit(run_cell, t): t for t in tasks}
             for fut in cf.as_completed(futs):
                 task = futs[fut]
                 try:
@@ -161,7 +178,8 @@ class LocalBackend:
     def _run_isolated(tasks: Sequence[Task], on_result: OnResult) -> None:
         pools = [_pool(1) for _ in tasks]
         try:
-            futs = {p.submit(run_cell, t): t for p, t in zip(pools, tasks, strict=True)}
+            with _workers_ignore_sigint():
+                futs = {p.submit(run_cell, t): t for p, t in zip(pools, tasks, strict=True)}
             for fut in cf.as_completed(futs):
                 task = futs[fut]
                 try:

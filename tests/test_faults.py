@@ -36,7 +36,8 @@ def _start(argv: list[str]) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return subprocess.Popen([sys.executable, "-m", "benchmarks.bench", *argv], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
 
 
 def _stat(pid: int) -> tuple[int, str] | None:
@@ -100,7 +101,7 @@ def _gone(pids: list[int]) -> bool:
 
 
 def test_killed_driver_takes_its_workers_with_it(tmp_path):
-    proc = _start(_argv(tmp_path, "0,1,2,3,4,5,6", "2"))
+    proc = _start(_argv(tmp_path, "0,1,2,3,4", "2"))
     try:
         # two finished cells: both workers are up and running cells from the queue
         assert _wait_for(lambda: len(_cells(tmp_path)) >= 2, 90), "no cells finished"
@@ -123,12 +124,12 @@ def test_killed_driver_takes_its_workers_with_it(tmp_path):
 
 
 def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
-    argv = _argv(tmp_path, "0,1,2,3,4", "2")
+    argv = _argv(tmp_path, "0,1,2,3", "2")
     proc = _start(argv)
     try:
         assert _wait_for(lambda: _cells(tmp_path), 90), "no cell finished"
         workers = _workers(proc.pid)
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -139,7 +140,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert _wait_for(lambda: _gone(workers), 5.0), f"workers {workers} survived Ctrl-C"
     done = _cells(tmp_path)
-    assert 1 <= len(done) < 5, "the queue was not cancelled"
+    assert 1 <= len(done) < 4, "the queue was not cancelled"
     time.sleep(0.5)
     assert _cells(tmp_path) == done
     assert not (tmp_path / LOCK_NAME).exists()
@@ -149,7 +150,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert rerun.returncode == 0, err
     assert f"resuming: {len(done)} finished cell(s) skipped" in err
     after = _cells(tmp_path)
-    assert len(after) == 5
+    assert len(after) == 4
     assert {k: after[k] for k in done} == done  # finished cells were not run again
 
 
