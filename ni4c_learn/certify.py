@@ -854,7 +854,11 @@ def _statement(cert: Certificate, local: dict) -> str:
                 f"meeting it has margin > L delta sqrt(n)/2 with L = "
                 f"{cert.settings['lipschitz']} (deterministic if L bounds g's Lipschitz "
                 f"constant there)")
+    ult = local.get("ultimate_radius", 0.0)
+    tail = (f", contracting to e^T P e <= {ult * ult:.3g} (x_eq is not a fixed point)"
+            if ult > 0 else "")
     loc = (f"; V < {cert.rho_in:.4g} lies in an invariant contracting ball of the linearisation"
+           f"{tail}"
            f" (assumes |F(e) - F(0) - J e|_P <= M |e|_P^2 there, M = {local.get('M', 0):.3g} "
            f"from sampled shells)")
     return core + loc
