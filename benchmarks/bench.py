@@ -54,8 +54,8 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import budgets as _budgets
-from benchmarks import store
-from benchmarks.backends import Backend, LocalBackend
+from benchmarks import scale, store
+from benchmarks.backends import Backend
 from benchmarks.cells import (
     CellOutput,
     EvalSettings,
@@ -255,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--rerun", action="store_true", help="ignore finished cells and run them again")
     p.add_argument("--out", default="results", help="output folder (default: results)")
+    scale.add_arguments(p)  # --backend, --address, --sweep
     return p
 
 
@@ -310,6 +311,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             if unknown:
                 parser.error(f"budget options {unknown} of {name!r} on {spec['id']} are not "
                              f"among its option_names(): {sorted(allowed)}")
+    scale.resolve_arguments(parser, args)
     try:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         probe = tempfile.NamedTemporaryFile(dir=args.out, prefix=".probe", delete=True)
@@ -352,6 +354,7 @@ def _resolved_config(args: argparse.Namespace) -> dict[str, Any]:
         "argv": list(getattr(args, "argv", []) or []),
         "envs": [{"id": s["id"], "kwargs": s["kwargs"], "tag": s["tag"]} for s in args.envs],
         "methods": args.methods,
+        "sweep": getattr(args, "sweep", None) or {},
         "seeds": args.seeds,
         "budget_level": args.budget,
         "jobs": args.jobs,
@@ -411,7 +414,7 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
                     max_episode_steps=gspec.max_episode_steps, factory_pickle=fpickle,
                     in_process=m_in_proc or env_in_proc,
                 ))
-    return tasks
+    return scale.expand_tasks(tasks, getattr(args, "sweep", None))
 
 
 def _refusal(conflicts: Sequence[str]) -> str:
@@ -436,7 +439,7 @@ def run_bench(args: argparse.Namespace, backend: Backend | None = None) -> dict[
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with store.RunLock(out):
-        return _run_locked(args, out, backend or LocalBackend(args.jobs))
+        return _run_locked(args, out, backend or scale.make_backend(args))
 
 
 def _run_locked(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str, Path]:
