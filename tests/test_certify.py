@@ -86,6 +86,18 @@ def test_saturated_lqr_certifies_beyond_the_linear_region_and_stays_sound(di_wid
     roa = estimate_roa(env, lqr.policy, n=1000, seed=0, horizon=20.0)
     cls = classify(cert, roa)
     assert cls["sound"] and cls["contained"] > 0 and cls["contained_failed"] == 0
+    # grid mode: a Lipschitz constant of g from central differences on X (times 2)
+    sysm = env.unwrapped.system
+    x = sysm.sample(np.random.default_rng(0), 20_000, "X")
+
+    def g(z):
+        return cert.V(sysm.step(z, lqr.policy(z))) - (1 - 0.01 * sysm.dt) * cert.V(z)
+
+    grad = [(g(x + 1e-6 * d) - g(x - 1e-6 * d)) / 2e-6 for d in np.eye(2)]
+    L = 2.0 * np.linalg.norm(np.stack(grad, axis=1), axis=1).max()
+    grid = certify_roa(env, lqr, mode="grid", lipschitz=L, grid_spacing=0.005, **FAST)
+    assert c_sat < grid.c <= cert.c * 1.001 and grid.confidence == 1.0
+    assert _converge(env, grid, lqr.policy).all()
     summ = certified_summary(env, lqr, roa, **FAST)
     json.dumps(summ)
     assert summ["classifier"]["contained_failed"] == 0
