@@ -58,9 +58,20 @@ class ModelConfig:
     region: str = "train"
     """Region the data are sampled from and the networks normalise over ("train" =
     ``system.train_region``, the paper's box)."""
+    lyapunov: str = "system"
+    """The learner's V = eᵀQe: "system" (``Q`` above, else the system's Q: the paper) or
+    "riccati" (Q = the Riccati solution of the black-box LQR design, `ni4c_learn.design`,
+    scaled to the system Q's trace; α then defaults to half V's decay rate along that loop).
+    Either way the system's Q still judges convergence in the ROA rule."""
+    policy: str = "mlp"
+    """"mlp" (π = bounded MLP, the paper) or "lqr" (π's linear part fixed to the black-box LQR
+    gain, a gated MLP adding the nonlinear part: the true closed loop's Jacobian at x_eq is the
+    LQR loop's, Hurwitz whenever the linearisation is; see `ni4c_learn.nets.BoundedPolicy`)."""
 
     def __post_init__(self) -> None:
         _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
+        _one_of("lyapunov", self.lyapunov, ("system", "riccati"))
+        _one_of("policy", self.policy, ("mlp", "lqr"))
         for name in ("hidden", "depth"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -88,7 +88,8 @@ class NI4CModel(nn.Module):
         # `NI4C.fit` replaces by its black-box choice before training
         alpha = 1.0 if alpha is None else float(alpha)
         self.fs = StableHypothesis(self.p, Q, alpha, cfg.eps)
-        self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw)
+        self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw,
+                                seeded=cfg.policy == "lqr", ne=ne)
         res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
         self.register_buffer("res_scale", res_scale)
         self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
@@ -168,8 +169,8 @@ def stage1_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
 
 # ---------------------------------------------------------------------------- stage 2 (eq. 11)
 def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.Tensor]:
-    """[x̃, ∇V, V, ‖∇V‖² (guarded), loss weight, f(x,0)_err / r, h(x̃, 0̃)_err, ĝ's first-layer
-    state part] per sample: everything of eq. 11 that the trained weights do not change."""
+    """[x̃, e, ∇V, V, ‖∇V‖² (guarded), loss weight, f(x,0)_err / r, h(x̃, 0̃)_err, ĝ's
+    first-layer state part] per sample: everything of eq. 11 the trained weights do not change."""
     g, fs = m.g, m.fs
     err = m.emap.err_idx
     dt = m.emap.x_eq.dtype  # the model's float type
@@ -193,7 +194,7 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
         g.h.train(was)
         first = g.h.hidden[0]  # frozen: its state part is a constant per sample
         hx = xn @ first.weight[:, : xn.shape[1]].T + first.bias
-    return [xn, grad, v, g2, w, f0e / m.res_scale, h0, hx]
+    return [xn, e, grad, v, g2, w, f0e / m.res_scale, h0, hx]
 
 
 def squared_residual(r: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -209,21 +210,17 @@ def stage2_loss(
     study passes its own, see `NI4C.fit`'s ``stage2_loss``)."""
     pi, g, p, fs = m.pi, m.g, m.p, m.fs
     err = m.emap.err_idx
-    xn_eq = m.emap.normalise(m.emap.x_eq).reshape(1, -1)
     g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
     inv_r = (1.0 / m.res_scale).detach()
     ne, rank, alpha = p.ne, p.rank, fs.alpha
-    nx = xn_eq.shape[1]
+    nx = m.emap.x_eq.shape[0]
     h_rest = list(g.h.hidden)[1:]
     w_out = g.h.out.weight.index_select(0, err).detach()
     b_out = g.h.out.bias.index_select(0, err).detach()
 
-    def loss(xn, grad, v, g2, w, f0r, h0, hx):
+    def loss(xn, e, grad, v, g2, w, f0r, h0, hx):
         b = xn.shape[0]
-        z_all = pi.m(torch.cat([xn, xn_eq], 0))
-        z = z_all[:b] - z_all[b:]
-        u = pi.u_eq + pi.span * (torch.sigmoid(z + pi.bias) - torch.sigmoid(pi.bias))
-        un = (u - g.u_center) / g.u_scale
+        un = (pi.action(pi.logits(xn, e)) - g.u_center) / g.u_scale
         # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
         hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
         for layer in h_rest:

@@ -226,12 +226,17 @@ class BoundedPolicy(nn.Module):
 
     σ is the logistic function (a shifted tanh, ``σ(y) = (1 + tanh(y/2))/2``) and
     ``b = logit((u_eq − u_low)/(u_high − u_low))``. So π is smooth, its range is exactly the open
-    box
-    (u_low, u_high) — asymmetric bounds and ``u_eq`` off-centre included — and ``π(x_eq) = u_eq``
-    (``z`` is set to exactly 0 where ``x == x_eq``).
+    box (u_low, u_high) — asymmetric bounds and ``u_eq`` off-centre included — and
+    ``π(x_eq) = u_eq`` (``z`` is set to exactly 0 where ``x == x_eq``).
+
+    With ``seeded=True`` the linear part is fixed to a given gain K (buffer ``gain``, (nu, ne)):
+    ``z(x) = −K e / (span σ'(b)) + (m(x̃) − m(x̃_eq)) · ρ²/(ρ₀² + ρ²)``, ρ = ‖x̃ − x̃_eq‖, so
+    ``∂π/∂x(x_eq) = −K`` exactly (the learned part vanishes to third order at x_eq) and the
+    output layer of m starts at zero: training starts from the saturated linear law.
     """
 
-    def __init__(self, emap, nx, nu, u_low, u_high, u_eq, hidden=64, depth=3, dropout=0.0):
+    def __init__(self, emap, nx, nu, u_low, u_high, u_eq, hidden=64, depth=3, dropout=0.0,
+                 seeded: bool = False, ne: int | None = None, gate: float = 0.3):
         super().__init__()
         self.emap = emap
         u_low = torch.as_tensor(u_low, dtype=torch.float64)
@@ -243,18 +248,35 @@ class BoundedPolicy(nn.Module):
         self.register_buffer("span", span.float())
         self.register_buffer("bias", torch.log(r / (1 - r)).float())
         self.m = MLP(nx, nu, hidden, depth, dropout)
+        self.seeded = bool(seeded)
+        self.gate = float(gate)
+        if self.seeded:
+            self.register_buffer("gain", torch.zeros(nu, int(ne or nx)))
+            self.register_buffer("slope", (span * r * (1 - r)).float())  # dπ/dz at z = 0
+            nn.init.zeros_(self.m.out.weight)
+            nn.init.zeros_(self.m.out.bias)
 
-    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
-        xn = self.emap.normalise(x)
+    def logits(self, xn: torch.Tensor, e: torch.Tensor, masks=None) -> torch.Tensor:
+        """``z`` for normalised states ``xn`` and their error coordinates ``e`` (see above)."""
         xn_eq = self.emap.normalise(self.emap.x_eq)
         if masks is not None:
-            z = self.m(xn, masks) - self.m(xn_eq.expand(*x.shape[:-1], -1), masks)
+            z = self.m(xn, masks) - self.m(xn_eq.expand(*xn.shape[:-1], -1), masks)
         else:
             # one pass over the batch plus a single x_eq row (not a copy of x_eq per state)
             flat = xn.reshape(-1, xn.shape[-1])
             out = self.m(torch.cat([flat, xn_eq[None]]))
-            z = (out[:-1] - out[-1:]).reshape(*x.shape[:-1], -1)
+            z = (out[:-1] - out[-1:]).reshape(*xn.shape[:-1], -1)
+        if self.seeded:
+            rho2 = ((xn - xn_eq) ** 2).sum(-1, keepdim=True)
+            z = z * (rho2 / (self.gate**2 + rho2)) - (e @ self.gain.T) / self.slope
+        return z
+
+    def action(self, z: torch.Tensor) -> torch.Tensor:
+        """The bounded input for logits ``z``."""
+        return self.u_eq + self.span * (torch.sigmoid(z + self.bias) - torch.sigmoid(self.bias))
+
+    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+        z = self.logits(self.emap.normalise(x), self.emap.error(x), masks)
         at_eq = (x == self.emap.x_eq).all(-1, keepdim=True)
         z = torch.where(at_eq, torch.zeros_like(z), z)
-        u = self.u_eq + self.span * (torch.sigmoid(z + self.bias) - torch.sigmoid(self.bias))
-        return torch.where(at_eq, self.u_eq.expand_as(u), u)
+        return torch.where(at_eq, self.u_eq.expand_as(z), self.action(z))

@@ -102,6 +102,7 @@ class NI4C:
         self.val_dataset: Dataset | None = None
         self.history: list[dict[str, Any]] = []
         self.last_fit: dict[str, Any] = {}
+        self.design = None  # the black-box linear design, once an option needs it
         self._lr_steps = 0
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
@@ -211,7 +212,7 @@ class NI4C:
         elif val_dataset is None:
             raise ValueError("pass val_dataset together with dataset")
         self.dataset, self.val_dataset = dataset, val_dataset
-        self._choose_alpha()
+        self._prepare_design()
         show = False if quiet else (_stderr_is_terminal() if progress is None else bool(progress))
         run = dict(log_dir=log_dir, progress=show, threads=threads, checkpoint_dir=checkpoint_dir,
                    stage2_loss=stage2_loss, on_stage_end=on_stage_end)
@@ -219,19 +220,31 @@ class NI4C:
         self.fit_seconds = time.perf_counter() - t0
         return self
 
-    def _choose_alpha(self) -> None:
-        """A plant without α: take it from the black-box linear design (`ni4c_learn.design`,
-        ``2(nx + nu)`` counted queries) and record it in the model's config (saved with it)."""
-        if self.model_config.alpha is not None or self.system.alpha is not None:
+    def _prepare_design(self) -> None:
+        """Apply the black-box linear design (`ni4c_learn.design`, ``2(nx + nu)`` counted
+        queries, once per agent) where the options ask for it: a Riccati V
+        (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for a plant
+        that gives none. The choices of Q and α go into the model's config (saved with it)."""
+        mc, sys_ = self.model_config, self.system
+        riccati = mc.lyapunov == "riccati" and mc.Q is None
+        auto_alpha = mc.alpha is None and (sys_.alpha is None or mc.lyapunov == "riccati")
+        if not (riccati or auto_alpha or mc.policy == "lqr"):
             return
-        from ni4c_learn.design import decay_alpha, linear_design
+        if self.design is None:
+            from ni4c_learn.design import linear_design
 
-        design = linear_design(self.env, Q=lyapunov_weight(self.system, self.model_config),
-                               region=self.model_config.region)
-        self.samples_used += design.queries
-        Q = lyapunov_weight(self.system, self.model_config)
-        self.model_config = dataclasses.replace(self.model_config,
-                                                alpha=decay_alpha(design, Q))
+            self.design = linear_design(self.env, region=mc.region)
+            self.samples_used += self.design.queries
+        from ni4c_learn.design import decay_alpha
+
+        updates: dict[str, Any] = {}
+        if riccati:
+            S = self.design.S
+            updates["Q"] = (S * np.trace(sys_.Q) / np.trace(S)).tolist()
+        if auto_alpha:
+            Q = lyapunov_weight(sys_, dataclasses.replace(mc, **updates))
+            updates["alpha"] = decay_alpha(self.design, Q)
+        self.model_config = dataclasses.replace(mc, **updates)
 
     def _fit_config(self, **overrides: Any) -> TrainConfig:
         """This fit's TrainConfig: the agent's with ``overrides`` (None values ignored)."""
@@ -270,6 +283,8 @@ class NI4C:
                 if not skip_stage1:
                     scales = compute_scales(self.system, data, self.model_config, tc)
                     self.model = NI4CModel(self.system, self.model_config, scales)
+                    if self.model_config.policy == "lqr":
+                        self.model.pi.gain.copy_(torch.as_tensor(self.design.K))
                     gen = torch.Generator().manual_seed(self.seed + 2)
                     run_stage(self._stage1(data, val, tc), gen, log, ckpt, progress)
                     if on_stage_end is not None:
