@@ -181,6 +181,9 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
     """Write ``table.md``, ``table.csv``, ``summary.csv`` and ``results.json`` of one env from
     its cell records (`benchmarks.store.table_records`); return the Markdown table."""
     rows = [row(spec["id"], spec["kwargs"], r) for r in recs]
+    swept = list(cfg.get("sweep") or {})  # --sweep fields: one table.csv column each
+    for r, rec in zip(rows, recs, strict=True):
+        r.update({k: (rec.get("options") or {}).get(k) for k in swept})
     methods = list(dict.fromkeys(str(r.get("method")) for r in recs))
     summary = summarise(rows, methods)
     notes = []
@@ -193,7 +196,8 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
                          f"{int(np.mean(steps))} closed-loop plant steps per seed (mean).")
     table = format_table(spec, rows, summary, cfg, notes)
     atomic_write_text(env_dir / "table.md", table)
-    atomic_write_text(env_dir / "table.csv", _csv_text(CSV_FIELDS, rows))
+    atomic_write_text(env_dir / "table.csv",
+                      _csv_text(CSV_FIELDS[:3] + swept + CSV_FIELDS[3:], rows))
     srows = []
     for m, s in summary.items():
         for key, _ in _METRICS:
