@@ -83,3 +83,29 @@ def test_decay_alpha_is_met_by_the_linear_loop_or_falls_back_to_its_eigenvalues(
     lam = eigvalsh(-(acl.T @ Q_bad + Q_bad @ acl), Q_bad).min()
     assert lam <= 0
     assert decay_alpha(d, Q_bad) == pytest.approx(-np.linalg.eigvals(acl).real.max())
+
+
+def test_lqr_seeded_policy_has_the_design_gain_as_its_linear_part_after_training():
+    import torch
+
+    from ni4c_learn import NI4C
+    from ni4c_learn.linearize import closed_loop_jacobian
+
+    torch.set_num_threads(1)
+    env = _linear_env(10.0)
+    agent = NI4C(env, seed=0, policy="lqr", lyapunov="riccati")
+    agent.fit(n_train=400, n_val=100, epochs=3, quiet=True)
+    d = agent.design
+    # ∂π/∂x(x_eq) = −K exactly (up to float32 and the FD step), whatever the MLP learned
+    J = closed_loop_jacobian(env, agent.policy, h=1e-3)
+    np.testing.assert_allclose(J, A_TRUE - B_TRUE @ d.K, rtol=2e-3, atol=2e-3)
+    assert np.linalg.eigvals(J).real.max() < 0
+    # the MLP did learn something away from x_eq (the policy is not the linear law there)
+    x = np.array([[0.9, -0.8]])
+    assert not np.allclose(agent.policy(x), np.clip(-x @ d.K.T, -10, 10), atol=1e-6)
+    # V is the Riccati solution scaled to the system Q's trace; alpha half its LQR decay rate
+    Q = np.asarray(agent.model_config.Q)
+    sysQ = env.unwrapped.system.Q
+    np.testing.assert_allclose(Q, d.S * np.trace(sysQ) / np.trace(d.S), rtol=1e-9)
+    assert agent.model_config.alpha == pytest.approx(0.5 * d.decay_rate, rel=1e-6)
+    assert agent.samples_used == 2 * (400 + 100) + d.queries
