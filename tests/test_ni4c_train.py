@@ -367,3 +367,19 @@ def test_load_warns_when_the_plant_constants_or_dt_changed(di_agent, tmp_path):
     wider = ControlEnv(dataclasses.replace(sys_, u_low=sys_.u_low * 2, u_high=sys_.u_high * 2))
     with pytest.raises(ValueError, match="different system"):
         NI4C.load(tmp_path / "m", wider)
+
+
+def test_refit_of_a_loaded_agent_leaves_the_original_run_alone(tmp_path):
+    env = double_integrator()
+    run, ckpt = tmp_path / "tb", tmp_path / "ckpt"
+    agent = NI4C(env, seed=0).fit(n_train=200, n_val=50, epochs=2, quiet=True, log_dir=run,
+                                  checkpoint_dir=ckpt)
+    agent.save(tmp_path / "m")
+    before = {p: p.stat().st_mtime_ns for p in [*run.rglob("*"), *ckpt.rglob("*")]}
+    loaded = NI4C.load(tmp_path / "m", env)
+    loaded.fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    after = {p: p.stat().st_mtime_ns for p in [*run.rglob("*"), *ckpt.rglob("*")]}
+    assert after == before  # run-time folders are fit() arguments, never restored
+    # curves continue after the loaded ones instead of restarting at step 0
+    assert len(loaded.learning_curves["stage1/val_loss"]) == 3
+    assert loaded.train_config.epochs == 300  # the refit's epochs were that fit's only
