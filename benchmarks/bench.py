@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import math
 import os
 import pickle
@@ -49,7 +50,7 @@ import platform
 import subprocess
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -417,6 +418,23 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
     return scale.expand_tasks(tasks, getattr(args, "sweep", None))
 
 
+def _expected_key(like: Task) -> Callable[[str, int], str | None]:
+    """The key a cell of ``method`` and ``seed`` has in ``like``'s configuration (None for a
+    method that is not registered in this process)."""
+    from baselines import registry
+
+    def key(method: str, seed: int) -> str | None:
+        try:
+            registry.get_method(method)
+        except (ValueError, ImportError):
+            return None
+        budget = _budgets.get_budget(method, like.env_id, like.budget_level)
+        return dataclasses.replace(like, method=method, seed=int(seed), options=budget["init"],
+                                   budget=budget["fit"]).cell_key
+
+    return key
+
+
 def _refusal(conflicts: Sequence[str]) -> str:
     shown = "\n".join(f"  {c}" for c in conflicts[:10])
     more = f"\n  ... and {len(conflicts) - 10} more" if len(conflicts) > 10 else ""
@@ -489,7 +507,7 @@ def _run_locked(args: argparse.Namespace, out: Path, backend: Backend) -> dict[s
     for spec in args.envs:
         env_dir = out / spec["tag"]
         env_tasks = [t for t in tasks if t.env_tag == spec["tag"]]
-        recs = store.table_records(env_tasks, env_dir)
+        recs = store.table_records(env_tasks, env_dir, _expected_key(env_tasks[0]))
         table = write_env_report(env_dir, spec, recs, env_cfgs[spec["tag"]])
         if not args.no_figures:
             try:

@@ -23,7 +23,7 @@ import shutil
 import socket
 import time
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -156,10 +156,13 @@ def key_conflicts(tasks: Sequence[Task]) -> list[str]:
     return out
 
 
-def table_records(tasks: Sequence[Task], env_dir: Path) -> list[dict[str, Any]]:
+def table_records(tasks: Sequence[Task], env_dir: Path,
+                  expected_key: Callable[[str, int], str | None] | None = None
+                  ) -> list[dict[str, Any]]:
     """The records one env's table is built from: this run's cells (a cell on disk with another
     key counts as ``missing``), then finished cells of earlier runs in ``env_dir/cells`` with the
-    same ``table_key`` (same env, budget level, evaluation and versions)."""
+    same ``table_key`` (same env, budget level, evaluation and versions) whose ``cell_key`` is
+    ``expected_key(method, seed)`` (the key this configuration gives that cell; None: skip it)."""
     recs: list[dict[str, Any]] = []
     mine = {(t.method, t.seed) for t in tasks}
     for t in tasks:
@@ -168,13 +171,15 @@ def table_records(tasks: Sequence[Task], env_dir: Path) -> list[dict[str, Any]]:
             rec = {"method": t.method, "seed": t.seed, "status": "missing",
                    "error": {"type": "missing", "message": "the cell did not finish"}}
         recs.append(rec)
-    if tasks:
+    if tasks and expected_key is not None:
         table_key = tasks[0].table_key
         extra = []
         for path in sorted((env_dir / "cells").glob("*.json")):
             rec = read_record(path)
-            if (rec is None or rec.get("table_key") != table_key
-                    or (rec.get("method"), rec.get("seed")) in mine):
+            if rec is None or rec.get("table_key") != table_key or rec.get("status") != "ok":
+                continue
+            method, seed = str(rec.get("method")), int(rec.get("seed") or 0)
+            if (method, seed) in mine or rec.get("cell_key") != expected_key(method, seed):
                 continue
             extra.append(rec)
         recs += sorted(extra, key=lambda r: (str(r.get("method")), int(r.get("seed") or 0)))
