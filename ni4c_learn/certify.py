@@ -195,6 +195,17 @@ def lqr_riccati(lqr: Any) -> np.ndarray:
     return linalg.solve_continuous_are(Ae, Be, sysm.Q, np.asarray(lqr.R, dtype=np.float64))
 
 
+class _Counted:
+    """A bare `ControlSystem` seen as an env whose ``f`` counts queries."""
+
+    def __init__(self, system):
+        self.system, self.query_count = system, 0
+
+    def f(self, x, u):
+        self.query_count += len(x)
+        return self.system.f(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
+
+
 def _policy_of(obj: Any) -> Callable:
     pol = getattr(obj, "policy", None)
     if callable(pol):
@@ -664,8 +675,10 @@ def _choose_V(env, obj, V, grad_V, ck: _Checker, notes: list):
     from ni4c_learn.linearize import closed_loop_jacobian
     if ck.condition == "continuous":
         base = ck.base
+        if not hasattr(base, "system"):  # a bare ControlSystem
+            base = _Counted(s)
         q0 = int(getattr(base, "query_count", 0))
-        A = closed_loop_jacobian(env, ck.policy)
+        A = closed_loop_jacobian(base, ck.policy)
         ck.queries += int(getattr(base, "query_count", q0)) - q0
         eig, fit = np.linalg.eigvals(A), "continuous"
         ok = bool(np.all(eig.real < 0))
