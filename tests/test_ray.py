@@ -1,0 +1,229 @@
+"""`ni4c-bench --backend ray` (benchmarks/ray_backend.py) and ``--sweep`` (benchmarks/scale.py).
+
+One local Ray instance for the module (2 CPUs, no dashboard); the bench joins it (a
+`RayBackend` finding Ray initialised uses that instance and leaves it running). Cells are the
+LQR baseline at the hidden ``--budget tiny`` on the vehicle plant (about a second each), and a
+test method ``rsleep`` whose ``fit`` writes its worker's pid to a marker file and, for seed 1,
+sleeps until it is killed. Workers import this module by name (it is on the driver's
+``sys.path``, which `RayBackend` passes on).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+
+from baselines.registry import register_method
+from benchmarks import bench
+from benchmarks.cells import Task
+from benchmarks.ray_backend import RayBackend
+
+MARKERS_ENV = "NI4C_TEST_RAY_MARKERS"
+ENV = ["--env", "VehiclePath-v0"]
+TINY = ["--budget", "tiny", "--n-eval", "50", "--grid", "5", "--no-figures"]
+TIMING = {"fit_seconds", "eval_seconds"}
+
+
+# ----------------------------------------------------------------------------- a test method
+class SleepMethod:
+    """Follows `baselines.registry.Method`: u = 0; ``fit`` writes ``<seed>.pid`` (this worker's
+    pid) under ``$NI4C_TEST_RAY_MARKERS`` and, for seed 1, sleeps (the test kills it)."""
+
+    def __init__(self, env, seed=0):
+        self.env, self.seed = env, int(seed)
+        self.samples_used = self.plant_samples = 0
+        self.fit_seconds, self.learning_curves = 0.0, {}
+
+    @classmethod
+    def option_names(cls):
+        return set()
+
+    def fit(self, *, log_dir=None, quiet=False):
+        marker = Path(os.environ[MARKERS_ENV]) / f"{self.seed}.pid"
+        marker.write_text(str(os.getpid()))
+        if self.seed == 1:
+            time.sleep(120)
+        return self
+
+    def policy(self, x):
+        return np.zeros((np.asarray(x).shape[0], 1))
+
+    def save(self, path):
+        Path(str(path) + ".json").write_text(json.dumps({"seed": self.seed}))
+
+    @classmethod
+    def load(cls, path, env):
+        return cls(env, seed=json.loads(Path(str(path) + ".json").read_text())["seed"])
+
+
+register_method("rsleep", SleepMethod, overwrite=True)
+
+
+# ---------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def markers(tmp_path_factory):
+    return tmp_path_factory.mktemp("markers")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ray_instance(markers):
+    os.environ[MARKERS_ENV] = str(markers)  # before ray.init: the workers inherit it
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    yield
+    ray.shutdown()
+
+
+def _bench(out: Path, *argv: str) -> int:
+    return bench.main([*ENV, *TINY, "--out", str(out), *argv])
+
+
+def _csv(path: Path, drop: set[str] = frozenset()) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(fh)]
+
+
+def _cell(out: Path, stem: str) -> dict:
+    return json.loads((out / "VehiclePath-v0" / "cells" / f"{stem}.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def lqr_runs(tmp_path_factory):
+    """The same tiny LQR bench (seeds 0, 1) on both backends."""
+    base = tmp_path_factory.mktemp("lqr")
+    local, remote = base / "local", base / "ray"
+    assert _bench(local, "--method", "lqr", "--seeds", "0,1", "--jobs", "1") == 0
+    assert _bench(remote, "--method", "lqr", "--seeds", "0,1", "--jobs", "2",
+                  "--backend", "ray") == 0
+    return local, remote
+
+
+# ------------------------------------------------------------------------------------- tests
+def test_local_and_ray_give_identical_tables(lqr_runs):
+    local, remote = (p / "VehiclePath-v0" for p in lqr_runs)
+    rows_l, rows_r = _csv(local / "table.csv", TIMING), _csv(remote / "table.csv", TIMING)
+    assert [r["status"] for r in rows_r] == ["ok", "ok"]
+    assert rows_l == rows_r
+    summ = [_csv(d / "summary.csv") for d in (local, remote)]
+    assert [r for r in summ[0] if r["metric"] not in TIMING] == \
+        [r for r in summ[1] if r["metric"] not in TIMING]
+    for stem in ("lqr_seed0", "lqr_seed1"):
+        a, b = (np.load(d / "cells" / f"{stem}.npz") for d in (local, remote))
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert _cell(lqr_runs[0], stem)["cell_key"] == _cell(lqr_runs[1], stem)["cell_key"]
+
+
+@pytest.mark.parametrize("backend", ["ray", "local"])
+def test_resume_of_a_half_finished_ray_run_skips_finished_cells(lqr_runs, tmp_path, backend,
+                                                                capsys):
+    out = tmp_path / "out"
+    shutil.copytree(lqr_runs[1], out)  # copy2: mtimes kept
+    cells = out / "VehiclePath-v0" / "cells"
+    (cells / "lqr_seed1.json").unlink()  # the run "stopped" before seed 1 was written
+    done = cells / "lqr_seed0.json"
+    before = done.stat().st_mtime_ns
+    assert _bench(out, "--method", "lqr", "--seeds", "0,1", "--jobs", "2",
+                  "--backend", backend) == 0
+    assert "resuming: 1 finished cell(s) skipped" in capsys.readouterr().err
+    assert done.stat().st_mtime_ns == before
+    assert _cell(out, "lqr_seed1")["status"] == "ok"
+    assert _csv(out / "VehiclePath-v0" / "table.csv", TIMING) == \
+        _csv(lqr_runs[1] / "VehiclePath-v0" / "table.csv", TIMING)
+
+
+def test_killed_ray_worker_gives_an_error_cell_and_the_others_finish(tmp_path, markers):
+    for p in markers.glob("*.pid"):
+        p.unlink()
+    victim = markers / "1.pid"
+    killed: list[int] = []
+
+    def kill_when_started() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not victim.exists():
+            time.sleep(0.1)
+        time.sleep(0.2)
+        if victim.exists():
+            pid = int(victim.read_text())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    killer = threading.Thread(target=kill_when_started, daemon=True)
+    killer.start()
+    t0 = time.monotonic()
+    assert _bench(tmp_path, "--method", "rsleep", "--seeds", "0,1,2", "--jobs", "2",
+                  "--backend", "ray") == 0
+    killer.join(5)
+    assert killed, "the sleeping cell never started"
+    assert time.monotonic() - t0 < 100  # not the 120 s sleep: the cell was not rerun
+    bad = _cell(tmp_path, "rsleep_seed1")
+    assert bad["status"] == "error"
+    assert "Worker" in bad["error"]["type"] or "Crash" in bad["error"]["message"], bad["error"]
+    assert [_cell(tmp_path, f"rsleep_seed{s}")["status"] for s in (0, 2)] == ["ok", "ok"]
+    rows = _csv(tmp_path / "VehiclePath-v0" / "table.csv")
+    assert [(r["seed"], r["status"]) for r in rows] == [("0", "ok"), ("1", "error"),
+                                                       ("2", "ok")]
+
+
+def test_interrupt_cancels_outstanding_ray_tasks(tmp_path, markers):
+    """KeyboardInterrupt in the driver (here raised by on_result) force-cancels the running
+    cell (its worker dies) and propagates; the cell handed over before stays handed over."""
+    for p in markers.glob("*.pid"):
+        p.unlink()
+    args = bench.parse_args([*ENV, *TINY, "--method", "rsleep", "--seeds", "0,1", "--out",
+                             str(tmp_path)])
+    tasks: list[Task] = bench.make_tasks(args, tmp_path)
+    seen: list[int] = []
+
+    def on_result(task, output):
+        seen.append(task.seed)
+        deadline = time.monotonic() + 60
+        while not (markers / "1.pid").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)  # seed 1 is running (asleep in fit)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        RayBackend(2).run(tasks, on_result)
+    assert seen == [0]
+    pid = int((markers / "1.pid").read_text())
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail(f"the cancelled cell's worker {pid} is still alive")
+
+
+def test_sweep_unknown_field_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _bench(tmp_path, "--method", "lqr", "--sweep", "no_such_option=1,2")
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "no_such_option" in err and "n_select" in err  # names the field and the options
+
+
+def test_sweep_makes_distinct_cells_with_the_values_in_the_table(tmp_path):
+    assert _bench(tmp_path, "--method", "lqr", "--seeds", "0", "--backend", "ray",
+                  "--sweep", "R=0.001,0.1", "--sweep", "feedforward=True") == 0
+    labels = ["lqr@R=0.001,feedforward=True", "lqr@R=0.1,feedforward=True"]
+    cells = [_cell(tmp_path, f"{lab}_seed0") for lab in labels]
+    assert [c["status"] for c in cells] == ["ok", "ok"]
+    assert [c["options"]["R"] for c in cells] == [0.001, 0.1]
+    assert cells[0]["cell_key"] != cells[1]["cell_key"]
+    rows = _csv(tmp_path / "VehiclePath-v0" / "table.csv")
+    assert [(r["method"], r["R"], r["feedforward"]) for r in rows] == [
+        (labels[0], "0.001", "True"), (labels[1], "0.1", "True")]
+    md = (tmp_path / "VehiclePath-v0" / "table.md").read_text()
+    assert all(lab in md for lab in labels)
