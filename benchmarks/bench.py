@@ -12,7 +12,8 @@ Modules: this one is the command line and the driver; `benchmarks.cells` holds t
 and the pure `run_cell` (train, save, reload, evaluate; returns a `CellOutput`);
 `benchmarks.backends` runs cells (`LocalBackend`: spawned worker processes that die with the
 driver); `benchmarks.store` writes cells atomically, keys them and holds the run lock;
-`benchmarks.tables` and `benchmarks.figures` write the reports; `benchmarks.budgets` the budgets.
+`benchmarks.tables` and `benchmarks.figures` write the reports; `benchmarks.budgets` the budgets;
+`benchmarks.cli_args` the argument parser.
 
 Every cell calls its method through `baselines.registry.Method`: ``factory(env, seed=seed,
 **options).fit(log_dir=..., quiet=..., **budget)`` (budgets in `benchmarks.budgets`), saves,
@@ -41,15 +42,11 @@ lock and cells of another key included), 130 when interrupted.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import math
-import os
 import pickle
 import platform
 import subprocess
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -69,65 +66,26 @@ from benchmarks.cells import (
     run_cell,
     simulate,
 )
+from benchmarks.cli_args import (  # noqa: F401  (benchmarks.scale)
+    DEFAULT_EVAL_SEED,
+    _parse_value,
+    _split_top_level,
+    build_parser,
+    default_jobs,
+    parse_args,
+)
 from benchmarks.tables import write_env_report
 from ni4c_learn.io import atomic_write_json
 
-__all__ = ["main", "run_bench", "run_cell", "parse_args", "env_tag", "paper_slice", "make_tasks",
-           "simulate", "Task", "CellOutput", "DEFAULT_EVAL_SEED"]
+__all__ = ["main", "run_bench", "run_cell", "parse_args", "build_parser", "env_tag", "paper_slice",
+           "make_tasks", "simulate", "Task", "CellOutput", "DEFAULT_EVAL_SEED", "default_jobs",
+           "make_env"]
 
-DEFAULT_EVAL_SEED = 12345
 INTERRUPTED = "interrupted — rerun the same command to resume"
 
 
 class Refused(Exception):
     """The run would overwrite another configuration's results (exit 2)."""
-
-
-# ---------------------------------------------------------------------------------------- helpers
-def _parse_value(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _parse_kwargs(tokens: Sequence[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for tok in tokens:
-        for piece in _split_top_level(tok):
-            if "=" not in piece:
-                raise ValueError(f"--env-kwargs expects KEY=VALUE, got {piece!r}")
-            key, value = piece.split("=", 1)
-            key = key.strip()
-            if not key.isidentifier():
-                raise ValueError(f"--env-kwargs key must be an identifier, got {key!r}")
-            out[key] = _parse_value(value.strip())
-    return out
-
-
-def _split_top_level(text: str) -> list[str]:
-    """Split ``a=1,b=(1, 2)`` on commas outside brackets/quotes."""
-    parts, depth, cur, quote = [], 0, [], None
-    for ch in text:
-        if quote:
-            cur.append(ch)
-            if ch == quote:
-                quote = None
-            continue
-        if ch in "'\"":
-            quote = ch
-        elif ch in "([{":
-            depth += 1
-        elif ch in ")]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            parts.append("".join(cur))
-            cur = []
-            continue
-        cur.append(ch)
-    if cur:
-        parts.append("".join(cur))
-    return [p for p in (s.strip() for s in parts) if p]
 
 
 def versions() -> dict[str, Any]:
@@ -156,184 +114,6 @@ def versions() -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):
         out["ni4c_git_commit"] = None
     return out
-
-
-# ------------------------------------------------------------------------------------ arguments
-class _EnvAction(argparse.Action):
-    def __call__(self, parser, namespace, values, option_string=None):  # noqa: D102
-        envs = list(getattr(namespace, "envs", None) or [])
-        envs.append({"id": values, "kwargs": {}})
-        namespace.envs = envs
-
-
-class _EnvKwargsAction(argparse.Action):
-    def __call__(self, parser, namespace, values, option_string=None):  # noqa: D102
-        envs = getattr(namespace, "envs", None) or []
-        if not envs:
-            parser.error("--env-kwargs must follow the --env it applies to")
-        try:
-            envs[-1]["kwargs"].update(_parse_kwargs(values))
-        except ValueError as exc:
-            parser.error(str(exc))
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        out = [int(s) for s in text.replace(" ", "").split(",") if s]
-    except ValueError:
-        msg = f"expected comma-separated integers, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from None
-    if not out:
-        raise argparse.ArgumentTypeError("expected at least one integer")
-    return out
-
-
-def _seed_list(text: str) -> list[int]:
-    out = _int_list(text)
-    bad = [s for s in out if s < 0]
-    if bad:
-        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {bad} in {text!r}")
-    return out
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
-def default_jobs() -> int:
-    """Usable CPU cores."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The `ni4c-bench` argument parser."""
-    p = argparse.ArgumentParser(
-        prog="ni4c-bench",
-        description="Train NI4C, PPO, LQR (or any registered method) on ni4c envs, judge every "
-        "controller with the same ROA estimator on the same starts, and write tables and figures.",
-    )
-    p.add_argument("--env", action=_EnvAction, dest="envs", metavar="ID", required=True,
-                   help="Gymnasium id (repeatable), e.g. NLinkPendulum-v0")
-    p.add_argument("--env-kwargs", action=_EnvKwargsAction, nargs="+", metavar="KEY=VALUE",
-                   help="keyword arguments of the preceding --env (Python literals), e.g. n=3")
-    p.add_argument("--method", action="append", metavar="NAMES", required=True,
-                   help="comma-separated method names from the registry, e.g. ni4c,ppo,lqr")
-    p.add_argument("--seeds", type=_seed_list, default=None,
-                   help="comma-separated training seeds (default 0,1,2; with --quick: 0)")
-    p.add_argument("--quick", action="store_true",
-                   help="small budgets (minutes on 2 cores) instead of the paper's")
-    p.add_argument("--budget", choices=_budgets.LEVELS, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--jobs", type=_positive_int, default=None,
-                   help="parallel worker processes (default: number of cores); 1 runs in-process")
-    p.add_argument("--n-eval", type=_positive_int, default=None,
-                   help="ROA starts per cell (default 10000; --quick 1000)")
-    p.add_argument("--grid", type=_positive_int, default=None,
-                   help="ROA map points per axis (default 101; --quick 41)")
-    p.add_argument("--horizon", type=_positive_float, default=None,
-                   help="seconds simulated per ROA start (default 20)")
-    p.add_argument("--eval-seed", type=int, default=DEFAULT_EVAL_SEED,
-                   help="seed of the ROA starts, shared by every cell "
-                   f"(default {DEFAULT_EVAL_SEED})")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.add_argument("--rerun", action="store_true", help="ignore finished cells and run them again")
-    p.add_argument("--out", default="results", help="output folder (default: results)")
-    scale.add_arguments(p)  # --backend, --address, --sweep
-    return p
-
-
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    """Parse and resolve `ni4c-bench` arguments (usage errors exit with status 2)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    methods: list[str] = []
-    for chunk in args.method:
-        for name in chunk.split(","):
-            name = name.strip().lower()
-            if name and name not in methods:
-                methods.append(name)
-    if not methods:
-        parser.error("--method needs at least one name")
-    args.methods = methods
-    if args.budget is None:
-        args.budget = "quick" if args.quick else "paper"
-    elif args.quick and args.budget == "paper":
-        parser.error("--quick conflicts with --budget paper")
-    if args.seeds is None:
-        args.seeds = [0] if args.budget != "paper" else [0, 1, 2]
-    args.seeds = list(dict.fromkeys(args.seeds))
-    if args.jobs is None:
-        args.jobs = default_jobs()
-    ev = _budgets.eval_budget(args.budget)
-    args.n_eval = args.n_eval or ev["n"]
-    args.grid = args.grid or ev["grid"]
-    args.horizon = args.horizon or ev["horizon"]
-    args.response_seconds = ev["response_seconds"]
-    # Validate envs and methods now: these are usage errors.
-    import gymnasium as gym
-
-    import ni4c_envs  # noqa: F401
-    from baselines.registry import get_method
-
-    for spec in args.envs:
-        try:
-            gym.spec(spec["id"])
-        except Exception as exc:  # noqa: BLE001 - gymnasium raises several types
-            parser.error(f"unknown env {spec['id']!r}: {exc}")
-    for name in methods:
-        try:
-            factory = get_method(name)
-        except ValueError as exc:
-            parser.error(str(exc))
-        except ImportError as exc:
-            parser.error(f"method {name!r} could not be imported: {exc}")
-        allowed = set(factory.option_names())
-        for spec in args.envs:
-            opts = _budgets.get_budget(name, spec["id"], args.budget)["init"]
-            unknown = sorted(set(opts) - allowed)
-            if unknown:
-                parser.error(f"budget options {unknown} of {name!r} on {spec['id']} are not "
-                             f"among its option_names(): {sorted(allowed)}")
-    scale.resolve_arguments(parser, args)
-    try:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=args.out, prefix=".probe", delete=True)
-        probe.close()
-    except OSError as exc:
-        parser.error(f"--out {args.out!r} is not a writable folder: {exc}")
-    seen: set[str] = set()
-    for spec in args.envs:
-        tag = env_tag(spec["id"], spec["kwargs"])
-        if tag in seen:
-            parser.error(f"--env {spec['id']} with kwargs {spec['kwargs']} given twice")
-        seen.add(tag)
-        spec["tag"] = tag
-        try:
-            env = make_env(spec["id"], spec["kwargs"])
-        except Exception as exc:  # noqa: BLE001
-            parser.error(f"cannot build --env {spec['id']} with {spec['kwargs']}: "
-                         f"{type(exc).__name__}: {exc}")
-        spec["system"] = env.unwrapped.system
-        env.close()
-    return args
 
 
 # ------------------------------------------------------------------------------------ the bench
