@@ -18,6 +18,7 @@ key) carry the swept values, which ``table.csv`` also shows, one column per fiel
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import hashlib
 import importlib.util
@@ -79,7 +80,6 @@ def parse_sweep(tokens: Sequence[str], methods: Sequence[str]) -> dict[str, list
     is no option of any of ``methods``.
     """
     from baselines import registry
-    from benchmarks.bench import _parse_value, _pickled, _split_top_level
 
     sweep: dict[str, list[Any]] = {}
     for tok in tokens:
@@ -109,6 +109,44 @@ def parse_sweep(tokens: Sequence[str], methods: Sequence[str]) -> dict[str, list
                 and _pickled(registry.get_method(m)) is None):
             raise ValueError(f"--sweep on method {m!r} needs a picklable (module-level) method")
     return sweep
+
+
+def _parse_value(text: str) -> Any:
+    """A Python literal, or the text itself."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _split_top_level(text: str) -> list[str]:
+    """``0.1,(1, 2),'a,b'`` -> ``["0.1", "(1, 2)", "'a,b'"]``: commas outside brackets/quotes."""
+    parts, depth, cur, quote = [], 0, [], None
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+            continue
+        cur.append(ch)
+    parts.append("".join(cur))
+    return [p for p in (s.strip() for s in parts) if p]
+
+
+def _pickled(obj: Any) -> bytes | None:
+    try:
+        data = pickle.dumps(obj)
+        pickle.loads(data)
+        return data
+    except Exception:  # noqa: BLE001 - lambdas, local classes, closures
+        return None
 
 
 def _value_text(v: Any) -> str:
