@@ -66,14 +66,7 @@ from benchmarks.cells import (
     run_cell,
     simulate,
 )
-from benchmarks.cli_args import (  # noqa: F401  (benchmarks.scale)
-    DEFAULT_EVAL_SEED,
-    _parse_value,
-    _split_top_level,
-    build_parser,
-    default_jobs,
-    parse_args,
-)
+from benchmarks.cli_args import DEFAULT_EVAL_SEED, build_parser, default_jobs, parse_args
 from benchmarks.tables import write_env_report
 from ni4c_learn.io import atomic_write_json
 
