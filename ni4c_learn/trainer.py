@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ import torch
 
 from ni4c_learn import persist
 from ni4c_learn.config import TrainConfig, option_names, resolve_config, split_options
-from ni4c_learn.data import Dataset, collect, sample_states
+from ni4c_learn.data import Dataset, collect
 from ni4c_learn.io import to_jsonable
 from ni4c_learn.model import (
     NI4CModel,
@@ -332,104 +331,13 @@ class NI4C:
                      tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr))
 
     # ------------------------------------------------------------------ Algorithm 2
-    def fit_iterative(
-        self,
-        rounds: int = 3,
-        n_per_round: int = 5_000,
-        n_val: int = 2_000,
-        epochs: int = 100,
-        initial_scale: float = 0.3,
-        explore: float = 0.3,
-        roa_fn: Callable | None = None,
-        roa_n: int = 1_000,
-        roa_horizon: float = 10.0,
-        roa_kwargs: dict | None = None,
-        **fit_options: Any,
-    ) -> list[dict[str, Any]]:
-        """Algorithm 2 (paper sec. IV-C): grow the data from a small safe region along the ROA.
+    def fit_iterative(self, rounds: int = 3, **options: Any) -> list[dict[str, Any]]:
+        """Algorithm 2 (paper sec. IV-C): grow the data from a small safe region along the ROA;
+        see `ni4c_learn.algorithm2.fit_iterative` for the arguments. Returns the per-round
+        history (also in ``self.history``)."""
+        from ni4c_learn.algorithm2 import fit_iterative
 
-        Round 1 trains on ``n_per_round`` samples from the sampling box shrunk around x_eq by
-        ``initial_scale``. After each round the ROA of the current π is estimated with
-        ``roa_fn(env, policy, n=roa_n, seed=..., horizon=roa_horizon, **roa_kwargs)`` (default:
-        `ni4c_learn.roa.estimate_roa`; any callable returning an object with ``fraction``,
-        ``success`` (N,) and ``x0`` (N, nx) works). The next round samples ``n_per_round`` new
-        states around the successful starts (jittered by 5% of the sampling box), applies
-        ``π(x)`` plus uniform exploration of ``explore`` × the half-range, clipped to the bound,
-        adds these samples to the data and retrains both stages. ``fit_options`` go to every
-        round's `fit` (``log_dir``, ``quiet``, TrainConfig fields, ...).
-
-        Returns
-        -------
-        list of dict
-            Per round: ``round``, ``roa_fraction``, ``n_samples``, ``samples_used`` (data queries
-            plus the plant steps the ROA simulations took, ``roa_steps``), ``roa`` (the
-            estimator's ``to_dict()`` where it has one).
-        """
-        from ni4c_learn.roa import estimate_roa
-
-        t0 = time.perf_counter()
-        if int(rounds) < 1:
-            raise ValueError(f"rounds must be >= 1, got {rounds}")
-        if not 0 < initial_scale <= 1:
-            raise ValueError(f"initial_scale must be in (0, 1], got {initial_scale}")
-        roa_fn = roa_fn or estimate_roa
-        sys_ = self.system
-        region = self.model_config.region
-        tc = self._fit_config(epochs=epochs, **{k: v for k, v in fit_options.items()
-                                                 if k in option_names()})
-        run = {k: v for k, v in fit_options.items() if k not in option_names()}
-        rng = np.random.default_rng(self.seed + 1000)
-        x_tr = sample_states(sys_, rng, int(n_per_round), region, 1.0, initial_scale)
-        x_va = sample_states(sys_, rng, int(n_val), region, 1.0, initial_scale)
-        # validation grows with the data: each round adds n_val/n_per_round of its new states
-        n_val_round = max(1, int(round(int(n_val) * int(n_per_round) / max(len(x_tr), 1))))
-        data = self.collect_data(len(x_tr), int(rng.integers(2**31)), tc, x=x_tr)
-        val = self.collect_data(len(x_va), int(rng.integers(2**31)), tc, x=x_va)
-        self.history = []
-        for r in range(int(rounds)):
-            self.fit(dataset=data, val_dataset=val, **dataclasses.asdict(tc), **run)
-            res = roa_fn(self.env, self.policy, n=int(roa_n), seed=self.seed + r,
-                         horizon=roa_horizon, **(roa_kwargs or {}))
-            # the ROA simulation runs the plant: count its steps as samples spent on learning
-            full = int(round(roa_horizon / sys_.dt))
-            stf = getattr(res, "steps_to_fail", None)
-            if stf is not None:
-                roa_steps = int(np.where(np.asarray(stf) >= 0, stf, full).sum())
-            else:
-                roa_steps = int(len(np.asarray(res.success)) * full)
-            self.samples_used += roa_steps
-            rec = {"round": r + 1, "roa_steps": roa_steps, "roa_fraction": float(res.fraction),
-                   "n_samples": len(data), "samples_used": int(self.samples_used)}
-            if hasattr(res, "to_dict"):
-                rec["roa"] = to_jsonable(res.to_dict())
-            self.history.append(rec)
-            if r == int(rounds) - 1:
-                break
-            ok = np.asarray(res.x0)[np.asarray(res.success, dtype=bool)]
-            if len(ok) == 0:
-                warnings.warn("Algorithm 2: empty ROA estimate; sampling from the initial region",
-                              stacklevel=2)
-                ok = sample_states(sys_, rng, 100, region, 1.0, initial_scale)
-            data = _concat(data, self._grow(ok, int(n_per_round), explore, rng, tc))
-            val = _concat(val, self._grow(ok, n_val_round, explore, rng, tc))
-        self.dataset, self.val_dataset = data, val
-        self.fit_seconds = time.perf_counter() - t0
-        return self.history
-
-    def _grow(self, ok: np.ndarray, n: int, explore: float, rng, tc: TrainConfig) -> Dataset:
-        """Algorithm 2's new samples: ``n`` states jittered (5% of the sampling box) around the
-        stabilised starts ``ok``, kept inside X (not the training box: the data follow the ROA
-        outwards), with ``π(x)`` plus ``explore`` × the half-range of uniform input noise."""
-        sys_ = self.system
-        box = sys_.region(self.model_config.region)
-        half = 0.5 * (box[1] - box[0])
-        pick = ok[rng.integers(len(ok), size=n)]
-        x = pick + 0.05 * half * rng.uniform(-1, 1, size=pick.shape)
-        x = _inside_X(sys_, x)
-        span = 0.5 * (sys_.u_high - sys_.u_low)
-        noise = rng.uniform(-1, 1, size=(n, sys_.action_dim))
-        u = sys_.clip_action(self.policy(x) + explore * span * noise)
-        return self.collect_data(n, int(rng.integers(2**31)), tc, x=x, u=u)
+        return fit_iterative(self, rounds=rounds, **options)
 
     # ------------------------------------------------------------------ policy
     def _as_tensor(self, x: Any) -> tuple[np.ndarray, torch.Tensor, bool]:
@@ -489,6 +397,20 @@ class NI4C:
             u = self.model.pi(xt, masks).double().numpy()
         return np.clip(u, self.system.u_low, self.system.u_high)
 
+    def lyapunov_function(self) -> Callable[[np.ndarray], np.ndarray]:
+        """The learner's own ``V(x) = eᵀQe`` (the model's Q: the system's, or the Riccati one
+        with ``lyapunov="riccati"``) as a batched numpy callable ``(B, nx) -> (B,)``; its
+        attribute ``S`` is that Q (what `ni4c_learn.certify` certifies sublevel sets of)."""
+        S = self.model.fs.Q.double().numpy().copy()
+        system = self.system
+
+        def V(x: np.ndarray) -> np.ndarray:
+            e = system.error(np.asarray(x, dtype=np.float64))
+            return np.einsum("...i,ij,...j->...", e, S, e)
+
+        V.S = S
+        return V
+
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``path/model.pt`` (a state dict of tensors) and ``path/config.json``; atomic."""
@@ -505,21 +427,3 @@ def _stderr_is_terminal() -> bool:
     import sys
 
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
-
-
-def _inside_X(system, x: np.ndarray) -> np.ndarray:
-    """``x`` with angles wrapped and the other coordinates clipped to X (where X is finite)."""
-    from ni4c_envs.system import wrap_angles
-
-    low, high = system.state_bounds
-    x = np.clip(x, np.where(np.isfinite(low), low, -np.inf), np.where(np.isfinite(high), high,
-                                                                         np.inf))
-    return wrap_angles(x, system.angle_indices)
-
-
-def _concat(a: Dataset, b: Dataset) -> Dataset:
-    meta = dict(a.meta)
-    meta["n_parts"] = int(meta.get("n_parts", 1)) + 1
-    parts = (np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("x", "u", "fu", "f0"))
-    return Dataset(*parts, meta)
-
