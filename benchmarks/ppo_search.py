@@ -11,6 +11,18 @@ in ``roa_region`` drawn with seed 1234 (not the bench's evaluation seed 0). Resu
 
 ``--select-every N`` turns PPO's checkpoint choice by ROA on (every N env steps; 0 turns it off);
 without it the old rule applies (on only for configurations named ``*_select`` / ``*_linlr``).
+
+Backends. ``--backend local`` (the default, no Ray needed) trains the configurations one after
+the other in this process. ``--backend ray`` runs the search on Ray Tune: the declared space
+(`search_space`: a ``tune.grid_search`` over the chosen configurations) is searched with the
+held-out ROA fraction as the metric (``mode="max"``), ``--jobs`` trials at a time
+(``max_concurrent_trials``, one CPU each), on a private local Ray instance or, with
+``--address auto`` / ``ray://HOST:10001``, on a running cluster. Each finished trial's record
+comes back to this process, which alone appends it to the JSON file (the same record format,
+read by `baselines.ppo.ppo_search_records`); a failed trial is reported and leaves no record.
+
+    python -m benchmarks.ppo_search --backend ray --jobs 4 --env VehiclePath-v0 \
+        --timesteps 100000 --select-every 10000 --configs base,std-0.5,std0.5,gamma995
 """
 
 from __future__ import annotations
@@ -21,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ni4c_learn.io import atomic_write_json
+from ni4c_learn.io import atomic_write_json, to_jsonable
 
 CONFIGS: dict[str, dict[str, Any]] = {
     "base": {},
@@ -111,7 +123,101 @@ def run(
     }
 
 
-def main(argv: list[str] | None = None) -> None:
+def _append(out: Path, rec: dict[str, Any]) -> None:
+    """Append one record to the search file (atomic rewrite) and print its line."""
+    data = json.loads(out.read_text()) if out.exists() else []
+    data.append(rec)
+    _write(out, data)
+    print(f"{rec['env_id']} {rec['config']}: ROA {rec['roa']['fraction']:.3f} "
+          f"rew {rec['final_ep_rew_mean']} ({rec['wall_seconds']:.0f} s)", flush=True)
+
+
+def search_space(names: list[str]) -> dict[str, Any]:
+    """The declared Tune search space: a grid over the named configurations of `CONFIGS`."""
+    from ray import tune
+
+    return {"config": tune.grid_search(list(names))}
+
+
+def tune_trial(params: dict[str, Any], *, env_id: str, timesteps: int, seed: int, n_eval: int,
+               save_dir: str | None, select_every: int | None,
+               paths: list[str] | None = None) -> None:
+    """One Tune trial: `run` the configuration ``params["config"]`` and report its held-out ROA
+    (``roa``, the metric) with the whole record (``record``, JSON text) to the driver."""
+    from ray import tune
+
+    from benchmarks.ray_backend import _worker_setup
+
+    _worker_setup(paths or [])
+    t0 = time.perf_counter()
+    rec = run(env_id, params["config"], timesteps, seed, n_eval, save_dir, select_every)
+    rec["wall_seconds"] = time.perf_counter() - t0
+    tune.report({"roa": float(rec["roa"]["fraction"]),
+                 "record": json.dumps(to_jsonable(rec))})
+
+
+def _recorder(out: Path) -> Any:
+    """A Tune callback, in the driver: appends every reported record to ``out``."""
+    from ray import tune
+
+    class Recorder(tune.Callback):
+        def on_trial_result(self, iteration, trials, trial, result, **info):  # noqa: D102
+            if "record" in result:
+                _append(out, json.loads(result["record"]))
+
+    return Recorder()
+
+
+def run_tune(args: argparse.Namespace, names: list[str], out: Path) -> int:
+    """The search on Ray Tune; returns the number of failed trials."""
+    import shutil
+    import sys
+    import tempfile
+
+    from benchmarks.ray_backend import import_ray
+
+    ray = import_ray()
+    from ray import tune
+
+    from benchmarks import ppo_search as mod  # by reference even when run as __main__
+
+    started = not ray.is_initialized()
+    if started:
+        kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": "warning"}
+        if args.address:
+            kwargs["address"] = args.address
+        else:
+            kwargs.update(num_cpus=args.jobs, include_dashboard=False)
+        ray.init(**kwargs)
+    storage = tempfile.mkdtemp(prefix="ni4c-ppo-search-tune-")
+    try:
+        trainable = tune.with_resources(tune.with_parameters(
+            mod.tune_trial, env_id=args.env, timesteps=args.timesteps, seed=args.seed,
+            n_eval=args.n_eval, save_dir=args.save_dir, select_every=args.select_every,
+            paths=[p for p in sys.path if p]), {"cpu": 1})
+        tuner = tune.Tuner(
+            trainable, param_space=mod.search_space(names),
+            tune_config=tune.TuneConfig(metric="roa", mode="max",
+                                        max_concurrent_trials=args.jobs),
+            run_config=tune.RunConfig(name="ppo_search", storage_path=storage, verbose=0,
+                                      callbacks=[_recorder(out)],
+                                      failure_config=tune.FailureConfig(max_failures=0)),
+        )
+        results = tuner.fit()
+        failed = [r for r in results if r.error is not None]
+        for r in failed:
+            print(f"{args.env} {(r.config or {}).get('config')}: FAILED {r.error}", flush=True)
+        if len(failed) < len(results):
+            best = results.get_best_result()
+            print(f"best: {best.config['config']} (ROA {best.metrics['roa']:.3f})", flush=True)
+        return len(failed)
+    finally:
+        shutil.rmtree(storage, ignore_errors=True)
+        if started:
+            ray.shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", default="NLinkPendulum-v0")
     ap.add_argument("--configs", default=",".join(CONFIGS))
@@ -122,23 +228,44 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--save-dir", default=None, help="save each trained model here")
     ap.add_argument("--select-every", type=int, default=-1,
                     help="checkpoint choice by ROA every N env steps (0: off; default: by name)")
+    ap.add_argument("--backend", choices=("local", "ray"), default="local",
+                    help="local: one configuration after the other here (default); ray: Ray Tune")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="with --backend ray: trials at a time (default: number of cores)")
+    ap.add_argument("--address", default=None,
+                    help="with --backend ray: join this Ray cluster (auto, HOST:6379, ray://...)")
     args = ap.parse_args(argv)
-    out = Path(args.out)
-    names = args.configs.split(",")
+    out = Path(args.out).resolve()
+    names = list(dict.fromkeys(n for n in args.configs.split(",") if n))
     for name in names:
         if name not in CONFIGS:
-            raise ValueError(f"unknown configuration {name!r}; expected one of {sorted(CONFIGS)}")
+            ap.error(f"unknown configuration {name!r}; expected one of {sorted(CONFIGS)}")
+    if args.address and args.backend != "ray":
+        ap.error("--address needs --backend ray")
+    if args.save_dir:
+        args.save_dir = str(Path(args.save_dir).resolve())  # Tune trials run in their own cwd
+    if args.backend == "ray":
+        import importlib.util
+
+        from benchmarks.ray_backend import RAY_MISSING
+
+        if importlib.util.find_spec("ray") is None:
+            ap.error(RAY_MISSING)
+        if args.jobs is None:
+            from benchmarks.bench import default_jobs
+
+            args.jobs = default_jobs()
+        if args.jobs < 1:
+            ap.error("--jobs must be >= 1")
+        return 1 if run_tune(args, names, out) else 0
     for name in names:
         t0 = time.perf_counter()
         rec = run(args.env, name, args.timesteps, args.seed, args.n_eval, args.save_dir,
                   args.select_every)
         rec["wall_seconds"] = time.perf_counter() - t0
-        data = json.loads(out.read_text()) if out.exists() else []
-        data.append(rec)
-        _write(out, data)
-        print(f"{args.env} {name}: ROA {rec['roa']['fraction']:.3f} "
-              f"rew {rec['final_ep_rew_mean']} ({rec['wall_seconds']:.0f} s)", flush=True)
+        _append(out, rec)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
