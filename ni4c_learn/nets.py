@@ -230,9 +230,11 @@ class BoundedPolicy(nn.Module):
     ``π(x_eq) = u_eq`` (``z`` is set to exactly 0 where ``x == x_eq``).
 
     With ``seeded=True`` the linear part is fixed to a given gain K (buffer ``gain``, (nu, ne)):
-    ``z(x) = −K e / (span σ'(b)) + (m(x̃) − m(x̃_eq)) · ρ²/(ρ₀² + ρ²)``, ρ = ‖x̃ − x̃_eq‖, so
-    ``∂π/∂x(x_eq) = −K`` exactly (the learned part vanishes to third order at x_eq) and the
-    output layer of m starts at zero: training starts from the saturated linear law.
+    ``z(x) = −K e / (span σ'(b)) + (m(x̃) − m(x̃_eq)) · ρ²/(ρ₀² + ρ²) · w(x̃)``,
+    ρ = ‖x̃ − x̃_eq‖, so ``∂π/∂x(x_eq) = −K`` exactly (the learned part vanishes to third order
+    at x_eq); ``w = exp(−Σ_i (max(|x̃_i − x̃_eq,i| − reach_i, 0)/ρ₀)²)`` fades the learned part
+    out beyond the data's reach (buffer ``reach``); the output layer of m starts at zero, so
+    training starts from the saturated linear law.
     """
 
     def __init__(self, emap, nx, nu, u_low, u_high, u_eq, hidden=64, depth=3, dropout=0.0,
@@ -252,6 +254,10 @@ class BoundedPolicy(nn.Module):
         self.gate = float(gate)
         if self.seeded:
             self.register_buffer("gain", torch.zeros(nu, int(ne or nx)))
+            # per-coordinate reach of the data in normalised units: the learned part fades
+            # out beyond it, so far from the data π is the saturated linear law, not an
+            # untrained extrapolation (set by `NI4C.fit` from its training data)
+            self.register_buffer("reach", torch.full((nx,), float("inf")))
             self.register_buffer("slope", (span * r * (1 - r)).float())  # dπ/dz at z = 0
             nn.init.zeros_(self.m.out.weight)
             nn.init.zeros_(self.m.out.bias)
@@ -267,8 +273,11 @@ class BoundedPolicy(nn.Module):
             out = self.m(torch.cat([flat, xn_eq[None]]))
             z = (out[:-1] - out[-1:]).reshape(*xn.shape[:-1], -1)
         if self.seeded:
-            rho2 = ((xn - xn_eq) ** 2).sum(-1, keepdim=True)
-            z = z * (rho2 / (self.gate**2 + rho2)) - (e @ self.gain.T) / self.slope
+            d = xn - xn_eq
+            rho2 = (d * d).sum(-1, keepdim=True)
+            beyond = torch.relu(d.abs() - self.reach) / self.gate
+            window = torch.exp(-(beyond * beyond).sum(-1, keepdim=True))
+            z = z * (window * rho2 / (self.gate**2 + rho2)) - (e @ self.gain.T) / self.slope
         return z
 
     def action(self, z: torch.Tensor) -> torch.Tensor:

@@ -283,7 +283,11 @@ class NI4C:
                     scales = compute_scales(self.system, data, self.model_config, tc)
                     self.model = NI4CModel(self.system, self.model_config, scales)
                     if self.model_config.policy == "lqr":
-                        self.model.pi.gain.copy_(torch.as_tensor(self.design.K))
+                        pi = self.model.pi
+                        pi.gain.copy_(torch.as_tensor(self.design.K))
+                        xn = self.model.emap.normalise(torch.as_tensor(data.x, dtype=torch.float32))
+                        xn_eq = self.model.emap.normalise(self.model.emap.x_eq)
+                        pi.reach.copy_((xn - xn_eq).abs().amax(0))
                     gen = torch.Generator().manual_seed(self.seed + 2)
                     run_stage(self._stage1(data, val, tc), gen, log, ckpt, progress)
                     if on_stage_end is not None:
