@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ni4c_envs.system import wrap_angles
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 
 __all__ = [
@@ -155,13 +156,6 @@ def sample_states(
     return x
 
 
-def _wrap_diff(d: np.ndarray, angle_indices) -> np.ndarray:
-    if angle_indices:
-        idx = list(angle_indices)
-        d[:, idx] = (d[:, idx] + np.pi) % (2 * np.pi) - np.pi
-    return d
-
-
 def check_finite_answers(values: np.ndarray, x: np.ndarray, u: np.ndarray, query: str) -> None:
     """Raise if a black-box answer is not a finite (B, nx) array.
 
@@ -232,8 +226,8 @@ def _transition_derivatives(
     noise_scale = obs_noise * 0.5 * (box[1] - box[0])
     x1, x2 = (s + noise_scale * rng.standard_normal(s.shape) for s in states[1:])
     ai = system.angle_indices
-    d1 = _wrap_diff(x1 - x0, ai)
-    d2 = _wrap_diff(x2 - x0, ai)
+    d1 = wrap_angles(x1 - x0, ai)
+    d2 = wrap_angles(x2 - x0, ai)
     f_hat = (4.0 * d1 - d2) / (2.0 * system.dt)
     check_finite_answers(f_hat, x, u, f"{query} (transition estimate)")
     return f_hat, ok, 2 * n

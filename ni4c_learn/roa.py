@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ni4c_envs.system import ControlSystem
+from ni4c_envs.system import ControlSystem, wrap_angles
 from ni4c_learn.io import to_jsonable
 from ni4c_learn.rollout import FAIL_REASONS, rollout
 
@@ -298,9 +298,7 @@ def estimate_roa(
             raise ValueError(f"x0 must have shape (N, {nx}) with N >= 1, got {np.shape(x0)}")
         if not np.isfinite(starts).all():
             raise ValueError("x0 contains NaN or inf")
-        if system.angle_indices:  # wrapped to [-pi, pi) like every state of the rollout
-            idx = list(system.angle_indices)
-            starts[:, idx] = (starts[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+        wrap_angles(starts, system.angle_indices)  # like every state of the rollout
         source = "x0"
     elif slice is not None:
         starts, grid_shape = slice_grid(system, slice, grid, region)
