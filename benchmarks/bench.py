@@ -35,6 +35,10 @@ exits with 130; the same command then resumes. At the end the tables (``table.md
 ``table.csv``, ``summary.csv``), ``results.json``, ``config.json`` and the figures are written
 and the table is printed.
 
+Pickles: a user's method or env entry point (objects passed in this run) is pickled only to hand
+it, in memory, to this run's spawned workers (`benchmarks.cells.Task`); cells are JSON and npz
+files, and no pickle is ever read from a file.
+
 Exit status: 0 when the run completed (even if some cells failed), 2 on usage errors (a held
 lock and cells of another key included), 130 when interrupted.
 """
