@@ -57,7 +57,7 @@ def resolve_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace)
     address = getattr(args, "address", None)
     if address and backend != "ray":
         parser.error("--address needs --backend ray")
-    if backend == "ray" and importlib.util.find_spec("ray") is None:
+    if backend == "ray" and not ray_installed():
         from benchmarks.ray_backend import RAY_MISSING
 
         parser.error(RAY_MISSING)
@@ -65,6 +65,14 @@ def resolve_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace)
         args.sweep = parse_sweep(getattr(args, "sweep", None) or [], args.methods)
     except ValueError as exc:
         parser.error(str(exc))
+
+
+def ray_installed() -> bool:
+    """Whether ``import ray`` would find Ray (without importing it)."""
+    try:
+        return importlib.util.find_spec("ray") is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def _option_names(method: str) -> set[str]:

@@ -206,6 +206,17 @@ def test_interrupt_cancels_outstanding_ray_tasks(tmp_path, markers):
         pytest.fail(f"the cancelled cell's worker {pid} is still alive")
 
 
+def test_backend_ray_without_ray_is_a_usage_error_naming_the_extra(tmp_path, capsys,
+                                                                   monkeypatch):
+    from benchmarks import scale
+
+    monkeypatch.setattr(scale, "ray_installed", lambda: False)
+    with pytest.raises(SystemExit) as exc:
+        _bench(tmp_path, "--method", "lqr", "--backend", "ray")
+    assert exc.value.code == 2
+    assert 'pip install -e ".[ray]"' in capsys.readouterr().err
+
+
 def test_sweep_unknown_field_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         _bench(tmp_path, "--method", "lqr", "--sweep", "no_such_option=1,2")
