@@ -20,7 +20,7 @@ a run started on one backend resumes on the other.
 * Tasks with ``task.in_process`` run in the driver, after the remote ones.
 
 Workers import the project as the driver does: the driver's ``sys.path`` entries that exist on
-the worker's node are added to its ``sys.path`` (a user's env or method defined in an importable
+the worker's node are appended to its ``sys.path`` (a user's env or method defined in an importable
 module of the driver's checkout, e.g. a test module, is found on this machine); on a cluster,
 install ni4c (and the modules of user-registered methods / envs) on every node.
 
@@ -56,9 +56,9 @@ def import_ray() -> Any:
 
 def _worker_setup(paths: Sequence[str]) -> None:
     """One thread, the driver's import paths (those present here), no deprecation noise."""
-    for p in reversed(list(paths)):
+    for p in paths:  # appended: the worker's own environment comes first
         if p and p not in sys.path and os.path.isdir(p):
-            sys.path.insert(0, p)
+            sys.path.append(p)
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
     try:
