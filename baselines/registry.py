@@ -92,6 +92,7 @@ def check_method(factory: Any) -> None:
 # ----------------------------------------------------------------------------- the registry
 _BUILTIN = {
     "ni4c": "ni4c_learn:NI4C",
+    "ni4c-paper": "ni4c_learn.trainer:PaperNI4C",
     "lqr": "baselines.lqr:LQR",
     "ppo": "baselines.ppo:PPO",
 }
@@ -111,8 +112,8 @@ def register_method(name: str, factory: Callable[..., Any], overwrite: bool = Fa
         Replace an existing registration instead of raising.
     """
     key = name.lower()
-    if not key.isidentifier():
-        raise ValueError(f"method name must be an identifier, got {name!r}")
+    if not key.replace("-", "_").isidentifier():
+        raise ValueError(f"method name must be an identifier (hyphens allowed), got {name!r}")
     check_method(factory)
     if (key in _METHODS or key in _BUILTIN) and not overwrite:
         raise ValueError(f"method {key!r} is already registered; pass overwrite=True to replace it")

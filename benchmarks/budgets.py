@@ -37,7 +37,14 @@ _R_GRID_QUICK = [1e-4, 1e-3, 1e-2, 1e-1, 1.0]
 _R_GRID_TINY = [1e-3, 1e-1]
 
 _METHOD_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    # NI4C's default learner: the paper's data budget, its preset's own training options
     "ni4c": {
+        "paper": {"init": {}, "fit": {"n_train": 10_000, "n_val": 5_000}},
+        "quick": {"init": {}, "fit": {"n_train": 2_000, "n_val": 1_000, "epochs": 30}},
+        "tiny": {"init": {}, "fit": {"n_train": 300, "n_val": 150, "epochs": 2}},
+    },
+    # the paper's method exactly (preset "paper"): data and training as in sec. IV-A
+    "ni4c-paper": {
         "paper": {
             "init": {},
             "fit": {

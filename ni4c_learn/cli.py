@@ -209,6 +209,7 @@ def _resume_stage1(agent, data, marker: Path) -> None:
 
     from ni4c_learn.model import NI4CModel, compute_scales
 
+    agent.prepare_design()  # the same V, alpha and gain choices as the interrupted run
     scales = compute_scales(agent.system, data, agent.model_config, agent.train_config)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(agent.seed + 1)  # as `NI4C._train` builds it

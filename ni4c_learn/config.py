@@ -15,11 +15,18 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
 ``"paper"``
     Algorithm 1 as published: plain eq. 11 MSE, uniform samples of the training box, P as the
     network outputs it.
-``"near-eq"`` (the default)
+``"near-eq"``
     The paper plus the near-x_eq fix, four fields that only change the data, the loss weights and
     a fixed diagonal factor inside P's ``AᵀA + B − Bᵀ`` form (Theorem 1 untouched):
     ``weighting="lyapunov"``, ``near_eq_fraction=0.2`` with ``near_eq_shape="lyapunov"`` /
     ``near_eq_scale=0.3``, and ``p_precondition="balanced"``.
+``"seeded"`` (the default)
+    ``"near-eq"`` with a V fitted to the plant and an LQR-seeded policy, both from a black-box
+    linear design at x_eq (`ni4c_learn.design`): ``lyapunov="riccati"`` (V = the Riccati
+    solution, α half its decay rate along the LQR loop) and ``policy="lqr"`` (π's linear part is
+    the LQR gain, so the true closed loop is Hurwitz whenever the black-box linearisation is
+    right; a gated MLP learns the rest where the data are), trained with batches of 128 for 100
+    epochs per stage (the paper's data budget in ~1/12 of its optimiser steps).
 """
 
 from __future__ import annotations
@@ -151,17 +158,25 @@ class TrainConfig:
             raise ValueError(f"obs_noise must be >= 0, got {self.obs_noise}")
 
 
+_NEAR_EQ = {
+    "weighting": "lyapunov",
+    "near_eq_fraction": 0.2,
+    "near_eq_shape": "lyapunov",
+    "near_eq_scale": 0.3,
+    "p_precondition": "balanced",
+}
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "near-eq": {
-        "weighting": "lyapunov",
-        "near_eq_fraction": 0.2,
-        "near_eq_shape": "lyapunov",
-        "near_eq_scale": 0.3,
-        "p_precondition": "balanced",
+    "near-eq": _NEAR_EQ,
+    "seeded": {
+        **_NEAR_EQ,
+        "lyapunov": "riccati",
+        "policy": "lqr",
+        "batch_size": 128,
+        "epochs": 100,
     },
 }
-DEFAULT_PRESET = "near-eq"
+DEFAULT_PRESET = "seeded"
 
 
 def _one_of(name: str, value: Any, allowed: tuple[str, ...]) -> None:

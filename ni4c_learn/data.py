@@ -192,7 +192,7 @@ def check_finite_answers(values: np.ndarray, x: np.ndarray, u: np.ndarray, query
 _NONFINITE_SENTINEL = 1e300
 
 
-def _transition_derivatives(
+def transition_derivatives(
     env, x: np.ndarray, u: np.ndarray, rng, obs_noise: float, query: str = "f(x, u)"
 ):
     """Estimate f(x, u) from two held-input steps; returns (f_hat, ok mask, env steps used).
@@ -306,8 +306,8 @@ def collect(
         info["queries"] = int(base.query_count - q0)
         info["env_steps"] = 0
     elif source == "transitions":
-        fu, ok_u, steps_u = _transition_derivatives(env, x, u, rng, obs_noise)
-        f0, ok_0, steps_0 = _transition_derivatives(
+        fu, ok_u, steps_u = transition_derivatives(env, x, u, rng, obs_noise)
+        f0, ok_0, steps_0 = transition_derivatives(
             env, x, np.zeros_like(u), rng, obs_noise, "f(x, 0)"
         )
         ok = ok_u & ok_0

@@ -75,7 +75,8 @@ def linear_region_level(system, S: np.ndarray, K: np.ndarray, region: str) -> fl
     return float(min(c_sat, c_box))
 
 
-def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> LinearDesign:
+def linear_design(env, Q=None, region: str = "train", fd_step: float | None = None,
+                  source: str = "derivatives", obs_noise: float = 0.0) -> LinearDesign:
     """The black-box LQR design of ``env``'s plant at x_eq (see the module docstring).
 
     Parameters
@@ -86,8 +87,14 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> 
         State weight (default ``system.Q``).
     region : str
         The box the saturation-free ellipsoid must stay in (where the data are).
-    fd_step : float
-        Relative finite-difference step.
+    fd_step : float, optional
+        Relative finite-difference step (default 1e-5 for derivatives, 2e-2 for transitions).
+    source : {"derivatives", "transitions"}
+        Query ``f`` directly, or estimate it from held-input env steps as the data do
+        (`ni4c_learn.data`, counted as env steps) for a plant whose derivatives are not
+        observable.
+    obs_noise : float
+        Observation noise of the transitions (as in `ni4c_learn.data.collect`).
 
     Returns
     -------
@@ -101,9 +108,25 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float = 1e-5) -> 
     base = env.unwrapped
     system = base.system
     err = list(system.error_indices)
-    q0 = int(getattr(base, "query_count", 0))
-    A, B, n_q = linearize(base.f, system.x_eq, system.u_eq, fd_step)
-    queries = int(getattr(base, "query_count", q0 + n_q)) - q0 or n_q
+    if source == "transitions":
+        from ni4c_learn.data import transition_derivatives
+
+        rng = np.random.default_rng(0)
+        used = []
+
+        def f(x, u):
+            f_hat, _, steps = transition_derivatives(env, x, u, rng, obs_noise)
+            used.append(steps)
+            return f_hat
+
+        # a wider step than for exact derivatives: the estimates carry O(dt²) and noise errors
+        A, B, _ = linearize(f, system.x_eq, system.u_eq, 2e-2 if fd_step is None else fd_step)
+        queries = int(sum(used))
+    else:
+        q0 = int(getattr(base, "query_count", 0))
+        A, B, n_q = linearize(base.f, system.x_eq, system.u_eq,
+                              1e-5 if fd_step is None else fd_step)
+        queries = int(getattr(base, "query_count", q0 + n_q)) - q0 or n_q
     Ae, Be = A[np.ix_(err, err)], B[err]
     Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
     ubar = 0.5 * (system.u_high - system.u_low)

@@ -34,7 +34,7 @@ from ni4c_learn.model import (
 )
 from ni4c_learn.training import Stage, TrainingLog, run_stage, save_state
 
-__all__ = ["NI4C", "env_system"]
+__all__ = ["NI4C", "PaperNI4C", "env_system"]
 
 # Policy inputs are clamped to this many training-box half-widths from its centre: far outside
 # every plant's X, and small enough that float32 activations stay finite (a bounded policy).
@@ -211,7 +211,7 @@ class NI4C:
         elif val_dataset is None:
             raise ValueError("pass val_dataset together with dataset")
         self.dataset, self.val_dataset = dataset, val_dataset
-        self._prepare_design()
+        self.prepare_design()
         show = False if quiet else (_stderr_is_terminal() if progress is None else bool(progress))
         run = dict(log_dir=log_dir, progress=show, threads=threads, checkpoint_dir=checkpoint_dir,
                    stage2_loss=stage2_loss, on_stage_end=on_stage_end)
@@ -219,11 +219,12 @@ class NI4C:
         self.fit_seconds = time.perf_counter() - t0
         return self
 
-    def _prepare_design(self) -> None:
+    def prepare_design(self) -> None:
         """Apply the black-box linear design (`ni4c_learn.design`, ``2(nx + nu)`` counted
         queries, once per agent) where the options ask for it: a Riccati V
         (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for a plant
-        that gives none. The choices of Q and α go into the model's config (saved with it)."""
+        that gives none. The choices of Q and α go into the model's config (saved with it).
+        `fit` calls it; so does ``ni4c-train --resume`` before it rebuilds a model."""
         mc, sys_ = self.model_config, self.system
         riccati = mc.lyapunov == "riccati" and mc.Q is None
         auto_alpha = mc.alpha is None and (sys_.alpha is None or mc.lyapunov == "riccati")
@@ -232,7 +233,9 @@ class NI4C:
         if self.design is None:
             from ni4c_learn.design import linear_design
 
-            self.design = linear_design(self.env, region=mc.region)
+            tc = self.train_config
+            self.design = linear_design(self.env, region=mc.region, source=tc.data,
+                                        obs_noise=tc.obs_noise)
             self.samples_used += self.design.queries
         from ni4c_learn.design import decay_alpha
 
@@ -431,3 +434,11 @@ def _stderr_is_terminal() -> bool:
     import sys
 
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+class PaperNI4C(NI4C):
+    """`NI4C` with ``preset="paper"``: the paper's Algorithm 1 as published (the bench's
+    ``ni4c-paper`` row, so the paper's claims stay testable beside the default learner)."""
+
+    def __init__(self, env, seed: int = 0, preset: str | None = "paper", **options: Any):
+        super().__init__(env, seed=seed, preset=preset, **options)

@@ -35,7 +35,7 @@ SHORT_FIT = dict(n_train=2000, n_val=500, epochs=20, progress=False)
 @pytest.mark.parametrize("env_id,kwargs", SHIPPED, ids=["2link", "3link", "vehicle", "track"])
 def test_short_fit_true_closed_loop_is_hurwitz(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
-    agent = NI4C(env, seed=0).fit(**SHORT_FIT)
+    agent = NI4C(env, seed=0, preset="near-eq").fit(**SHORT_FIT)
     J = closed_loop_jacobian(env, agent.policy)
     eig = np.linalg.eigvals(J)
     assert eig.real.max() < 0, f"{env_id}: closed-loop eigenvalues {np.round(eig, 3)}"
@@ -68,10 +68,25 @@ def test_cartpole_theorem1_forbids_the_stabilising_sign():
     K_lqr, _, eig = control.lqr(A, B, system.Q, np.eye(1))
     assert np.real(eig).max() < 0 and (A - B @ K_lqr)[2, 2] > 0
     # (2) the trained hypothesis (any P) decays the cart velocity: f_s,v * v <= -(alpha/2) v^2
-    agent = NI4C(env, seed=0).fit(**SHORT_FIT)
+    # (with the system's diagonal Q, i.e. the paper's V; the default "seeded" learner fits V)
+    agent = NI4C(env, seed=0, preset="near-eq").fit(**SHORT_FIT)
     v = np.linspace(-1.0, 1.0, 41)
     x = np.zeros((v.size, 4))
     x[:, 2] = v
     with torch.no_grad():
         fs = agent.model.fs(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
     assert (fs[:, 2] * v <= -(system.alpha / 2) * v**2 + 1e-6).all()
+
+
+@pytest.mark.parametrize(
+    "env_id,kwargs",
+    [*SHIPPED, ("CartPole-NI4C-v0", {}), ("VehiclePath-v0", {"curvature": 0.1})],
+    ids=["2link", "3link", "vehicle", "track", "cartpole", "vehicle-curved"],
+)
+def test_default_learner_true_closed_loop_is_hurwitz_on_every_plant(env_id, kwargs):
+    """The default ("seeded") learner: π's linear part is the black-box LQR gain, so the true
+    closed loop at x_eq is Hurwitz on every plant, the cart-pole included."""
+    env = gym.make(env_id, **kwargs)
+    agent = NI4C(env, seed=1).fit(n_train=600, n_val=200, epochs=3, quiet=True)
+    J = closed_loop_jacobian(env, agent.policy)
+    assert np.linalg.eigvals(J).real.max() < 0

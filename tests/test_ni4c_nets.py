@@ -101,7 +101,7 @@ def test_plain_mlp_hypothesis_is_not_stable():
 def test_policy_bounded_everywhere_and_exact_at_eq(bounds):
     lo, hi, ueq = bounds
     env = double_integrator(u_low=lo, u_high=hi, u_eq=ueq)
-    agent = NI4C(env, seed=0)
+    agent = NI4C(env, seed=0, preset="near-eq")  # the paper's MLP policy
     # scale the last layer up so that the tanh saturates on both sides
     with torch.no_grad():
         agent.model.pi.m.out.weight.mul_(200.0)
@@ -112,6 +112,13 @@ def test_policy_bounded_everywhere_and_exact_at_eq(bounds):
     assert np.all(u >= lo) and np.all(u <= hi)
     assert u.min() < lo + 0.05 * (hi - lo) and u.max() > hi - 0.05 * (hi - lo)  # both ends used
     assert agent.policy(np.zeros(2))[0] == ueq
+    seeded = NI4C(env, seed=0, preset="seeded")  # the LQR-seeded policy: a large linear part
+    with torch.no_grad():
+        seeded.model.pi.gain.fill_(50.0)
+    u = seeded.policy(x)
+    assert np.all(u >= lo) and np.all(u <= hi)
+    assert u.min() < lo + 0.05 * (hi - lo) and u.max() > hi - 0.05 * (hi - lo)
+    assert seeded.policy(np.zeros(2))[0] == ueq
     with torch.no_grad():
         ut = agent.model.pi(torch.zeros(3, 2))
     assert torch.all(ut == torch.tensor(np.float32(ueq)))

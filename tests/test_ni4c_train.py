@@ -30,7 +30,8 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
     assert J.shape == (2, 2)
     assert np.linalg.eigvals(J).real.max() < 0
     # an untrained policy of the same architecture need not stabilise: the test is informative
-    assert di_agent.samples_used == 2 * (1000 + 300)
+    # the data's two queries per sample plus the black-box linear design's 2 (nx + nu)
+    assert di_agent.samples_used == 2 * (1000 + 300) + di_agent.design.queries == 2606
     curves = di_agent.learning_curves
     assert set(curves) == {
         "stage1/train_loss",
@@ -145,7 +146,8 @@ def test_dataset_save_load_and_transitions_source(tmp_path):
         Dataset.load(tmp_path / "bad.npz")
     agent = NI4C(env, seed=0, data="transitions", obs_noise=1e-4)
     agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
-    assert agent.samples_used == 4 * 400
+    assert agent.samples_used == 4 * 400 + agent.design.queries  # env steps, not queries
+    assert agent.design.queries == 2 * 2 * (2 + 1)  # two held-input steps per FD point
     assert agent.policy(np.zeros((1, 2))).shape == (1, 1)
 
 
@@ -213,7 +215,7 @@ def test_cli_resume_equals_an_uninterrupted_run_and_keeps_counts_and_curves(tmp_
     b = torch.load(cut / "model" / "model.pt", weights_only=True)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     ma, mb = (json.loads((d / "model" / "config.json").read_text()) for d in (full, cut))
-    assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50)
+    assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50) + 2 * (4 + 2)
     assert mb["learning_curves"] == ma["learning_curves"]
     assert f"samples used {ma['samples_used']}" in text
 
@@ -258,7 +260,7 @@ def test_fit_iterative_with_pluggable_roa():
     assert agent.samples_used > hist[0]["samples_used"]
     assert hist[0]["roa_steps"] > 0  # the ROA simulations count as samples spent learning
     assert len(agent.val_dataset) == 200  # validation grows with the data (100 per round)
-    assert agent.train_config.epochs == 300  # Algorithm 2's epochs were this fit's, not kept
+    assert agent.train_config.epochs == NI4C(env).train_config.epochs != 3  # that fit's only
 
 
 def test_algorithm2_data_follow_the_roa_outside_the_training_box():
@@ -328,7 +330,7 @@ def test_plant_without_alpha_gets_one_from_the_black_box_design_and_keeps_it(tmp
     )
     assert system.alpha is None
     env = ControlEnv(system)
-    agent = NI4C(env, seed=0).fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    agent = NI4C(env, seed=0, preset="near-eq").fit(n_train=200, n_val=50, epochs=1, quiet=True)
     alpha = agent.model_config.alpha
     assert alpha is not None and alpha > 0 and agent.model.fs.alpha == alpha
     # the linearisation's queries are counted: 2 (nx + nu) beyond the data's 2 per sample
@@ -336,7 +338,8 @@ def test_plant_without_alpha_gets_one_from_the_black_box_design_and_keeps_it(tmp
     agent.save(tmp_path / "m")
     assert NI4C.load(tmp_path / "m", env).model.fs.alpha == alpha
     # a given alpha is used as is, no queries spent on a design
-    fixed = NI4C(env, seed=0, alpha=0.3).fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    fixed = NI4C(env, seed=0, alpha=0.3, preset="near-eq").fit(n_train=200, n_val=50, epochs=1,
+                                                                quiet=True)
     assert fixed.model.fs.alpha == 0.3 and fixed.samples_used == 2 * (200 + 50)
 
 
@@ -382,4 +385,4 @@ def test_refit_of_a_loaded_agent_leaves_the_original_run_alone(tmp_path):
     assert after == before  # run-time folders are fit() arguments, never restored
     # curves continue after the loaded ones instead of restarting at step 0
     assert len(loaded.learning_curves["stage1/val_loss"]) == 3
-    assert loaded.train_config.epochs == 300  # the refit's epochs were that fit's only
+    assert loaded.train_config.epochs == NI4C(env).train_config.epochs != 1  # that fit's only
