@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import pickle
 import platform
 import subprocess
 import sys
@@ -66,6 +65,7 @@ from benchmarks.cells import (
     key_versions,
     make_env,
     paper_slice,
+    pickled,
     response_start,
     run_cell,
     simulate,
@@ -114,19 +114,6 @@ def versions() -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------ the bench
-def _pickled(obj: Any) -> bytes | None:
-    """``obj`` pickled for in-memory transfer to this run's workers (by reference for classes and
-    functions), or None when it cannot be (a lambda, a local class): then its cells run in the
-    driver's process. Never written to a file: cells are JSON / npz, and no pickle is loaded
-    from disk."""
-    try:
-        data = pickle.dumps(obj)
-        pickle.loads(data)
-        return data
-    except Exception:  # noqa: BLE001 - lambdas, local classes, closures
-        return None
-
-
 def _resolved_config(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "argv": list(getattr(args, "argv", []) or []),
@@ -163,7 +150,7 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
         if registry.is_builtin(m):
             factories[m] = (None, False)  # a worker imports it by name
         else:
-            data = _pickled(registry.get_method(m))
+            data = pickled(registry.get_method(m))
             factories[m] = (data, data is None)
     tasks = []
     for spec in args.envs:
@@ -172,7 +159,7 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
         entry: str | bytes | None = gspec.entry_point
         env_in_proc = False
         if entry is not None and not isinstance(entry, str):
-            entry = _pickled(entry)
+            entry = pickled(entry)
             env_in_proc = entry is None
         sl = paper_slice(spec["id"], system)
         ev = EvalSettings(

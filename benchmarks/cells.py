@@ -477,3 +477,16 @@ def _evaluate(env: Any, system: Any, policy: Callable, ev: EvalSettings,
     xs, us = simulate(system, policy, np.asarray(ev.response_x0), steps)
     arrays.update(resp_t=np.arange(steps + 1) * system.dt, resp_x=xs, resp_u=us)
     return arrays
+
+
+def pickled(obj: Any) -> bytes | None:
+    """``obj`` pickled for in-memory transfer to this run's workers (by reference for classes and
+    functions), or None when it cannot be (a lambda, a local class): then its cells run in the
+    driver's process. Never written to a file: cells are JSON / npz, and no pickle is loaded
+    from disk."""
+    try:
+        data = pickle.dumps(obj)
+        pickle.loads(data)
+        return data
+    except Exception:  # noqa: BLE001 - lambdas, local classes, closures
+        return None

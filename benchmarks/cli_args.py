@@ -8,17 +8,16 @@ error (exit status 2).
 from __future__ import annotations
 
 import argparse
-import ast
 import math
 import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from benchmarks import budgets as _budgets
 from benchmarks import scale
 from benchmarks.cells import env_tag, make_env
+from ni4c_learn.cli import parse_kwargs
 
 __all__ = ["build_parser", "parse_args", "default_jobs", "DEFAULT_EVAL_SEED"]
 
@@ -26,52 +25,6 @@ DEFAULT_EVAL_SEED = 12345
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def _parse_value(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _parse_kwargs(tokens: Sequence[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for tok in tokens:
-        for piece in _split_top_level(tok):
-            if "=" not in piece:
-                raise ValueError(f"--env-kwargs expects KEY=VALUE, got {piece!r}")
-            key, value = piece.split("=", 1)
-            key = key.strip()
-            if not key.isidentifier():
-                raise ValueError(f"--env-kwargs key must be an identifier, got {key!r}")
-            out[key] = _parse_value(value.strip())
-    return out
-
-
-def _split_top_level(text: str) -> list[str]:
-    """Split ``a=1,b=(1, 2)`` on commas outside brackets/quotes."""
-    parts, depth, cur, quote = [], 0, [], None
-    for ch in text:
-        if quote:
-            cur.append(ch)
-            if ch == quote:
-                quote = None
-            continue
-        if ch in "'\"":
-            quote = ch
-        elif ch in "([{":
-            depth += 1
-        elif ch in ")]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            parts.append("".join(cur))
-            cur = []
-            continue
-        cur.append(ch)
-    if cur:
-        parts.append("".join(cur))
-    return [p for p in (s.strip() for s in parts) if p]
-
-
 # ------------------------------------------------------------------------------------ arguments
 class _EnvAction(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):  # noqa: D102
@@ -86,7 +39,7 @@ class _EnvKwargsAction(argparse.Action):
         if not envs:
             parser.error("--env-kwargs must follow the --env it applies to")
         try:
-            envs[-1]["kwargs"].update(_parse_kwargs(values))
+            envs[-1]["kwargs"].update(parse_kwargs(values, "--env-kwargs"))
         except ValueError as exc:
             parser.error(str(exc))
 

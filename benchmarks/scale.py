@@ -18,7 +18,6 @@ key) carry the swept values, which ``table.csv`` also shows, one column per fiel
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import hashlib
 import importlib.util
@@ -28,7 +27,8 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from benchmarks.cells import Task
+from benchmarks.cells import Task, pickled
+from ni4c_learn.cli import parse_value, split_top_level
 
 __all__ = ["add_arguments", "resolve_arguments", "parse_sweep", "expand_tasks", "sweep_label",
            "make_backend", "BACKENDS"]
@@ -99,8 +99,8 @@ def parse_sweep(tokens: Sequence[str], methods: Sequence[str]) -> dict[str, list
         if name in sweep:
             raise ValueError(f"--sweep {name} given twice")
         values: list[Any] = []
-        for piece in _split_top_level(text):
-            v = _parse_value(piece)
+        for piece in split_top_level(text):
+            v = parse_value(piece)
             if all(repr(v) != repr(w) for w in values):
                 values.append(v)
         if not values:
@@ -114,47 +114,9 @@ def parse_sweep(tokens: Sequence[str], methods: Sequence[str]) -> dict[str, list
                              f"({known})")
     for m in methods:
         if (any(name in _option_names(m) for name in sweep) and not registry.is_builtin(m)
-                and _pickled(registry.get_method(m)) is None):
+                and pickled(registry.get_method(m)) is None):
             raise ValueError(f"--sweep on method {m!r} needs a picklable (module-level) method")
     return sweep
-
-
-def _parse_value(text: str) -> Any:
-    """A Python literal, or the text itself."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _split_top_level(text: str) -> list[str]:
-    """``0.1,(1, 2),'a,b'`` -> ``["0.1", "(1, 2)", "'a,b'"]``: commas outside brackets/quotes."""
-    parts, depth, cur, quote = [], 0, [], None
-    for ch in text:
-        if quote:
-            quote = None if ch == quote else quote
-        elif ch in "'\"":
-            quote = ch
-        elif ch in "([{":
-            depth += 1
-        elif ch in ")]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            parts.append("".join(cur))
-            cur = []
-            continue
-        cur.append(ch)
-    parts.append("".join(cur))
-    return [p for p in (s.strip() for s in parts) if p]
-
-
-def _pickled(obj: Any) -> bytes | None:
-    try:
-        data = pickle.dumps(obj)
-        pickle.loads(data)
-        return data
-    except Exception:  # noqa: BLE001 - lambdas, local classes, closures
-        return None
 
 
 def _value_text(v: Any) -> str:

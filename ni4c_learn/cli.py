@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "parse_kwargs", "split_top_level"]
+__all__ = ["main", "parse_kwargs", "parse_value", "split_top_level"]
 
 
 def split_top_level(text: str) -> list[str]:
@@ -51,6 +51,14 @@ def split_top_level(text: str) -> list[str]:
     return [p for p in (s.strip() for s in parts) if p]
 
 
+def parse_value(text: str) -> Any:
+    """A Python literal (nested ones included), or the text itself when it is none."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
 def parse_kwargs(items: list[str] | None, what: str = "KEY=VALUE") -> dict[str, Any]:
     """``["n=3", "x0=(1, 2),name=a"]`` -> ``{"n": 3, "x0": (1, 2), "name": "a"}``.
 
@@ -64,10 +72,7 @@ def parse_kwargs(items: list[str] | None, what: str = "KEY=VALUE") -> dict[str, 
             key, val = (s.strip() for s in part.split("=", 1))
             if not key.isidentifier():
                 raise ValueError(f"{what} key must be an identifier, got {key!r}")
-            try:
-                out[key] = ast.literal_eval(val)
-            except (ValueError, SyntaxError):
-                out[key] = val
+            out[key] = parse_value(val)
     return out
 
 
