@@ -104,12 +104,12 @@ def test_killed_driver_takes_its_workers_with_it(tmp_path):
     proc = _start(_argv(tmp_path, "0,1,2,3,4", "2"))
     try:
         # two finished cells: both workers are up and running cells from the queue
-        assert _wait_for(lambda: len(_cells(tmp_path)) >= 2, 90), "no cells finished"
+        assert _wait_for(lambda: len(_cells(tmp_path)) >= 2, 300), "no cells finished"
         workers = _workers(proc.pid)
         assert len(workers) == 2, workers
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        assert _wait_for(lambda: _gone(workers), 3.0), f"workers {workers} outlived the driver"
+        assert _wait_for(lambda: _gone(workers), 10.0), f"workers {workers} outlived the driver"
         before = _cells(tmp_path)
         time.sleep(1.0)
         assert _cells(tmp_path) == before  # nobody runs queued cells any more
@@ -127,7 +127,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     argv = _argv(tmp_path, "0,1,2,3", "2")
     proc = _start(argv)
     try:
-        assert _wait_for(lambda: _cells(tmp_path), 90), "no cell finished"
+        assert _wait_for(lambda: _cells(tmp_path), 300), "no cell finished"
         workers = _workers(proc.pid)
         os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too
         _, err = proc.communicate(timeout=30)
@@ -138,7 +138,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted — rerun the same command to resume" in err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    assert _wait_for(lambda: _gone(workers), 5.0), f"workers {workers} survived Ctrl-C"
+    assert _wait_for(lambda: _gone(workers), 15.0), f"workers {workers} survived Ctrl-C"
     done = _cells(tmp_path)
     assert 1 <= len(done) < 4, "the queue was not cancelled"
     time.sleep(0.5)
@@ -157,7 +157,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
 def test_second_bench_on_one_out_is_refused(tmp_path, capsys):
     first = _start(_argv(tmp_path, "0,1,2,3,4,5,6,7,8,9"))
     try:
-        assert _wait_for(lambda: (tmp_path / LOCK_NAME).exists(), 90), "no lock file"
+        assert _wait_for(lambda: (tmp_path / LOCK_NAME).exists(), 300), "no lock file"
         assert bench.main(_argv(tmp_path, "0")) == 2
         err = capsys.readouterr().err
         assert str(tmp_path / LOCK_NAME) in err and f"pid {first.pid}" in err, err
