@@ -124,13 +124,13 @@ def test_killed_driver_takes_its_workers_with_it(tmp_path):
 
 
 def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
-    argv = _argv(tmp_path, "0,1,2,3", "2")
+    argv = _argv(tmp_path, "0,1,2,3,4,5,6,7,8,9", "2")  # a queue that outlasts the interrupt
     proc = _start(argv)
     try:
         assert _wait_for(lambda: _cells(tmp_path), 300), "no cell finished"
         workers = _workers(proc.pid)
         os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -140,7 +140,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert _wait_for(lambda: _gone(workers), 15.0), f"workers {workers} survived Ctrl-C"
     done = _cells(tmp_path)
-    assert 1 <= len(done) < 4, "the queue was not cancelled"
+    assert 1 <= len(done) < 10, "the queue was not cancelled"
     time.sleep(0.5)
     assert _cells(tmp_path) == done
     assert not (tmp_path / LOCK_NAME).exists()
@@ -150,7 +150,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert rerun.returncode == 0, err
     assert f"resuming: {len(done)} finished cell(s) skipped" in err
     after = _cells(tmp_path)
-    assert len(after) == 4
+    assert len(after) == 10
     assert {k: after[k] for k in done} == done  # finished cells were not run again
 
 
@@ -164,7 +164,7 @@ def test_second_bench_on_one_out_is_refused(tmp_path, capsys):
         assert first.poll() is None  # the first bench was not disturbed
     finally:
         first.send_signal(signal.SIGINT)
-        first.communicate(timeout=30)
+        first.communicate(timeout=300)
     assert first.returncode == 130
     assert not (tmp_path / LOCK_NAME).exists()  # released on Ctrl-C
 

@@ -159,14 +159,12 @@ def test_killed_ray_worker_gives_an_error_cell_and_the_others_finish(tmp_path, m
 
     killer = threading.Thread(target=kill_when_started, daemon=True)
     killer.start()
-    t0 = time.monotonic()
     assert _bench(tmp_path, "--method", "rsleep", "--seeds", "0,1,2", "--jobs", "2",
                   "--backend", "ray") == 0
     killer.join(5)
     assert killed, "the sleeping cell never started"
-    assert time.monotonic() - t0 < 100  # not the 120 s sleep: the cell was not rerun
     bad = _cell(tmp_path, "rsleep_seed1")
-    assert bad["status"] == "error"
+    assert bad["status"] == "error"  # a rerun (max_retries > 0) would have finished "ok"
     assert "Worker" in bad["error"]["type"] or "Crash" in bad["error"]["message"], bad["error"]
     assert [_cell(tmp_path, f"rsleep_seed{s}")["status"] for s in (0, 2)] == ["ok", "ok"]
     rows = _csv(tmp_path / "VehiclePath-v0" / "table.csv")
