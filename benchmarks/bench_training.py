@@ -39,6 +39,8 @@ RESULTS = Path(__file__).resolve().parent / "results" / "training.json"
 REPO = Path(__file__).resolve().parents[1]
 LEGACY_REV = "0300ddc"  # the last commit with the hand-written training steps
 PATHS = ("hand-written", "autograd", "autograd-stacked")
+# the configuration the legacy trainer ran by default: the near-x_eq preset, paper batches
+SAME_AS_LEGACY = {"preset": "near-eq", "batch_size": 32}
 
 
 def _data(n_train: int, n_val: int, seed: int):
@@ -76,7 +78,7 @@ def run_autograd(args) -> dict:
     from ni4c_learn import NI4C
 
     env, data, val = _data(args.n_train, args.n_val, 0)
-    agent = NI4C(env, seed=0)
+    agent = NI4C(env, seed=0, **SAME_AS_LEGACY)
     out = _timed(lambda: agent.fit(dataset=data, val_dataset=val, epochs=args.epochs,
                                    quiet=True) and None)
     c = agent.learning_curves
@@ -117,7 +119,7 @@ def run_stacked(args) -> dict:
     models, datas = [], []
     for s in range(k):
         env, data, val = _data(args.n_train, args.n_val, 2 * s)
-        agent = NI4C(env, seed=s)
+        agent = NI4C(env, seed=s, **SAME_AS_LEGACY)
         mc, tc = agent.model_config, agent.train_config
         torch.manual_seed(s + 1)
         models.append(NI4CModel(agent.system, mc, compute_scales(agent.system, data, mc, tc)))
