@@ -14,8 +14,8 @@ without it the old rule applies (on only for configurations named ``*_select`` /
 
 Backends. ``--backend local`` (the default, no Ray needed) trains the configurations one after
 the other in this process. ``--backend ray`` runs the search on Ray Tune: the declared space
-(`search_space`: a ``tune.grid_search`` over the chosen configurations) is searched with the
-held-out ROA fraction as the metric (``mode="max"``), ``--jobs`` trials at a time
+(a ``tune.grid_search`` over the chosen configurations, `benchmarks.tune_search`) is searched
+with the held-out ROA fraction as the metric (``mode="max"``), ``--jobs`` trials at a time
 (``max_concurrent_trials``, one CPU each), on a private local Ray instance or, with
 ``--address auto`` / ``ray://HOST:10001``, on a running cluster. Each finished trial's record
 comes back to this process, which alone appends it to the JSON file (the same record format,
@@ -29,11 +29,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 from typing import Any
 
-from ni4c_learn.io import atomic_write_json, to_jsonable
+from ni4c_learn.io import atomic_write_json
 
 CONFIGS: dict[str, dict[str, Any]] = {
     "base": {},
@@ -132,89 +131,10 @@ def _append(out: Path, rec: dict[str, Any]) -> None:
           f"rew {rec['final_ep_rew_mean']} ({rec['wall_seconds']:.0f} s)", flush=True)
 
 
-def search_space(names: list[str]) -> dict[str, Any]:
-    """The declared Tune search space: a grid over the named configurations of `CONFIGS`."""
-    from ray import tune
-
-    return {"config": tune.grid_search(list(names))}
-
-
-def tune_trial(params: dict[str, Any], *, env_id: str, timesteps: int, seed: int, n_eval: int,
-               save_dir: str | None, select_every: int | None,
-               paths: list[str] | None = None) -> None:
-    """One Tune trial: `run` the configuration ``params["config"]`` and report its held-out ROA
-    (``roa``, the metric) with the whole record (``record``, JSON text) to the driver."""
-    from ray import tune
-
-    from benchmarks.ray_backend import _worker_setup
-
-    _worker_setup(paths or [])
-    t0 = time.perf_counter()
-    rec = run(env_id, params["config"], timesteps, seed, n_eval, save_dir, select_every)
-    rec["wall_seconds"] = time.perf_counter() - t0
-    tune.report({"roa": float(rec["roa"]["fraction"]),
-                 "record": json.dumps(to_jsonable(rec))})
-
-
-def _recorder(out: Path) -> Any:
-    """A Tune callback, in the driver: appends every reported record to ``out``."""
-    from ray import tune
-
-    class Recorder(tune.Callback):
-        def on_trial_result(self, iteration, trials, trial, result, **info):  # noqa: D102
-            if "record" in result:
-                _append(out, json.loads(result["record"]))
-
-    return Recorder()
-
-
-def run_tune(args: argparse.Namespace, names: list[str], out: Path) -> int:
-    """The search on Ray Tune; returns the number of failed trials."""
-    import shutil
-    import sys
-    import tempfile
-
-    from benchmarks.ray_backend import import_ray
-
-    ray = import_ray()
-    from ray import tune
-
-    from benchmarks import ppo_search as mod  # by reference even when run as __main__
-
-    started = not ray.is_initialized()
-    if started:
-        kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": "warning"}
-        if args.address:
-            kwargs["address"] = args.address
-        else:
-            kwargs.update(num_cpus=args.jobs, include_dashboard=False)
-        ray.init(**kwargs)
-    storage = tempfile.mkdtemp(prefix="ni4c-ppo-search-tune-")
-    try:
-        trainable = tune.with_resources(tune.with_parameters(
-            mod.tune_trial, env_id=args.env, timesteps=args.timesteps, seed=args.seed,
-            n_eval=args.n_eval, save_dir=args.save_dir, select_every=args.select_every,
-            paths=[p for p in sys.path if p]), {"cpu": 1})
-        tuner = tune.Tuner(
-            trainable, param_space=mod.search_space(names),
-            tune_config=tune.TuneConfig(metric="roa", mode="max",
-                                        max_concurrent_trials=args.jobs),
-            run_config=tune.RunConfig(name="ppo_search", storage_path=storage, verbose=0,
-                                      callbacks=[_recorder(out)],
-                                      failure_config=tune.FailureConfig(max_failures=0)),
-        )
-        results = tuner.fit()
-        failed = [r for r in results if r.error is not None]
-        for r in failed:
-            print(f"{args.env} {(r.config or {}).get('config')}: FAILED {r.error}", flush=True)
-        if len(failed) < len(results):
-            best = results.get_best_result()
-            print(f"best: {best.config['config']} (ROA {best.metrics['roa']:.3f})", flush=True)
-        return len(failed)
-    finally:
-        shutil.rmtree(storage, ignore_errors=True)
-        if started:
-            ray.shutdown()
+def trial(name: str, *, env_id: str, timesteps: int, seed: int, n_eval: int,
+          save_dir: str | None, select_every: int | None) -> dict[str, Any]:
+    """One configuration of the search (`benchmarks.tune_search` calls it, here or on Ray)."""
+    return run(env_id, name, timesteps, seed, n_eval, save_dir, select_every)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -257,14 +177,16 @@ def main(argv: list[str] | None = None) -> int:
             args.jobs = default_jobs()
         if args.jobs < 1:
             ap.error("--jobs must be >= 1")
-        return 1 if run_tune(args, names, out) else 0
-    for name in names:
-        t0 = time.perf_counter()
-        rec = run(args.env, name, args.timesteps, args.seed, args.n_eval, args.save_dir,
-                  args.select_every)
-        rec["wall_seconds"] = time.perf_counter() - t0
-        _append(out, rec)
-    return 0
+    from benchmarks import ppo_search as mod  # by reference even when run as __main__
+    from benchmarks.tune_search import run_local, run_tune
+
+    static = dict(env_id=args.env, timesteps=args.timesteps, seed=args.seed, n_eval=args.n_eval,
+                  save_dir=args.save_dir, select_every=args.select_every)
+    if args.backend == "ray":
+        failed = run_tune(mod.trial, names, static, lambda rec: _append(out, rec),
+                          name="ppo_search", jobs=args.jobs, address=args.address)
+        return 1 if failed else 0
+    return run_local(mod.trial, names, static, lambda rec: _append(out, rec))
 
 
 if __name__ == "__main__":

@@ -236,3 +236,23 @@ def test_sweep_makes_distinct_cells_with_the_values_in_the_table(tmp_path):
         (labels[0], "0.001", "True"), (labels[1], "0.1", "True")]
     md = (tmp_path / "VehiclePath-v0" / "table.md").read_text()
     assert all(lab in md for lab in labels)
+
+
+def test_ni4c_preset_search_on_tune_equals_the_local_search(tmp_path):
+    """The preset search (and, through the same runner, the PPO search) on Ray Tune: one record
+    per preset, appended by the driver, with the same held-out ROA as the sequential search."""
+    from benchmarks import ni4c_search
+
+    argv = ["--env", "VehiclePath-v0", "--presets", "paper,seeded", "--n-train", "200",
+            "--n-val", "50", "--epochs", "1", "--n-eval", "50"]
+    assert ni4c_search.main([*argv, "--out", str(tmp_path / "local.json")]) == 0
+    assert ni4c_search.main([*argv, "--out", str(tmp_path / "tune.json"), "--backend", "ray",
+                             "--jobs", "2"]) == 0
+    local, tune = (json.loads((tmp_path / f"{k}.json").read_text()) for k in ("local", "tune"))
+    assert sorted(r["preset"] for r in tune) == ["paper", "seeded"]
+    by_preset = {r["preset"]: r for r in local}
+    for rec in tune:
+        assert rec["roa"]["fraction"] == by_preset[rec["preset"]]["roa"]["fraction"]
+        assert rec["plant_samples"] == by_preset[rec["preset"]]["plant_samples"]
+    with pytest.raises(SystemExit):  # an unknown preset is a usage error
+        ni4c_search.main([*argv[:2], "--presets", "nonsense"])
