@@ -37,7 +37,14 @@ def _start(argv: list[str]) -> subprocess.Popen:
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return subprocess.Popen([sys.executable, "-m", "benchmarks.bench", *argv], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
+
+
+def _default_sigint() -> None:
+    """The bench as a terminal starts it: SIGINT not ignored. (A test runner launched as a
+    background job of a non-interactive shell inherits SIGINT ignored, and Python keeps an
+    inherited ignore, so the bench would never see the test's Ctrl-C.)"""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _stat(pid: int) -> tuple[int, str] | None:

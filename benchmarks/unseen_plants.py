@@ -1,0 +1,92 @@
+"""NI4C's defaults on plants it was never developed on, brought in through `ControlEnv`.
+
+Two made-up plants, each a `ControlSystem` with no α (NI4C must choose one): the README's
+pendulum (|u| ≤ 5 against 9.81·sin θ) and a damped Duffing oscillator with a cubic softening
+spring (|u| ≤ 2; unstable at the origin without control). For each: `NI4C(env, seed)` with its
+default preset at the paper's data budget (10K + 5K samples), and the `LQR` baseline, over
+``--seeds`` (default 0, 1, 2), judged by `estimate_roa` on the same 10,000 starts (seed 12345).
+Plant samples are counted as in the bench. Writes ``benchmarks/results/unseen_plants.json``.
+
+    python -m benchmarks.unseen_plants [--seeds 0,1,2] [--n-eval 10000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results" / "unseen_plants.json"
+
+
+def readme_pendulum():
+    from ni4c_envs import ControlEnv, ControlSystem
+
+    def f(x, u):
+        return np.stack([x[:, 1], 9.81 * np.sin(x[:, 0]) - 0.1 * x[:, 1] + u[:, 0]], axis=1)
+
+    return ControlEnv(ControlSystem(
+        name="readme-pendulum", state_dim=2, action_dim=1, dt=0.01, f=f, u_low=[-5.0],
+        u_high=[5.0], state_bounds=[[-np.pi, -8.0], [np.pi, 8.0]], angle_indices=(0,),
+        train_region=[[-1.0, -2.0], [1.0, 2.0]], roa_region=[[-2.0, -4.0], [2.0, 4.0]],
+        Q=np.diag([1.0, 0.1])))
+
+
+def duffing():
+    from ni4c_envs import ControlEnv, ControlSystem
+
+    def f(x, u):  # x'' = x - 0.3 x' - 0.5 x^3 + (1 + 0.2 x^2) u: an unstable saddle at 0
+        p, v = x[:, 0], x[:, 1]
+        return np.stack([v, p - 0.3 * v - 0.5 * p**3 + (1.0 + 0.2 * p**2) * u[:, 0]], axis=1)
+
+    return ControlEnv(ControlSystem(
+        name="duffing-saddle", state_dim=2, action_dim=1, dt=0.01, f=f, u_low=[-2.0],
+        u_high=[2.0], state_bounds=[[-4.0, -4.0], [4.0, 4.0]],
+        train_region=[[-1.0, -1.0], [1.0, 1.0]], roa_region=[[-3.0, -3.0], [3.0, 3.0]],
+        Q=np.diag([1.0, 0.5])))
+
+
+PLANTS = {"readme-pendulum": readme_pendulum, "duffing-saddle": duffing}
+
+
+def main(argv=None) -> int:
+    import torch
+
+    from baselines.lqr import LQR
+    from ni4c_learn import NI4C
+    from ni4c_learn.io import atomic_write_json
+    from ni4c_learn.roa import estimate_roa
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--n-eval", type=int, default=10_000)
+    p.add_argument("--out", default=str(RESULTS))
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for name, make in PLANTS.items():
+        for seed in (int(s) for s in args.seeds.split(",")):
+            for method in ("ni4c", "lqr"):
+                env = make()
+                t0 = time.perf_counter()
+                m = (NI4C(env, seed=seed).fit(n_train=10_000, n_val=5_000, quiet=True)
+                     if method == "ni4c" else LQR(env, seed=seed).fit(quiet=True))
+                fit = time.perf_counter() - t0
+                res = estimate_roa(env, m.policy, n=args.n_eval, seed=12345)
+                row = {"plant": name, "method": method, "seed": seed,
+                       "roa": res.fraction, "ci95": list(res.ci95),
+                       "inside_train": res.fraction_inside_train,
+                       "plant_samples": int(m.plant_samples), "fit_seconds": fit}
+                if method == "ni4c":
+                    row["alpha_chosen"] = m.model_config.alpha
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    atomic_write_json(Path(args.out), {"seeds": args.seeds, "n_eval": args.n_eval, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
