@@ -212,6 +212,8 @@ def local_ball(lv: Level, n_shell: int, n_exo: int, notes: list) -> dict:
     rad = 0.5 * math.sqrt(e_box)  # leave an annulus for the decrease check
     M, ok, lo = 0.0, False, 0.0
     for _ in range(40):  # shrink the ball until the M measured inside it admits it
+        if not rad > 1e-100:  # shrunk to nothing (or e_box was 0): no ball is admitted
+            break
         ratios = []
         for q in (1.0, 0.5, 0.25, 0.125):
             z = lv.rng.standard_normal((n_shell, ne))
