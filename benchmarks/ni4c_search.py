@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     out = Path(args.out).resolve()
     from benchmarks import ni4c_search as mod  # by reference even when run as __main__
-    from benchmarks.tune_search import run_local, run_tune
+    from benchmarks.tune_search import search
 
     static = dict(env_id=args.env, env_kwargs=env_kwargs, seed=args.seed, n_train=args.n_train,
                   n_val=args.n_val, epochs=args.epochs, n_eval=args.n_eval)
@@ -98,10 +98,8 @@ def main(argv: list[str] | None = None) -> int:
 
         if importlib.util.find_spec("ray") is None:
             ap.error(RAY_MISSING)
-        failed = run_tune(mod.trial, names, static, lambda rec: _append(out, rec),
-                          name="ni4c_search", jobs=args.jobs, address=args.address)
-        return 1 if failed else 0
-    return run_local(mod.trial, names, static, lambda rec: _append(out, rec))
+    return search(mod.trial, names, static, lambda rec: _append(out, rec), backend=args.backend,
+                  name="ni4c_search", jobs=args.jobs, address=args.address)
 
 
 if __name__ == "__main__":

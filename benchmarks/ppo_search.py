@@ -178,15 +178,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.jobs < 1:
             ap.error("--jobs must be >= 1")
     from benchmarks import ppo_search as mod  # by reference even when run as __main__
-    from benchmarks.tune_search import run_local, run_tune
+    from benchmarks.tune_search import search
 
     static = dict(env_id=args.env, timesteps=args.timesteps, seed=args.seed, n_eval=args.n_eval,
                   save_dir=args.save_dir, select_every=args.select_every)
-    if args.backend == "ray":
-        failed = run_tune(mod.trial, names, static, lambda rec: _append(out, rec),
-                          name="ppo_search", jobs=args.jobs, address=args.address)
-        return 1 if failed else 0
-    return run_local(mod.trial, names, static, lambda rec: _append(out, rec))
+    return search(mod.trial, names, static, lambda rec: _append(out, rec), backend=args.backend,
+                  name="ppo_search", jobs=args.jobs, address=args.address)
 
 
 if __name__ == "__main__":

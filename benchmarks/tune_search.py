@@ -21,7 +21,7 @@ from typing import Any
 
 from ni4c_learn.io import to_jsonable
 
-__all__ = ["run_local", "run_tune", "tune_trial"]
+__all__ = ["search", "run_local", "run_tune", "tune_trial"]
 
 Record = dict[str, Any]
 
@@ -103,3 +103,14 @@ def run_tune(trial: Callable[..., Record], names: Sequence[str], static: dict[st
         shutil.rmtree(storage, ignore_errors=True)
         if started:
             ray.shutdown()
+
+
+def search(trial: Callable[..., Record], names: Sequence[str], static: dict[str, Any],
+           on_record: Callable[[Record], None], *, backend: str, name: str, jobs: int = 1,
+           address: str | None = None) -> int:
+    """`run_tune` (``backend="ray"``) or `run_local`; returns the exit status (1 if a trial
+    failed)."""
+    if backend == "ray":
+        failed = run_tune(trial, names, static, on_record, name=name, jobs=jobs, address=address)
+        return 1 if failed else 0
+    return run_local(trial, names, static, on_record)
