@@ -21,20 +21,28 @@ import pickle
 import re
 import tempfile
 import time
-import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.cell_eval import (
+    closed_loop_field,
+    error_record,
+    evaluate,
+    paper_slice,
+    response_start,
+    select_slice,
+    simulate,
+)
 from ni4c_learn.io import to_jsonable
 
 __all__ = [
     "Task", "EvalSettings", "CellOutput", "run_cell", "error_output", "simulate",
-    "closed_loop_field", "env_tag", "paper_slice", "response_start", "make_env", "key_versions",
-    "SCHEMA",
+    "closed_loop_field", "env_tag", "paper_slice", "select_slice", "response_start", "make_env",
+    "key_versions", "SCHEMA",
 ]
 
 SCHEMA = 2
@@ -68,8 +76,13 @@ class EvalSettings:
     """How every cell of a run is judged (the same for all its cells).
 
     ``n`` ROA starts uniform in the ROA box drawn with ``seed``; ``horizon`` seconds per start;
-    ``slice`` the 2-D map's coordinates (None for nx < 2) on a ``grid`` x ``grid`` grid; the
-    closed-loop response from ``response_x0`` for ``response_seconds``.
+    ``slice`` the 2-D map's coordinates (None for nx < 2) on a ``grid`` x ``grid`` grid (the
+    paper's per plant: `paper_slice`; another: `select_slice`, e.g. ``"contrast"`` or
+    ``"theta1,theta2"``); the closed-loop response from ``response_x0`` for
+    ``response_seconds``. ``v_loose``: the looser convergence threshold of the ``roa_loose``
+    column (the same trajectories re-judged); ``certify``: the certificate's budget
+    (`benchmarks.cell_eval.certify_budget`: ``"auto"`` follows the cell's budget level,
+    ``"none"`` skips it, or a level name).
     """
 
     n: int
@@ -79,6 +92,8 @@ class EvalSettings:
     slice: tuple[int, int] | None
     response_seconds: float
     response_x0: tuple[float, ...]
+    v_loose: float = 5e-2
+    certify: str = "auto"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -214,117 +229,6 @@ def _ensure_registered(task: Task) -> None:
     gym.register(id=task.env_id, entry_point=entry, max_episode_steps=task.max_episode_steps)
 
 
-def paper_slice(env_id: str, system: Any) -> tuple[int, int] | None:
-    """The paper's 2-D slice ``(i, j)`` for ROA maps and phase portraits, or ``None`` if nx < 2.
-
-    n-link pendulum (and its tracking variant): the last link's (θ, ω); cart-pole: the pole's
-    (θ, ω); vehicle: (d_e, θ_e). Other plants: the first angle and the velocity named after it
-    when the state names say so, else coordinates (0, 1).
-    """
-    nx = int(system.state_dim)
-    if nx < 2:
-        return None
-    names = [str(s).lower() for s in system.state_names]
-    base = env_id.split(":")[-1]
-    if base.startswith("NLinkPendulum"):
-        thetas = [k for k, s in enumerate(names) if "theta" in s or "θ" in s]
-        omegas = [k for k, s in enumerate(names) if "omega" in s or "ω" in s]
-        if thetas and omegas:
-            return (thetas[-1], omegas[-1])
-        n = len(system.angle_indices) or nx // 2
-        return (n - 1, 2 * n - 1) if 2 * n <= nx else (0, 1)
-    for a, b in (("theta", "omega"), ("θ", "ω"), ("d_e", "theta_e"), ("q", "dq")):
-        if a in names and b in names:
-            return (names.index(a), names.index(b))
-    if base.startswith("VehiclePath"):
-        return (0, 1)
-    if system.angle_indices:
-        i = system.angle_indices[0]
-        cand = f"omega{names[i][5:]}" if names[i].startswith("theta") else None
-        if cand and cand in names:
-            return (i, names.index(cand))
-    return (0, 1)
-
-
-def response_start(system: Any, sl: tuple[int, int] | None) -> np.ndarray:
-    """The common start of the closed-loop response figure: x_eq moved 60% of the way to the edge
-    of the training region in the slice's first coordinate (its second at x_eq)."""
-    x0 = np.array(system.x_eq, dtype=np.float64).copy()
-    i = sl[0] if sl is not None else int(system.error_indices[0])
-    x0[i] = system.x_eq[i] + 0.6 * (system.train_region[1, i] - system.x_eq[i])
-    return x0
-
-
-# ----------------------------------------------------------------------------- evaluations
-def _roa_summary(res: Any) -> dict[str, Any]:
-    """The numbers of an `estimate_roa` result that go into the tables (the estimator's own)."""
-    vals, counts = np.unique(np.asarray(res.fail_reason).astype(str), return_counts=True)
-    reasons = {(str(v) or "success"): int(c) for v, c in zip(vals, counts, strict=True)}
-    return {
-        "fraction": float(res.fraction),
-        "ci95": [float(c) for c in res.ci95],
-        "n": int(res.n),
-        "successes": int(res.n_success),
-        "fraction_inside_train": float(res.fraction_inside_train),
-        "ci95_inside_train": [float(c) for c in res.ci95_inside_train],
-        "n_inside_train": int(res.n_inside_train),
-        "fraction_outside_train": float(res.fraction_outside_train),
-        "ci95_outside_train": [float(c) for c in res.ci95_outside_train],
-        "n_outside_train": int(res.n_outside_train),
-        "fail_reasons": reasons,
-        "estimator": res.to_dict(),
-    }
-
-
-def _grid_from_slice(res: Any, sl: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Arrange a slice evaluation on its grid: axes ``xi``, ``xj`` and a ``(len(xj), len(xi))``
-    success map (rows along x_j, as `matplotlib.pyplot.imshow` wants)."""
-    x0 = np.asarray(res.x0, dtype=np.float64)
-    succ = np.asarray(res.success, dtype=bool)
-    shape = getattr(res, "grid_shape", None)
-    if shape is not None and int(np.prod(shape)) == succ.size:
-        gi, gj = int(shape[0]), int(shape[1])  # meshgrid(indexing="ij") order
-        xi = x0[:, sl[0]].reshape(gi, gj)[:, 0]
-        xj = x0[:, sl[1]].reshape(gi, gj)[0, :]
-        return xi, xj, succ.reshape(gi, gj).T.astype(np.float64)
-    xi = np.unique(x0[:, sl[0]])
-    xj = np.unique(x0[:, sl[1]])
-    grid = np.full((xj.size, xi.size), np.nan)
-    grid[np.searchsorted(xj, x0[:, sl[1]]), np.searchsorted(xi, x0[:, sl[0]])] = succ
-    return xi, xj, grid
-
-
-def simulate(system: Any, policy: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
-             steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Closed loop from one start ``x0`` with the project's simulator `ni4c_learn.rollout.rollout`.
-
-    Returns states ``(steps + 1, nx)`` and clipped actions ``(steps, nu)``; after the state
-    leaves X (or becomes non-finite) the rest is NaN.
-    """
-    from ni4c_learn.rollout import rollout, wrap_starts
-
-    res = rollout(system, policy, wrap_starts(system, x0), int(steps), record=True)
-    return res.states[:, 0, :], res.actions[:, 0, :]
-
-
-def closed_loop_field(system: Any, policy: Callable[[np.ndarray], np.ndarray],
-                      sl: tuple[int, int], n: int = 25) -> dict[str, np.ndarray]:
-    """True closed-loop vector field ``f(x, π(x))`` on an ``n x n`` grid of the slice (ROA box),
-    other coordinates at x_eq (one evaluation of f, no simulation)."""
-    box = system.roa_region
-    gi = np.linspace(box[0, sl[0]], box[1, sl[0]], n)
-    gj = np.linspace(box[0, sl[1]], box[1, sl[1]], n)
-    mi, mj = np.meshgrid(gi, gj)
-    x = np.tile(system.x_eq, (mi.size, 1))
-    x[:, sl[0]] = mi.ravel()
-    x[:, sl[1]] = mj.ravel()
-    u = system.clip_action(np.asarray(policy(x), dtype=np.float64).reshape(x.shape[0], -1))
-    with np.errstate(all="ignore"):
-        f = system.f(x, u)
-    return {"field_xi": gi, "field_xj": gj, "field_ui": f[:, sl[0]].reshape(mi.shape),
-            "field_uj": f[:, sl[1]].reshape(mi.shape)}
-
-
 # ------------------------------------------------------------------------------------ the cell
 def _resolve_factory(task: Task) -> Any:
     if task.factory_pickle is not None:  # pickled by reference by this run's driver
@@ -334,13 +238,7 @@ def _resolve_factory(task: Task) -> Any:
     return get_method(task.method)
 
 
-def _error_record(exc: BaseException, phase: str) -> dict[str, Any]:
-    return {
-        "type": type(exc).__name__,
-        "message": str(exc),
-        "phase": phase,
-        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
-    }
+_error_record = error_record
 
 
 def base_record(task: Task) -> dict[str, Any]:
@@ -437,10 +335,9 @@ def run_cell(task: Task) -> CellOutput:
             except Exception as exc:  # noqa: BLE001 - record and evaluate the in-memory policy
                 rec["load_error"] = _error_record(exc, "load")
                 rec["evaluated"] = "in-memory model (reload failed)"
-            policy = policy_obj.policy
 
             phase = "eval"
-            arrays = _evaluate(env, system, policy, task.eval, rec)
+            arrays = evaluate(env, system, policy_obj, task.eval, rec, task.budget_level)
             rec["status"] = "ok"
             env.close()
         except Exception as exc:  # noqa: BLE001 - a failing cell must not stop the others
@@ -450,33 +347,6 @@ def run_cell(task: Task) -> CellOutput:
     rec["cell_seconds"] = time.time() - t_start
     return CellOutput(record=to_jsonable(rec), arrays=arrays, model_files=model_files,
                       tb_files=tb_files)
-
-
-def _evaluate(env: Any, system: Any, policy: Callable, ev: EvalSettings,
-              rec: dict[str, Any]) -> dict[str, np.ndarray]:
-    from ni4c_learn.roa import estimate_roa
-
-    t0 = time.perf_counter()
-    res = estimate_roa(env, policy, n=ev.n, seed=ev.seed, horizon=ev.horizon)
-    rec["roa"] = _roa_summary(res)
-    rec["eval_seconds"] = time.perf_counter() - t0
-    arrays: dict[str, np.ndarray] = {
-        "x0": np.asarray(res.x0, dtype=np.float64),
-        "success": np.asarray(res.success, dtype=bool),
-    }
-    if ev.slice is not None:
-        sl = (int(ev.slice[0]), int(ev.slice[1]))
-        res_map = estimate_roa(env, policy, seed=ev.seed, horizon=ev.horizon, slice=sl,
-                               grid=ev.grid)
-        xi, xj, grid = _grid_from_slice(res_map, sl)
-        arrays.update(map_xi=xi, map_xj=xj, map_success=grid)
-        rec["roa_slice"] = {"slice": list(sl), "grid": ev.grid,
-                            "fraction": float(res_map.fraction)}
-        arrays.update(closed_loop_field(system, policy, sl))
-    steps = max(1, int(round(ev.response_seconds / system.dt)))
-    xs, us = simulate(system, policy, np.asarray(ev.response_x0), steps)
-    arrays.update(resp_t=np.arange(steps + 1) * system.dt, resp_x=xs, resp_u=us)
-    return arrays
 
 
 def pickled(obj: Any) -> bytes | None:

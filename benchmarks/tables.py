@@ -4,6 +4,13 @@ Built from cell records only (`benchmarks.store.table_records` picks the records
 own key). ``samples used`` is the method's ``samples_used`` (data it learns from); ``plant
 samples`` is its ``plant_samples`` (every true-plant sample: data plus selection / tuning
 simulation), or ``samples_used`` for a method that does not report it.
+
+Beside the paper's ROA (V̄ <= 1e-3): ``roa_loose`` (V̄ <= the run's ``v_loose``, 5e-2 by
+default, the same trajectories re-judged), ``roa_pole_only`` (the plant's ``"pole_only"`` rule
+variant, cart-pole only; "—" elsewhere) and ``certified`` (the Monte-Carlo volume fraction of the
+ROA box inside the certified set ``{V <= c}``, with ``certified_sound``: the classifier found no
+shared start inside it that fails in simulation). Records written before these columns existed,
+and cells whose certificate failed (``certified_error``), show "—".
 """
 
 from __future__ import annotations
@@ -29,13 +36,21 @@ CSV_FIELDS = [
     "env", "env_kwargs", "method", "seed", "status", "roa_fraction", "roa_ci_lo", "roa_ci_hi",
     "roa_inside_train", "inside_ci_lo", "inside_ci_hi", "roa_outside_train", "outside_ci_lo",
     "outside_ci_hi", "n_eval", "n_inside_train", "n_outside_train", "samples_used",
-    "plant_samples", "fit_seconds", "eval_seconds", "error",
+    "plant_samples", "fit_seconds", "eval_seconds", "roa_loose", "roa_loose_ci_lo",
+    "roa_loose_ci_hi", "roa_pole_only", "pole_only_ci_lo", "pole_only_ci_hi", "certified",
+    "certified_ci_lo", "certified_ci_hi", "certified_sound", "certified_contained_failed",
+    "certified_c", "certified_plant_queries", "certified_confidence", "certified_seconds",
+    "certified_error", "error",
 ]
+MISSING = "—"
 SUMMARY_FIELDS = ["env", "env_kwargs", "method", "seeds", "seeds_ok", "metric", "mean", "std"]
 _METRICS = (
     ("roa_fraction", "ROA"),
     ("roa_inside_train", "inside train"),
     ("roa_outside_train", "outside train"),
+    ("roa_loose", "ROA (loose V̄)"),
+    ("roa_pole_only", "pole-only ROA"),
+    ("certified", "certified"),
     ("samples_used", "samples used"),
     ("plant_samples", "plant samples"),
     ("fit_seconds", "fit time [s]"),
@@ -45,6 +60,37 @@ _METRICS = (
 def _plant_samples(rec: dict[str, Any]) -> Any:
     ps = rec.get("plant_samples")
     return rec.get("samples_used") if ps is None else ps
+
+
+def _rule_columns(rec: dict[str, Any]) -> dict[str, Any]:
+    """The loose-threshold and pole-only columns of a record (None where it has none)."""
+    loose = rec.get("roa_loose") or {}
+    pole = (rec.get("roa_exempt") or {}).get("pole_only") or {}
+    lci, pci = loose.get("ci95") or [None, None], pole.get("ci95") or [None, None]
+    return {"roa_loose": loose.get("fraction"), "roa_loose_ci_lo": lci[0],
+            "roa_loose_ci_hi": lci[1], "roa_pole_only": pole.get("fraction"),
+            "pole_only_ci_lo": pci[0], "pole_only_ci_hi": pci[1],
+            "v_loose": loose.get("v_threshold")}
+
+
+def _certified_columns(rec: dict[str, Any]) -> dict[str, Any]:
+    """The certificate's columns of a record (None where it has none or it failed)."""
+    cert = rec.get("certified") or {}
+    err = cert.get("error") or {}
+    ok = bool(cert) and not err
+    cls = cert.get("classifier") or {}
+    ci = cert.get("fraction_ci95") or [None, None]
+    return {
+        "certified": cert.get("fraction") if ok else None,
+        "certified_ci_lo": ci[0] if ok else None, "certified_ci_hi": ci[1] if ok else None,
+        "certified_sound": (cls.get("contained_failed") == 0) if ok and cls else None,
+        "certified_contained_failed": cls.get("contained_failed") if ok else None,
+        "certified_c": cert.get("c") if ok else None,
+        "certified_plant_queries": cert.get("plant_queries") if ok else None,
+        "certified_confidence": cert.get("confidence") if ok else None,
+        "certified_seconds": rec.get("certify_seconds") if cert else None,
+        "certified_error": f"{err.get('type')}: {err.get('message')}" if err else "",
+    }
 
 
 def row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
@@ -67,6 +113,8 @@ def row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
         "fit_seconds": rec.get("fit_seconds"),
         "eval_seconds": rec.get("eval_seconds"),
         "error": f"{err.get('type')}: {err.get('message')}" if rec.get("status") != "ok" else "",
+        **_rule_columns(rec),
+        **_certified_columns(rec),
     }
     if rec.get("status") == "ok" and rec.get("load_error"):
         le = rec["load_error"]
@@ -84,19 +132,22 @@ def summarise(rows: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, A
         entry: dict[str, Any] = {"seeds": [r["seed"] for r in mine],
                                  "seeds_ok": [r["seed"] for r in ok]}
         for key, _ in _METRICS:
-            vals = np.array([r[key] for r in ok if r[key] is not None], dtype=np.float64)
+            vals = np.array([r[key] for r in ok if r.get(key) is not None], dtype=np.float64)
             if vals.size:
                 std = float(vals.std(ddof=1)) if vals.size > 1 else 0.0
                 entry[key] = {"mean": float(vals.mean()), "std": std, "n": int(vals.size)}
             else:
                 entry[key] = {"mean": None, "std": None, "n": 0}
+        sound = [r.get("certified_sound") for r in ok if r.get("certified_sound") is not None]
+        entry["certified"]["sound"] = int(sum(bool(v) for v in sound))
+        entry["certified"]["sound_of"] = len(sound)
         out[m] = entry
     return out
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
+        return MISSING
     if isinstance(v, (int, np.integer)):
         return str(int(v))
     return f"{v:.{digits}f}"
@@ -104,16 +155,35 @@ def _fmt(v: Any, digits: int = 3) -> str:
 
 def _fmt_ci(v: Any, lo: Any, hi: Any) -> str:
     if v is None:
-        return "–"
+        return MISSING
     return f"{_fmt(v)} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
 def _fmt_ms(stat: dict[str, Any], digits: int = 3) -> str:
     if stat["mean"] is None:
-        return "–"
+        return MISSING
     if digits == 0:
         return f"{stat['mean']:.0f} ± {stat['std']:.0f}"
     return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def _fmt_cert_ms(stat: dict[str, Any]) -> str:
+    """``mean ± std (sound k/n)`` of the certified column."""
+    if stat["mean"] is None:
+        return MISSING
+    return f"{_fmt_ms(stat)} (sound {stat.get('sound', 0)}/{stat.get('sound_of', 0)})"
+
+
+def _fmt_cert(r: dict[str, Any]) -> str:
+    """One cell's certified fraction: ``0.012 (sound)``, ``0.012 (**3 failed inside**)``, or
+    "—" (no certificate in the record, or it failed)."""
+    if r.get("certified") is None:
+        return MISSING
+    if r.get("certified_sound") is None:
+        return _fmt(r["certified"])
+    failed = r["certified_contained_failed"]
+    tag = "sound" if r["certified_sound"] else f"**{failed} failed inside**"
+    return f"{_fmt(r['certified'])} ({tag})"
 
 
 def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict[str, Any],
@@ -122,29 +192,39 @@ def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict
     kw = ", ".join(f"{k}={v!r}" for k, v in sorted(spec["kwargs"].items()))
     title = f"{spec['id']}" + (f" ({kw})" if kw else "")
     n_eval = cfg["n_eval"]
+    v_loose = next((r.get("v_loose") for r in rows if r.get("v_loose") is not None), "the loose "
+                   "threshold")
     lines = [
         f"## {title}",
         "",
         f"ROA fraction of {n_eval} starts uniform in the ROA box (eval seed {cfg['eval_seed']}, "
         f"horizon {cfg['horizon']:g} s, the same starts for every cell); budget "
-        f"`{cfg['budget_level']}`; 95% Wilson intervals. Mean ± std over seeds:",
+        f"`{cfg['budget_level']}`; 95% Wilson intervals. ROA: V̄ <= 1e-3 (the paper's rule); "
+        f"loose: V̄ <= {f'{v_loose:g}' if isinstance(v_loose, float) else v_loose} on the same "
+        "trajectories; pole-only: cart position and velocity exempt from the convergence test "
+        "(cart-pole only); certified: volume fraction of the ROA box in the certified set "
+        "{V <= c} (sampled mode, confidence per cell in results.json), 'sound' when no shared "
+        "start inside it fails in simulation. Mean ± std over seeds:",
         "",
-        "| method | seeds ok | ROA | inside train | outside train | samples used | plant samples "
-        "| fit time [s] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | seeds ok | ROA | ROA (loose) | pole-only ROA | certified | inside train "
+        "| outside train | samples used | plant samples | fit time [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, s in summary.items():
         lines.append(
             f"| {m} | {len(s['seeds_ok'])}/{len(s['seeds'])} | {_fmt_ms(s['roa_fraction'])} | "
+            f"{_fmt_ms(s['roa_loose'])} | {_fmt_ms(s['roa_pole_only'])} | "
+            f"{_fmt_cert_ms(s['certified'])} | "
             f"{_fmt_ms(s['roa_inside_train'])} | {_fmt_ms(s['roa_outside_train'])} | "
             f"{_fmt_ms(s['samples_used'], 0)} | {_fmt_ms(s['plant_samples'], 0)} | "
             f"{_fmt_ms(s['fit_seconds'], 1)} |"
         )
     lines += [
         "",
-        "| method | seed | status | ROA [95% CI] | inside train [95% CI] | outside train [95% CI] "
+        "| method | seed | status | ROA [95% CI] | ROA (loose) [95% CI] | pole-only ROA [95% CI] "
+        "| certified | inside train [95% CI] | outside train [95% CI] "
         "| samples used | plant samples | fit [s] | eval [s] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         status = "ok" if r["status"] == "ok" else f"**{r['status']}**: {r['error']}"
@@ -156,6 +236,9 @@ def format_table(spec: dict[str, Any], rows: list[dict[str, Any]], summary: dict
         lines.append(
             f"| {r['method']} | {r['seed']} | {status} | "
             f"{_fmt_ci(r['roa_fraction'], r['roa_ci_lo'], r['roa_ci_hi'])} | "
+            f"{_fmt_ci(r.get('roa_loose'), r.get('roa_loose_ci_lo'), r.get('roa_loose_ci_hi'))} | "
+            f"{_fmt_ci(r.get('roa_pole_only'), r.get('pole_only_ci_lo'), r.get('pole_only_ci_hi'))}"
+            f" | {_fmt_cert(r)} | "
             f"{_fmt_ci(r['roa_inside_train'], r['inside_ci_lo'], r['inside_ci_hi'])} | "
             f"{_fmt_ci(r['roa_outside_train'], r['outside_ci_lo'], r['outside_ci_hi'])} | "
             f"{_fmt(r['samples_used'])} | {_fmt(r['plant_samples'])} | "
@@ -194,6 +277,11 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
         if steps:
             notes.append(f"{m}: of its `plant samples`, its tuning simulated "
                          f"{int(np.mean(steps))} closed-loop plant steps per seed (mean).")
+    for r in rows:
+        if r.get("certified_error"):
+            notes.append(f"{r['method']} seed {r['seed']}: the certificate failed "
+                         f"({r['certified_error'][:200]}); its cell is kept, certified is "
+                         f"{MISSING}.")
     table = format_table(spec, rows, summary, cfg, notes)
     atomic_write_text(env_dir / "table.md", table)
     atomic_write_text(env_dir / "table.csv",

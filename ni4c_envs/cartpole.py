@@ -179,6 +179,7 @@ def make_cartpole_system(
         angle_indices=(1,),
         state_names=("x", "theta", "v", "omega"),
         action_names=("force",),
+        roa_exempt={"pole_only": (0, 2)},  # the pole-only ROA: cart position and velocity
         params={"cart_mass": M, "pole_mass": m, "pole_length": length, "g": grav,
                 "force_max": umax},
     )

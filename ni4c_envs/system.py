@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numbers
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -145,6 +145,13 @@ class ControlSystem:
         Labels for tables and plots.
     params : dict
         Physical constants, for documentation and tests only. Learners must not read them.
+    roa_exempt : mapping of str to sequence of int, optional
+        Named variants of the ROA rule's convergence test (`ni4c_learn.roa.estimate_roa`'s
+        ``exempt``): each name lists the error coordinates left out of the energy
+        ``V = e^T Q e`` the test averages (their error is taken as 0, i.e. ``e_S^T Q_SS e_S``
+        over the kept set S). The failure tests (leaving X, non-finite) are unchanged. The
+        cart-pole names ``"pole_only"`` = (x, v): the pole must converge, the cart may drift
+        inside its track. Default: none.
 
     Raises
     ------
@@ -186,6 +193,7 @@ class ControlSystem:
     state_names: Sequence[str] | None = None
     action_names: Sequence[str] | None = None
     params: dict = field(default_factory=dict)
+    roa_exempt: Mapping[str, Sequence[int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         nx, nu = int(self.state_dim), int(self.action_dim)
@@ -244,6 +252,7 @@ class ControlSystem:
             self.R = np.diag(1e-3 / ubar**2)
         self.R = self._check_pd(self.R, "R", nu)
 
+        self.roa_exempt = self._check_exempt(self.roa_exempt)
         self.state_names = tuple(self.state_names or (f"x{i}" for i in range(nx)))
         self.action_names = tuple(self.action_names or (f"u{i}" for i in range(nu)))
         if len(self.state_names) != nx or len(self.action_names) != nu:
@@ -326,6 +335,21 @@ class ControlSystem:
                     EquilibriumWarning,
                     stacklevel=4,
                 )
+
+    def _check_exempt(self, sets: Any) -> dict[str, tuple[int, ...]]:
+        """``roa_exempt`` as ``{name: sorted tuple of error coordinates}``; at least one error
+        coordinate must stay in the convergence test of every variant."""
+        out: dict[str, tuple[int, ...]] = {}
+        for name, idx in dict(sets or {}).items():
+            ids = tuple(sorted({int(i) for i in idx}))
+            if not ids or any(i not in self.error_indices for i in ids):
+                raise ValueError(f"roa_exempt[{name!r}] must list error coordinates "
+                                 f"{self.error_indices}, got {idx!r}")
+            if set(ids) >= set(self.error_indices):
+                raise ValueError(f"roa_exempt[{name!r}] exempts every error coordinate: no "
+                                 "convergence test would be left")
+            out[str(name)] = ids
+        return out
 
     @staticmethod
     def _check_pd(value: Any, name: str, dim: int) -> np.ndarray:

@@ -51,7 +51,8 @@ from ni4c_learn.certify_levels import Level, Search, containment_level, local_ba
 from ni4c_learn.linearize import closed_loop_jacobian
 from ni4c_learn.roa import get_system, wilson_interval
 
-__all__ = ["Certificate", "certify_roa", "classify", "certified_summary", "lqr_riccati"]
+__all__ = ["Certificate", "certify_roa", "classify", "certified_summary", "certificate_summary",
+           "lqr_riccati"]
 
 
 @dataclass
@@ -402,11 +403,16 @@ def classify(cert: Certificate, roa_result: Any) -> dict[str, Any]:
     }
 
 
-def certified_summary(env: Any, method: Any, roa_result: Any, **kw: Any) -> dict[str, Any]:
-    """`certify_roa` plus `classify` on the bench's shared starts, as one JSON-able dict (the
-    bench's ``certified`` column: ``summary["fraction"]`` with ``summary["statement"]``)."""
-    cert = certify_roa(env, method, **kw)
+def certificate_summary(cert: Certificate, roa_result: Any) -> dict[str, Any]:
+    """``cert.to_dict()`` (without the counterexample states) plus ``classify(cert,
+    roa_result)`` under ``"classifier"``: one JSON-able dict."""
     out = cert.to_dict()
     out.pop("counterexamples", None)
     out["classifier"] = classify(cert, roa_result)
     return out
+
+
+def certified_summary(env: Any, method: Any, roa_result: Any, **kw: Any) -> dict[str, Any]:
+    """`certify_roa` plus `classify` on the bench's shared starts, as one JSON-able dict (the
+    bench's ``certified`` column: ``summary["fraction"]`` with ``summary["statement"]``)."""
+    return certificate_summary(certify_roa(env, method, **kw), roa_result)

@@ -23,6 +23,13 @@ The rule (paper sec. IV-A, "Verification of the learned controller"; the origina
 
 The fraction of successes is reported with its Wilson 95% interval, and split into starts
 inside / outside the system's ``train_region``.
+
+Variants of step 4 (documented rule options, the same trajectories): ``exempt`` leaves state
+coordinates out of V (their error counts as 0; a name looks the set up in the plant's
+``ControlSystem.roa_exempt``, e.g. the cart-pole's ``"pole_only"`` = cart position and velocity);
+the failure tests of step 3 are unchanged. ``also_exempt`` keeps the V̄ of further exempt sets on
+the same run, and `ROAResult.judge` re-judges the trajectories under another threshold or exempt
+set without simulating again (V̄ does not depend on the threshold).
 """
 
 from __future__ import annotations
@@ -150,6 +157,10 @@ class ROAResult:
         Wall time of the estimate.
     grid_shape : tuple of int or None
         ``(gi, gj)`` for a slice grid, else None.
+    v_bar_exempt : dict of str to numpy.ndarray
+        Final V̄ (N,) under each ``also_exempt`` set (NaN where ``v_bar`` is NaN).
+    exempt_sets : dict of str to tuple of int
+        The coordinates each ``v_bar_exempt`` entry leaves out (``"full"``: the whole V).
     """
 
     fraction: float
@@ -173,6 +184,28 @@ class ROAResult:
     settings: dict = field(default_factory=dict)
     seconds: float = 0.0
     grid_shape: tuple[int, int] | None = None
+    v_bar_exempt: dict = field(default_factory=dict)
+    exempt_sets: dict = field(default_factory=dict)
+
+    def judge(self, v_threshold: float | None = None, exempt: str | None = None) -> np.ndarray:
+        """Re-judge the same trajectories: boolean (N,), a start succeeds if it never failed
+        mid-run and its final V̄ (that of ``v_bar_exempt[exempt]`` if given) is <= the threshold.
+
+        ``judge()`` equals ``success``; V̄ is the same whatever the threshold, so a looser
+        threshold never loses a success of a stricter one.
+        """
+        thr = float(self.settings["v_threshold"] if v_threshold is None else v_threshold)
+        if not (math.isfinite(thr) and thr > 0):
+            raise ValueError(f"v_threshold must be > 0, got {v_threshold}")
+        if exempt is None:
+            v = self.v_bar
+        elif exempt in self.v_bar_exempt:
+            v = self.v_bar_exempt[exempt]
+        else:
+            raise ValueError(f"no V̄ kept for exempt set {exempt!r}; estimate_roa's also_exempt "
+                             f"kept {sorted(self.v_bar_exempt)}")
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(v) & (v <= thr)
 
     def fail_counts(self) -> dict[str, int]:
         """Number of starts per outcome (``"success"`` for ``""``)."""
@@ -225,6 +258,8 @@ def estimate_roa(
     smoothing: float = 0.9,
     region: str = "roa",
     x0: Any = None,
+    exempt: str | Sequence[int] = (),
+    also_exempt: Any = (),
 ) -> ROAResult:
     """Estimate the region of attraction of ``policy`` on the true plant, all starts at once.
 
@@ -264,6 +299,13 @@ def estimate_roa(
         Box the uniform sample or the slice grid covers.
     x0 : array_like, shape (N, nx), optional
         Explicit starts (angle coordinates are wrapped).
+    exempt : str or sequence of int
+        Coordinates left out of the convergence test (their error counts as 0 in V; a proper
+        subset of the error coordinates), or a name of ``system.roa_exempt``. Default: none
+        (the paper's rule). Leaving X still fails.
+    also_exempt : sequence of str or mapping of str to sequence of int
+        Further exempt sets (names of ``system.roa_exempt``, or ``{name: indices}``; ``"full"``
+        is the whole V) whose V̄ is kept on the same trajectories for `ROAResult.judge`.
 
     Returns
     -------
@@ -309,10 +351,12 @@ def estimate_roa(
         starts = system.sample(np.random.default_rng(seed), int(n), region)
         source = "uniform"
 
+    ex = _exempt_set(system, exempt)
+    also = _also_sets(system, also_exempt)
     N = starts.shape[0]
     n_steps = max(1, int(round(horizon / system.dt)))
     run = rollout(system, policy, starts, n_steps, v_threshold=v_threshold, v_init=v_init,
-                  smoothing=smoothing)
+                  smoothing=smoothing, exempt=ex, also_exempt=list(also.values()))
     reason, success = run.reason, run.success
 
     inside_train = _in_box(starts, system.train_region, system.angle_indices)
@@ -330,6 +374,7 @@ def estimate_roa(
         "smoothing": float(smoothing),
         "integrator": "rk4",
         "system": system.name,
+        "exempt": list(ex),
     }
     return ROAResult(
         fraction=k_all / N,
@@ -353,7 +398,34 @@ def estimate_roa(
         settings=settings,
         seconds=time.perf_counter() - t_start,
         grid_shape=grid_shape,
+        v_bar_exempt=dict(zip(also, run.v_bar_also, strict=True)),
+        exempt_sets=also,
     )
+
+
+def _exempt_set(system: ControlSystem, exempt: Any) -> tuple[int, ...]:
+    """An ``exempt`` argument as sorted state indices (a name is looked up in ``roa_exempt``)."""
+    if isinstance(exempt, str):
+        if exempt == "full":
+            return ()
+        if exempt not in system.roa_exempt:
+            raise ValueError(f"{system.name} names no ROA rule variant {exempt!r} (its "
+                             f"roa_exempt: {sorted(system.roa_exempt)})")
+        return tuple(system.roa_exempt[exempt])
+    ids = tuple(sorted({int(i) for i in exempt}))
+    err = set(system.error_indices)
+    if any(i not in err for i in ids) or (ids and set(ids) >= err):
+        raise ValueError(f"exempt must be a proper subset of the error coordinates "
+                         f"{system.error_indices}, got {exempt!r}")
+    return ids
+
+
+def _also_sets(system: ControlSystem, also: Any) -> dict[str, tuple[int, ...]]:
+    if isinstance(also, str):
+        raise ValueError("also_exempt must be a sequence of names or a mapping, not a str")
+    if hasattr(also, "items"):
+        return {str(k): _exempt_set(system, v) for k, v in also.items()}
+    return {str(k): _exempt_set(system, k) for k in also}
 
 
 def _in_box(x: np.ndarray, box: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:

@@ -10,6 +10,10 @@ step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.roa` d
 * for the others ``V̄ ← s·V̄ + (1 − s)·V(x)`` after every step (``V̄`` starts at ``v_init``);
   after ``n_steps`` a row with ``V̄ > v_threshold`` fails as ``"not_converged"``.
 
+``exempt`` leaves coordinates out of V (their error counted as 0) for the verdict; each entry of
+``also_exempt`` keeps one more V̄ on the same trajectories (``Rollout.v_bar_also``), so another
+convergence rule (a looser threshold, a pole-only test) is a re-judgement, not a second run.
+
 The policy is called as ``policy(x)`` on the active rows, or as ``policy(x, rows)`` with
 ``rows_arg=True`` (``rows`` = the original indices of those rows), which is how a policy with one
 dropout mask per row (`ni4c_learn.studies.failure_probability`) knows which mask each row uses.
@@ -18,7 +22,7 @@ dropout mask per row (`ni4c_learn.studies.failure_probability`) knows which mask
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -52,6 +56,8 @@ class Rollout:
     states, actions : numpy.ndarray or None
         With ``record=True``: ``(n_steps + 1, N, nx)`` states (NaN once a row has failed, its
         failing state excluded) and ``(n_steps, N, nu)`` clipped actions (NaN after failure).
+    v_bar_also : list of numpy.ndarray
+        One final V̄ (N,) per ``also_exempt`` set, averaged like ``v_bar`` (NaN where it is).
     """
 
     reason: np.ndarray
@@ -62,6 +68,7 @@ class Rollout:
     plant_steps: int
     states: np.ndarray | None = None
     actions: np.ndarray | None = None
+    v_bar_also: list = field(default_factory=list)
 
     @property
     def success(self) -> np.ndarray:
@@ -96,6 +103,8 @@ def rollout(
     smoothing: float = 0.9,
     rows_arg: bool = False,
     record: bool = False,
+    exempt: Sequence[int] = (),
+    also_exempt: Sequence[Sequence[int]] = (),
 ) -> Rollout:
     """Simulate ``dx/dt = f(x, policy(x))`` from every row of ``x0`` for ``n_steps`` steps.
 
@@ -117,6 +126,10 @@ def rollout(
         Pass the original row indices of the active rows as the policy's second argument.
     record : bool
         Keep every state and action (memory ``N·n_steps·(nx + nu)`` floats: for a few starts).
+    exempt : sequence of int
+        Coordinates left out of the energy of the verdict (see `energy_function`).
+    also_exempt : sequence of sequences of int
+        Further exempt sets whose V̄ is kept too (``Rollout.v_bar_also``; ``()`` = full V).
 
     Returns
     -------
@@ -144,7 +157,9 @@ def rollout(
     v_bar = np.full(idx.size, float(v_init))
     s, one_minus_s = float(smoothing), 1.0 - float(smoothing)
     in_x = bounds_checker(system)
-    energy = energy_function(system)
+    energy = energy_function(system, exempt)
+    extra = [energy_function(system, ex) for ex in also_exempt]
+    v_also = [v_bar.copy() for _ in extra]
     ones_x, ones_u = np.ones(nx), np.ones(nu)
     plant_steps = 0
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
@@ -161,6 +176,7 @@ def rollout(
                 x_final[idx[bad_u]] = x[bad_u]
                 keep = ~bad_u
                 idx, x, v_bar, u = idx[keep], x[keep], v_bar[keep], u[keep]
+                v_also = [v[keep] for v in v_also]
                 if idx.size == 0:
                     break
             np.clip(u, system.u_low, system.u_high, out=u)
@@ -183,16 +199,25 @@ def rollout(
                 steps_to_fail[idx[failed]] = k
                 x_final[idx[failed]] = x[failed]
                 idx, x, v_bar = idx[ok], x[ok], v_bar[ok]
+                v_also = [v[ok] for v in v_also]
             if record:
                 states[k, idx] = x
             v_bar *= s
             v_bar += one_minus_s * energy(x)
+            for v, en in zip(v_also, extra, strict=True):
+                v *= s
+                v += one_minus_s * en(x)
 
     x_final[idx] = x
     v_bar_out[idx] = v_bar
     reason[idx[~(v_bar <= v_threshold)]] = 4
+    also_out = []
+    for v in v_also:
+        full = np.full(N, np.nan)
+        full[idx] = v
+        also_out.append(full)
     return Rollout(reason, steps_to_fail, v_bar_out, x_final, int(n_steps), plant_steps,
-                   states, actions)
+                   states, actions, also_out)
 
 
 def bounds_checker(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
@@ -219,15 +244,35 @@ def bounds_checker(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
     return check
 
 
-def energy_function(system: ControlSystem) -> Callable[[np.ndarray], np.ndarray]:
-    """``system.lyapunov`` for wrapped states, with the copies skipped where they are no-ops."""
+def energy_function(system: ControlSystem,
+                    exempt: Sequence[int] = ()) -> Callable[[np.ndarray], np.ndarray]:
+    """``system.lyapunov`` for wrapped states, with the copies skipped where they are no-ops.
+
+    ``exempt`` (state indices): those coordinates' errors count as 0, i.e. ``e_S^T Q_SS e_S``
+    over the kept error coordinates S (the rule variants of ``ControlSystem.roa_exempt``).
+    """
+    ex = sorted({int(i) for i in exempt})
     err = list(system.error_indices)
+    if any(i not in err for i in ex) or set(ex) >= set(err):
+        raise ValueError(f"exempt must be a proper subset of the error coordinates {err}, "
+                         f"got {list(exempt)}")
     ang = set(system.angle_indices) & set(err)
-    if any(system.x_eq[i] != 0.0 for i in ang):
-        return system.lyapunov  # angle errors need re-wrapping
+    if any(system.x_eq[i] != 0.0 for i in ang):  # angle errors need re-wrapping
+        if not ex:
+            return system.lyapunov
+        x_eq_ex = system.x_eq[ex]
+
+        def energy_wrapped(x: np.ndarray) -> np.ndarray:
+            xx = x.copy()
+            xx[:, ex] = x_eq_ex  # zero error on the exempt coordinates
+            return system.lyapunov(xx)
+
+        return energy_wrapped
+    keep = [k for k, i in enumerate(err) if i not in ex]
+    err = [err[k] for k in keep]
     full = err == list(range(system.state_dim))
     x_eq = system.x_eq[err]
-    Q = system.Q
+    Q = system.Q[np.ix_(keep, keep)]
     shift = bool(np.any(x_eq != 0.0))
     diag = np.diag(Q).copy() if np.allclose(Q, np.diag(np.diag(Q))) else None
 
