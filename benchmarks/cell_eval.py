@@ -45,10 +45,13 @@ CERTIFY_BUDGETS: dict[str, dict[str, Any]] = {
 }
 
 # The slice where the methods' maps differ most (`select_slice(..., "contrast")`), per plant.
-# 2-link: on the paper's (θ2, ω2) slice NI4C and LQR are all green; on (θ1, θ2) their basins
-# differ (check: LQR maps of both slices, benchmarks/results/slices_2link.json).
-CONTRAST_SLICES: dict[str, tuple[str, str]] = {
-    "NLinkPendulum-v0": ("theta1", "theta2"),
+# 2-link (`python -m benchmarks.slice_contrast`, paper-budget seed-0 LQR and NI4C, 15 x 15 grid
+# per pair, benchmarks/results/slices_2link.json): (θ2, ω2) 99.1% / 99.1% green, 0% disagreement;
+# (θ1, θ2) and (θ1, ω2) all green for both; (θ1, ω1) LQR 96.4%, NI4C 92.9%, 3.6% disagreement
+# (the most); (θ2, ω1) 1.8%.
+# Keyed by (env id, state dimension): the 3-link shares the id and was not checked.
+CONTRAST_SLICES: dict[tuple[str, int], tuple[str, str]] = {
+    ("NLinkPendulum-v0", 4): ("theta1", "omega1"),
 }
 
 
@@ -99,13 +102,14 @@ def select_slice(env_id: str, system: Any, spec: Any = "paper") -> tuple[int, in
     """The map slice named by ``spec``, for ``EvalSettings(slice=...)``.
 
     ``"paper"`` (or None): `paper_slice`; ``"contrast"``: the plant's entry of
-    `CONTRAST_SLICES` (the paper's slice where it has none); two state names (``"theta1,theta2"``
-    or a pair of str) or two indices: that pair. Raises ValueError for unknown names.
+    `CONTRAST_SLICES` (the paper's slice where it has none: only the 2-link was checked); two
+    state names (``"theta1,theta2"`` or a pair of str) or two indices: that pair. Raises
+    ValueError for unknown names.
     """
     if spec is None or spec == "paper":
         return paper_slice(env_id, system)
     if spec == "contrast":
-        names = CONTRAST_SLICES.get(env_id.split(":")[-1])
+        names = CONTRAST_SLICES.get((env_id.split(":")[-1], int(system.state_dim)))
         return paper_slice(env_id, system) if names is None else select_slice(env_id, system,
                                                                              names)
     parts = spec.split(",") if isinstance(spec, str) else list(spec)

@@ -1,7 +1,8 @@
 """Figures of `ni4c-bench` (matplotlib, Agg, PNG), drawn from the cell records of one table.
 
-- ``roa_maps.png``: the ROA of every method side by side on the paper's 2-D slice (the other
-  coordinates at x_eq), training region outlined.
+- ``roa_maps.png``: the ROA of every method side by side on the run's 2-D slice (the other
+  coordinates at x_eq), training region outlined, the certified set ``{V <= c}`` on the slice
+  (the cell's ``map_certified``) drawn as a blue boundary (dotted in the overlay panel).
 - ``responses.png``: closed-loop responses of every method from one common start (the slice's
   coordinates against time, and the actions).
 - ``phase_portrait.png``: NI4C's ROA on the slice with streamlines of the *true* closed loop
@@ -93,6 +94,33 @@ def _names(system: Any, sl: tuple[int, int]) -> tuple[str, str]:
     return system.state_names[sl[0]], system.state_names[sl[1]]
 
 
+def _draw_certified(ax: Any, arrays: dict[str, np.ndarray], color: str, style: str) -> bool:
+    """The boundary of the certified set on the slice (``map_certified``); False if there is
+    none to draw (no certificate, or empty on the slice)."""
+    cert = arrays.get("map_certified")
+    if cert is None or min(cert.shape) < 2 or not np.any(cert > 0.5):
+        return False
+    grid = np.nan_to_num(cert.astype(np.float64), nan=0.0)
+    if grid.min() > 0.5:  # the whole slice is certified: outline it
+        ext = _extent(arrays)
+        ax.add_patch(Rectangle((ext[0], ext[2]), ext[1] - ext[0], ext[3] - ext[2], fill=False,
+                               edgecolor=color, linestyle=style, linewidth=1.5))
+        return True
+    ax.contour(arrays["map_xi"], arrays["map_xj"], grid, levels=[0.5], colors=color,
+               linestyles=style, linewidths=1.5)
+    return True
+
+
+def _cert_label(rec: dict[str, Any]) -> str:
+    cert = rec.get("certified") or {}
+    if not cert:
+        return ""
+    if cert.get("error"):
+        return ", certificate failed"
+    frac = cert.get("fraction")
+    return "" if frac is None else f", certified {frac:.3f}"
+
+
 def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tuple[int, int],
                   title: str, path: Path) -> Path | None:
     """ROA maps of every method on the slice, side by side (green = stabilised)."""
@@ -110,11 +138,16 @@ def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tupl
         ax.imshow(arrays["map_success"], origin="lower", extent=_extent(arrays), aspect="auto",
                   cmap="RdYlGn", vmin=0.0, vmax=1.0, interpolation="nearest")
         ax.add_patch(_train_rect(system, sl))
+        drawn = _draw_certified(ax, arrays, "blue", "-")
         frac = (rec.get("roa_slice") or {}).get("fraction")
         full = (rec.get("roa") or {}).get("fraction")
         sub = f"slice {frac:.3f}" if frac is not None else ""
         if full is not None:
             sub += f", full box {full:.3f}"
+        sub += _cert_label(rec)
+        if drawn:
+            ax.legend(handles=[Line2D([], [], color="blue", label="certified {V ≤ c}")],
+                      fontsize=7, loc="lower right")
         ax.set_title(f"{method} (seed {seed})\n{sub}", fontsize=9)
         ax.set_xlabel(ni)
         ax.set_ylabel(nj)
@@ -128,6 +161,9 @@ def plot_roa_maps(reps: dict[str, tuple[dict, dict, int]], system: Any, sl: tupl
                 ax.contour(arrays["map_xi"], arrays["map_xj"], grid, levels=[0.5], colors=color)
             handles.append(Line2D([], [], color=color,
                                   label=f"{method} ({100 * grid.mean():.1f}% of slice)"))
+            if _draw_certified(ax, arrays, color, ":"):
+                handles.append(Line2D([], [], color=color, linestyle=":",
+                                      label=f"{method} certified"))
         ax.add_patch(_train_rect(system, sl))
         ax.patches[-1].set_edgecolor("k")
         ext = _extent(items[0][1][1])
