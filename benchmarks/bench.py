@@ -4,6 +4,11 @@ Usage::
 
     ni4c-bench --env NLinkPendulum-v0 [--env-kwargs n=2] --method ni4c,ppo,lqr [--seeds 0,1,2]
                [--quick] [--jobs N] [--n-eval N] [--rerun] --out results/
+    ni4c-bench --suite paper [--budget quick] [--seeds 0,1,2] [--jobs N] [--out DIR]
+
+``--suite paper`` replaces ``--env``/``--method`` (combining them is a usage error): the
+head-to-head of `benchmarks.suite_def` plus the paper's studies (`benchmarks.suite`); the study
+cells run in the same backend run as the head-to-head ones.
 
 ``--env`` may be given several times; ``--env-kwargs KEY=VALUE ...`` applies to the ``--env``
 before it (values are Python literals, anything else is a string).
@@ -117,6 +122,7 @@ def versions() -> dict[str, Any]:
 def _resolved_config(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "argv": list(getattr(args, "argv", []) or []),
+        "suite": getattr(args, "suite", None),
         "envs": [{"id": s["id"], "kwargs": s["kwargs"], "tag": s["tag"]} for s in args.envs],
         "methods": args.methods,
         "sweep": getattr(args, "sweep", None) or {},
@@ -221,13 +227,22 @@ def run_bench(args: argparse.Namespace, backend: Backend | None = None) -> dict[
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with store.RunLock(out):
-        return _run_locked(args, out, backend or scale.make_backend(args))
+        backend = backend or scale.make_backend(args)
+        if getattr(args, "suite", None):
+            from benchmarks import suite
+
+            return suite.run_suite(args, out, backend)
+        return _run_locked(args, out, backend)
 
 
-def _run_locked(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str, Path]:
+def _run_locked(args: argparse.Namespace, out: Path, backend: Backend,
+                extra_tasks: Sequence[Task] = ()) -> dict[str, Path]:
+    """Run the cells of ``args`` plus ``extra_tasks`` (a suite's study cells, written under
+    their own ``out_dir``) in one backend run; write the head-to-head tables and figures."""
     from tqdm.auto import tqdm
 
-    tasks = make_tasks(args, out)
+    head = make_tasks(args, out)
+    tasks = head + list(extra_tasks)
     if not args.rerun:
         conflicts = store.key_conflicts(tasks)
         if conflicts:
@@ -237,7 +252,7 @@ def _run_locked(args: argparse.Namespace, out: Path, backend: Backend) -> dict[s
     atomic_write_json(out / "config.json", config, sort_keys=False)
     env_cfgs = {}
     for spec in args.envs:
-        env_tasks = [t for t in tasks if t.env_tag == spec["tag"]]
+        env_tasks = [t for t in head if t.env_tag == spec["tag"]]
         env_cfgs[spec["tag"]] = {
             **config, "env": {"id": spec["id"], "kwargs": spec["kwargs"], "tag": spec["tag"]},
             "table_key": env_tasks[0].table_key, "table": env_tasks[0].table_payload(),
@@ -270,7 +285,7 @@ def _run_locked(args: argparse.Namespace, out: Path, backend: Backend) -> dict[s
     dirs = {}
     for spec in args.envs:
         env_dir = out / spec["tag"]
-        env_tasks = [t for t in tasks if t.env_tag == spec["tag"]]
+        env_tasks = [t for t in head if t.env_tag == spec["tag"]]
         recs = store.table_records(env_tasks, env_dir, _expected_key(env_tasks[0]))
         table = write_env_report(env_dir, spec, recs, env_cfgs[spec["tag"]])
         if not args.no_figures:

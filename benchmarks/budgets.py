@@ -63,7 +63,10 @@ _METHOD_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
         # 3000 episodes of <= 200 steps: the paper's cap, in env steps.
         "paper": {"init": {}, "fit": {"total_timesteps": 3000 * 200}},
         "quick": {"init": {}, "fit": {"total_timesteps": 30_000}},
-        "tiny": {"init": {}, "fit": {"total_timesteps": 2_048}},
+        # tiny: one short rollout buffer and a small checkpoint check (seconds, not tens)
+        "tiny": {"init": {"n_steps": 256, "batch_size": 64, "n_select": 20,
+                          "select_horizon": 2.0},
+                 "fit": {"total_timesteps": 512}},
     },
     "lqr": {
         "paper": {"init": {}, "fit": {"r_grid": _R_GRID_PAPER, "n_select": 2_000}},

@@ -17,6 +17,7 @@ from pathlib import Path
 from benchmarks import budgets as _budgets
 from benchmarks import scale
 from benchmarks.cells import env_tag, make_env
+from benchmarks.suite_def import SUITE_NAMES, suite_default_out, suite_plants_methods
 from ni4c_learn.cli import parse_kwargs
 
 __all__ = ["build_parser", "parse_args", "default_jobs", "DEFAULT_EVAL_SEED"]
@@ -98,11 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train NI4C, PPO, LQR (or any registered method) on ni4c envs, judge every "
         "controller with the same ROA estimator on the same starts, and write tables and figures.",
     )
-    p.add_argument("--env", action=_EnvAction, dest="envs", metavar="ID", required=True,
+    p.add_argument("--suite", choices=SUITE_NAMES, default=None,
+                   help="run a named suite instead of --env/--method: 'paper' is the paper's "
+                   "head-to-head on six plants plus its studies (benchmarks.suite)")
+    p.add_argument("--env", action=_EnvAction, dest="envs", metavar="ID", default=None,
                    help="Gymnasium id (repeatable), e.g. NLinkPendulum-v0")
     p.add_argument("--env-kwargs", action=_EnvKwargsAction, nargs="+", metavar="KEY=VALUE",
                    help="keyword arguments of the preceding --env (Python literals), e.g. n=3")
-    p.add_argument("--method", action="append", metavar="NAMES", required=True,
+    p.add_argument("--method", action="append", metavar="NAMES", default=None,
                    help="comma-separated method names from the registry, e.g. ni4c,ppo,lqr")
     p.add_argument("--seeds", type=_seed_list, default=None,
                    help="comma-separated training seeds (default 0,1,2; with --quick: 0)")
@@ -122,15 +126,38 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default {DEFAULT_EVAL_SEED})")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--rerun", action="store_true", help="ignore finished cells and run them again")
-    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: results; with --suite paper: "
+                   "benchmarks/results/paper at the paper budget, results/paper-<budget> "
+                   "otherwise)")
     scale.add_arguments(p)  # --backend, --address, --sweep
     return p
+
+
+def _resolve_suite(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``--suite`` fills ``--env``/``--method`` from the suite; without it both are required.
+    A suite given together with --env, --env-kwargs, --method or --sweep is a usage error."""
+    if args.suite is None:
+        if not args.envs:
+            parser.error("the following arguments are required: --env (or --suite)")
+        if not args.method:
+            parser.error("the following arguments are required: --method (or --suite)")
+        return
+    given = [flag for flag, v in (("--env", args.envs), ("--method", args.method),
+                                  ("--sweep", args.sweep)) if v]
+    if given:
+        parser.error(f"--suite {args.suite} fixes its plants, methods and studies; "
+                     f"it cannot be combined with {', '.join(given)}")
+    envs, methods = suite_plants_methods(args.suite)
+    args.envs = [{"id": i, "kwargs": dict(k)} for i, k in envs]
+    args.method = [",".join(methods)]
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """Parse and resolve `ni4c-bench` arguments (usage errors exit with status 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    _resolve_suite(parser, args)
     methods: list[str] = []
     for chunk in args.method:
         for name in chunk.split(","):
@@ -149,6 +176,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args.seeds = list(dict.fromkeys(args.seeds))
     if args.jobs is None:
         args.jobs = default_jobs()
+    if args.out is None:
+        args.out = (suite_default_out(args.suite, args.budget) if args.suite else "results")
     ev = _budgets.eval_budget(args.budget)
     args.n_eval = args.n_eval or ev["n"]
     args.grid = args.grid or ev["grid"]
