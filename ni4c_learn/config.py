@@ -69,16 +69,32 @@ class ModelConfig:
     """The learner's V = eᵀQe: "system" (``Q`` above, else the system's Q: the paper) or
     "riccati" (Q = the Riccati solution of the black-box LQR design, `ni4c_learn.design`,
     scaled to the system Q's trace; α then defaults to half V's decay rate along that loop).
-    Either way the system's Q still judges convergence in the ROA rule."""
+    "neural" is a convex neural V around that Riccati quadratic (`ni4c_learn.lyapunov.ConvexV`,
+    trained in stage 2). Either way the system's Q still judges convergence in the ROA rule."""
+    lyapunov_trained: bool = False
+    """Train the quadratic V's factor L (``Q = LLᵀ + εI``, starting at the Q above) jointly with
+    NN_P and π in stage 2 (a "neural" V is always trained)."""
     policy: str = "mlp"
     """"mlp" (π = bounded MLP, the paper) or "lqr" (π's linear part fixed to the black-box LQR
     gain, a gated MLP adding the nonlinear part: the true closed loop's Jacobian at x_eq is the
     LQR loop's, Hurwitz whenever the linearisation is; see `ni4c_learn.nets.BoundedPolicy`)."""
+    gain_choice: str = "region"
+    """How the black-box LQR design (``policy="lqr"`` / ``lyapunov="riccati"``) picks its input
+    weight r: "region" (largest saturation-free Riccati ellipsoid inside the training box, from
+    the linearisation alone) or "model" (largest simulated ROA of the seeded policy on the
+    learned model ``f̂₀ + ĝ`` after stage 1: adds a drift net f̂₀ to the model, trained in
+    stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`)."""
+    gain_r: float | None = None
+    """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps
+    its design); given by hand it overrides ``gain_choice``."""
 
     def __post_init__(self) -> None:
         _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
-        _one_of("lyapunov", self.lyapunov, ("system", "riccati"))
+        _one_of("lyapunov", self.lyapunov, ("system", "riccati", "neural"))
         _one_of("policy", self.policy, ("mlp", "lqr"))
+        _one_of("gain_choice", self.gain_choice, ("region", "model"))
+        if self.gain_r is not None and not self.gain_r > 0:
+            raise ValueError(f"gain_r must be > 0, got {self.gain_r}")
         for name in ("hidden", "depth"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -136,6 +152,11 @@ class TrainConfig:
     """Learning-rate floor (the authors' code: 1e-4)."""
     weight_decay: float = 0.0
     """Adam (L2) weight decay of stage 1 (the authors' code used 3e-7)."""
+    select_starts: int = 300
+    """Starts (uniform in the ROA box) of each simulated ROA on the learned model that
+    ``gain_choice="model"`` compares designs by."""
+    select_horizon: float = 10.0
+    """Seconds simulated per start in those comparisons."""
 
     def __post_init__(self) -> None:
         _one_of("data", self.data, ("derivatives", "transitions"))
@@ -145,7 +166,7 @@ class TrainConfig:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
-        for name in ("epochs", "batch_size"):
+        for name in ("epochs", "batch_size", "select_starts"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.epochs_stage2 is not None and int(self.epochs_stage2) < 1:
@@ -154,6 +175,8 @@ class TrainConfig:
             raise ValueError(
                 f"lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}"
             )
+        if not self.select_horizon > 0:
+            raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:
             raise ValueError(f"obs_noise must be >= 0, got {self.obs_noise}")
 

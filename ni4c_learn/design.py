@@ -22,11 +22,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import eigvalsh, solve_continuous_are
+from scipy.linalg import eigvalsh, expm, solve_continuous_are
 
 from ni4c_learn.linearize import linearize
 
-__all__ = ["LinearDesign", "linear_design", "decay_alpha", "linear_region_level", "R_SCALES"]
+__all__ = [
+    "LinearDesign",
+    "linear_design",
+    "redesign",
+    "held_input_radius",
+    "decay_alpha",
+    "linear_region_level",
+    "R_SCALES",
+]
 
 R_SCALES = tuple(10.0**k for k in np.arange(-6.0, 3.01, 0.5))
 
@@ -130,31 +138,64 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float | None = No
     Ae, Be = A[np.ix_(err, err)], B[err]
     Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
     ubar = 0.5 * (system.u_high - system.u_low)
-    design, best = None, -np.inf
+    best_r, best = None, -np.inf
     for r in R_SCALES:
-        R = r * np.diag(1.0 / ubar**2)
-        try:
-            S = solve_continuous_are(Ae, Be, Q, R)
-        except (np.linalg.LinAlgError, ValueError):
+        solved = _lqr(Ae, Be, Q, ubar, r)
+        if solved is None:
             continue
-        K = np.linalg.solve(R, Be.T @ S)
-        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(S))):
-            continue
+        S, K = solved
+        if held_input_radius(Ae, Be, K, system.dt) >= 1.0:
+            continue  # the continuous design is unstable once its input is held over dt
         # log volume of the largest V_S-ellipsoid free of saturation inside the region: a set
         # the saturated loop provably keeps and shrinks (the linear loop decreases V_S in it)
         c = linear_region_level(system, S, K, region)
         log_volume = 0.5 * len(err) * np.log(c) - 0.5 * np.linalg.slogdet(S)[1]
         if log_volume > best:
-            design, best = (r, R, S, K), log_volume
-    if design is None:
+            best_r, best = r, log_volume
+    if best_r is None:
         raise ValueError(f"{system.name}: no LQR design found (is (A, B) stabilisable at x_eq?)")
-    r, R, S, K = design
-    S = 0.5 * (S + S.T)
-    M = Q + K.T @ R @ K
-    L = np.linalg.cholesky(S)
-    Li = np.linalg.inv(L)
-    decay = float(eigvalsh(Li @ M @ Li.T).min())
-    return LinearDesign(Ae, Be, K, S, float(r), decay, np.linalg.eigvals(Ae - Be @ K), queries)
+    return redesign(LinearDesign(Ae, Be, None, None, 0.0, 0.0, None, queries), system, best_r, Q)
+
+
+def _lqr(Ae, Be, Q, ubar, r) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(S, K)`` of the LQR problem with ``R = r · diag(1/ū²)``, or None where it has none."""
+    R = r * np.diag(1.0 / ubar**2)
+    try:
+        S = solve_continuous_are(Ae, Be, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    K = np.linalg.solve(R, Be.T @ S)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(S))):
+        return None
+    return 0.5 * (S + S.T), K
+
+
+def held_input_radius(A: np.ndarray, B: np.ndarray, K: np.ndarray, dt: float) -> float:
+    """Spectral radius of the sampled linear loop ``x⁺ = (A_d − B_d K) x``, ``A_d = e^{A dt}``,
+    ``B_d = ∫₀^dt e^{As} ds B``: the input held over each control period as the plant runs it
+    (< 1: the sampled loop is stable; a high-gain LQR design can be stable in continuous time
+    and unstable sampled)."""
+    ne, nu = B.shape
+    M = np.zeros((ne + nu, ne + nu))
+    M[:ne, :ne], M[:ne, ne:] = A, B
+    E = expm(M * float(dt))
+    return float(np.abs(np.linalg.eigvals(E[:ne, :ne] - E[:ne, ne:] @ K)).max())
+
+
+def redesign(design: LinearDesign, system, r: float, Q=None) -> LinearDesign:
+    """``design``'s linearisation with the LQR gain, Riccati V and decay rate of input weight
+    ``r`` (no new queries: ``queries`` is kept). Raises ValueError if ``r`` has no solution."""
+    Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
+    ubar = 0.5 * (system.u_high - system.u_low)
+    solved = _lqr(design.A, design.B, Q, ubar, r)
+    if solved is None:
+        raise ValueError(f"{system.name}: no LQR solution for input weight r={r}")
+    S, K = solved
+    R = r * np.diag(1.0 / ubar**2)
+    Li = np.linalg.inv(np.linalg.cholesky(S))
+    decay = float(eigvalsh(Li @ (Q + K.T @ R @ K) @ Li.T).min())
+    return LinearDesign(design.A, design.B, K, S, float(r), decay,
+                        np.linalg.eigvals(design.A - design.B @ K), design.queries)
 
 
 def decay_alpha(design: LinearDesign, Q) -> float:

@@ -19,7 +19,15 @@ from torch import nn
 
 from ni4c_learn.config import ModelConfig, TrainConfig
 from ni4c_learn.data import Dataset
-from ni4c_learn.nets import BoundedPolicy, ErrorMap, InputEffectNet, PNet, StableHypothesis
+from ni4c_learn.lyapunov import make_lyapunov
+from ni4c_learn.nets import (
+    BoundedPolicy,
+    DriftNet,
+    ErrorMap,
+    InputEffectNet,
+    PNet,
+    StableHypothesis,
+)
 
 __all__ = [
     "NI4CModel",
@@ -87,9 +95,16 @@ class NI4CModel(nn.Module):
         # a plant without α and no choice made yet (an unfitted agent): a placeholder that
         # `NI4C.fit` replaces by its black-box choice before training
         alpha = 1.0 if alpha is None else float(alpha)
-        self.fs = StableHypothesis(self.p, Q, alpha, cfg.eps)
+        err_half = half[list(system.error_indices)]
+        V = make_lyapunov(cfg.lyapunov, Q, cfg.lyapunov_trained, err_half, cfg.hidden)
+        self.fs = StableHypothesis(self.p, V, alpha, cfg.eps)
         self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw,
                                 seeded=cfg.policy == "lqr", ne=ne)
+        # the learned drift f̂₀, only where a design is judged on the learned model
+        self.f0 = None
+        if cfg.gain_choice == "model":
+            self.f0 = DriftNet(self.emap, nx, scales.get("f0_scale", np.ones(nx)), cfg.hidden,
+                               cfg.depth)
         res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
         self.register_buffer("res_scale", res_scale)
         self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
@@ -132,6 +147,7 @@ def compute_scales(system, data: Dataset, cfg: ModelConfig, tc: TrainConfig) -> 
     half = _half_widths(system, cfg.region)[1][err]
     d_mean = float(((e / half) ** 2).sum(axis=1).mean())
     return {
+        "f0_scale": _row_scale(data.f0, floor=tc.scale_floor),
         "g_scale": g_scale,
         "res_scale": res_scale,
         "v_mean": max(v_mean, 1e-12),
@@ -141,7 +157,8 @@ def compute_scales(system, data: Dataset, cfg: ModelConfig, tc: TrainConfig) -> 
 
 # ----------------------------------------------------------------------------- stage 1 (eq. 7)
 def stage1_tensors(m: NI4CModel, data: Dataset) -> list[torch.Tensor]:
-    """[(N, 2, nx+nu) stacked inputs (x̃, ũ) and (x̃, 0̃), (N, nx) normalised targets]."""
+    """[(N, 2, nx+nu) stacked inputs (x̃, ũ) and (x̃, 0̃), (N, nx) normalised targets] and, for
+    a model with a drift net, its (N, nx) normalised targets ``(f(x, 0) − f(x_eq, 0)) / s₀``."""
     g = m.g
     dt = m.emap.x_eq.dtype  # the model's float type
     x = torch.as_tensor(data.x, dtype=dt)
@@ -152,17 +169,25 @@ def stage1_tensors(m: NI4CModel, data: Dataset) -> list[torch.Tensor]:
         un = (u - g.u_center) / g.u_scale
         u0 = (-g.u_center / g.u_scale).expand_as(un)
         inp = torch.stack([torch.cat([xn, un], -1), torch.cat([xn, u0], -1)], 1).contiguous()
-    return [inp, gn]
+        if m.f0 is None:
+            return [inp, gn]
+        f0n = (torch.as_tensor(data.f0, dtype=dt) - m.f0.f_eq) / m.f0.out_scale
+    return [inp, gn, f0n]
 
 
 def stage1_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
-    """Eq. 7 in normalised output units: ``mean ‖(h(x̃,ũ) − h(x̃,0̃)) − (f(x,u) − f(x,0))/s‖²``."""
-    h = m.g.h
+    """Eq. 7 in normalised output units: ``mean ‖(h(x̃,ũ) − h(x̃,0̃)) − (f(x,u) − f(x,0))/s‖²``,
+    plus, for a model with a drift net, the drift's ``mean ‖f̂₀(x)/s₀ − f(x,0)/s₀‖²``."""
+    h, f0 = m.g.h, m.f0
+    nx = m.emap.x_eq.shape[0]
 
-    def loss(inp: torch.Tensor, gn: torch.Tensor) -> torch.Tensor:
+    def loss(inp: torch.Tensor, gn: torch.Tensor, f0n: torch.Tensor | None = None) -> torch.Tensor:
         b, _, k = inp.shape
         out = h(inp.reshape(2 * b, k)).reshape(b, 2, -1)
-        return ((out[:, 0] - out[:, 1] - gn) ** 2).sum(-1).mean()
+        value = ((out[:, 0] - out[:, 1] - gn) ** 2).sum(-1).mean()
+        if f0n is not None:
+            value = value + ((f0.normalised(inp[:, 1, :nx]) - f0n) ** 2).sum(-1).mean()
+        return value
 
     return loss
 
@@ -179,8 +204,8 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
         f0e = torch.as_tensor(data.f0, dtype=dt).index_select(-1, err)
         xn = m.emap.normalise(x)
         e = m.emap.error(x)
-        grad = 2.0 * e @ fs.Q
-        v = (e * (e @ fs.Q)).sum(-1, keepdim=True)
+        v, grad = fs.V.value_grad(e)  # a trained V recomputes both in the loss
+        v, grad = v.detach(), grad.detach()
         g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
         if tc.weighting == "none":
             w = torch.ones(len(x), dtype=dt)
@@ -213,6 +238,7 @@ def stage2_loss(
     g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
     inv_r = (1.0 / m.res_scale).detach()
     ne, rank, alpha = p.ne, p.rank, fs.alpha
+    trained_v = fs.trained_v
     nx = m.emap.x_eq.shape[0]
     h_rest = list(g.h.hidden)[1:]
     w_out = g.h.out.weight.index_select(0, err).detach()
@@ -220,6 +246,9 @@ def stage2_loss(
 
     def loss(xn, e, grad, v, g2, w, f0r, h0, hx):
         b = xn.shape[0]
+        if trained_v:
+            v, grad = fs.V.value_grad(e)
+            g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
         un = (pi.action(pi.logits(xn, e)) - g.u_center) / g.u_scale
         # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
         hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))

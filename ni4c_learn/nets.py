@@ -19,6 +19,7 @@ from torch import nn
 __all__ = [
     "MLP",
     "InputEffectNet",
+    "DriftNet",
     "PNet",
     "StableHypothesis",
     "BoundedPolicy",
@@ -159,6 +160,40 @@ class InputEffectNet(nn.Module):
         return self.normalised(x, u) * self.out_scale
 
 
+class DriftNet(nn.Module):
+    """``f̂₀(x) = f(x_eq, 0) + s ⊙ (n(x̃) − n(x̃_eq))``: the learned drift, exact at x_eq.
+
+    With ĝ it makes a full learned model ``f̂(x, u) = f̂₀(x) + ĝ(x, u)`` of the plant, on which
+    NI4C judges candidate designs by simulation instead of spending plant rollouts
+    (`ni4c_learn.surrogate`). ``f(x_eq, 0)`` (buffer ``f_eq``, one black-box query) anchors it,
+    so a model whose equilibrium is the plant's keeps it: no fit error moves x_eq.
+
+    Parameters
+    ----------
+    emap : ErrorMap
+    nx : int
+    out_scale : (nx,) array
+        Per-row spread of ``f(x, 0)`` in the data (floored).
+    hidden, depth : see `MLP`.
+    """
+
+    def __init__(self, emap, nx, out_scale, hidden=64, depth=3):
+        super().__init__()
+        self.emap = emap
+        self.register_buffer("out_scale", torch.as_tensor(out_scale, dtype=torch.float32))
+        self.register_buffer("f_eq", torch.zeros(nx))
+        self.n = MLP(nx, nx, hidden, depth)
+
+    def normalised(self, xn: torch.Tensor) -> torch.Tensor:
+        """``n(x̃) − n(x̃_eq)`` for normalised states (the anchored drift over ``out_scale``)."""
+        flat = xn.reshape(-1, xn.shape[-1])
+        out = self.n(torch.cat([flat, self.emap.normalise(self.emap.x_eq)[None]]))
+        return (out[:-1] - out[-1:]).reshape(*xn.shape[:-1], -1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.f_eq + self.normalised(self.emap.normalise(x)) * self.out_scale
+
+
 class PNet(nn.Module):
     """NN_P: ``P(x) = A(x)ᵀA(x) + B(x) − B(x)ᵀ`` with A (l × ne), B (ne × ne) from one MLP of x̃.
 
@@ -191,29 +226,41 @@ class PNet(nn.Module):
 class StableHypothesis(nn.Module):
     """Theorem 1: ``f_s = −P∇V − ReLU(−W + αV) / max(‖∇V‖², ε') ∇V`` over error coordinates.
 
-    ``V = eᵀQe``, ``∇V = 2Qe``, ``W = ∇Vᵀ P ∇V``. The guard ``ε' = ε · 4 λ_min(Q)²`` is relative
-    to Q: since ``‖∇V‖² ≥ 4 λ_min(Q)² ‖e‖²`` it is active only where ``‖e‖² < ε`` (ε = 1e-9:
-    within 3e-5 of x_eq), and elsewhere f_s is exactly Theorem 1's, so ``∇Vᵀ f_s ≤ −αV``. (An
-    absolute ε would, with Q weights of 1e-4, weaken the decay over a visible part of the box.)
+    ``V`` is the learner's Lyapunov function (`ni4c_learn.lyapunov`: ``eᵀQe`` with a fixed or
+    trained Q, or a convex neural V), ``W = ∇Vᵀ P ∇V``. The guard ``ε' = ε · 4 λ_min(Q)²`` is
+    relative to V's (starting) quadratic part: since ``‖∇V‖² ≥ 4 λ_min(Q)² ‖e‖²`` it is active only
+    where ``‖e‖² < ε`` (ε = 1e-9: within 3e-5 of x_eq), and elsewhere f_s is exactly Theorem 1's,
+    so ``∇Vᵀ f_s ≤ −αV``. (An absolute ε would, with Q weights of 1e-4, weaken the decay over a
+    visible part of the box.)
     """
 
-    def __init__(self, pnet: PNet, Q, alpha: float, eps: float = 1e-9):
+    def __init__(self, pnet: PNet, V: nn.Module, alpha: float, eps: float = 1e-9):
         super().__init__()
         self.pnet = pnet
         self.emap = pnet.emap
-        self.register_buffer("Q", torch.as_tensor(Q, dtype=torch.float32))
+        self.V = V
         self.alpha = float(alpha)
-        lam_min = float(torch.linalg.eigvalsh(torch.as_tensor(Q, dtype=torch.float64)).min())
+        Q = V.matrix().detach().double()
+        lam_min = float(torch.linalg.eigvalsh(0.5 * (Q + Q.T)).min())
         # ‖∇V‖² ≥ 4 λ_min(Q)² ‖e‖²: the clamp below acts only where ‖e‖² < eps
         self.register_buffer("g2_min", torch.tensor(float(eps) * 4.0 * lam_min**2))
 
+    @property
+    def Q(self) -> torch.Tensor:
+        """The quadratic part of V (all of it for a quadratic V)."""
+        return self.V.matrix()
+
+    @property
+    def trained_v(self) -> bool:
+        """Whether V has weights of its own (trained with NN_P and π in stage 2)."""
+        return any(True for _ in self.V.parameters())
+
     def lyapunov(self, e: torch.Tensor) -> torch.Tensor:
-        return torch.einsum("...i,ij,...j->...", e, self.Q, e)
+        return self.V(e)
 
     def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
         e = self.emap.error(x)
-        grad = 2.0 * e @ self.Q  # Q symmetric
-        v = (e * (e @ self.Q)).sum(-1, keepdim=True)
+        v, grad = self.V.value_grad(e)
         p = self.pnet(x, masks)
         pg = (p @ grad.unsqueeze(-1)).squeeze(-1)
         w = (grad * pg).sum(-1, keepdim=True)

@@ -120,6 +120,8 @@ def load(cls, path: str | os.PathLike, env):
         raise ValueError(f"{model_path}: corrupt or unreadable weights ({exc})") from exc
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{model_path}: expected a state dict of tensors")
+    if "fs.Q" in state:  # files written before V became a module of its own
+        state["fs.V.Q"] = state.pop("fs.Q")
     # the saved model fields override the preset's; the preset's training options are the
     # defaults of a later refit (training options are never restored)
     agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"), **model_cfg)

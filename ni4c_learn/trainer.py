@@ -22,6 +22,7 @@ from ni4c_learn import persist
 from ni4c_learn.config import TrainConfig, option_names, resolve_config, split_options
 from ni4c_learn.data import Dataset, collect
 from ni4c_learn.io import to_jsonable
+from ni4c_learn.lyapunov import QuadraticV
 from ni4c_learn.model import (
     NI4CModel,
     compute_scales,
@@ -102,6 +103,9 @@ class NI4C:
         self.history: list[dict[str, Any]] = []
         self.last_fit: dict[str, Any] = {}
         self.design = None  # the black-box linear design, once an option needs it
+        # the options as given, before the design fills Q, alpha and gain_r in
+        self._given_config = self.model_config
+        self.design_choice: dict[str, Any] | None = None
         self._lr_steps = 0
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
@@ -223,30 +227,33 @@ class NI4C:
         """Apply the black-box linear design (`ni4c_learn.design`, ``2(nx + nu)`` counted
         queries, once per agent) where the options ask for it: a Riccati V
         (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for a plant
-        that gives none. The choices of Q and α go into the model's config (saved with it).
-        `fit` calls it; so does ``ni4c-train --resume`` before it rebuilds a model."""
+        that gives none. The design uses the input weight ``gain_r`` once one is chosen. The
+        choices of Q, α and r go into the model's config (saved with it). `fit` calls it; so
+        does ``ni4c-train --resume`` before it rebuilds a model."""
         mc, sys_ = self.model_config, self.system
-        riccati = mc.lyapunov == "riccati" and mc.Q is None
-        auto_alpha = mc.alpha is None and (sys_.alpha is None or mc.lyapunov == "riccati")
-        if not (riccati or auto_alpha or mc.policy == "lqr"):
+        given = dataclasses.replace(self._given_config, gain_r=mc.gain_r)
+        fitted_v = given.lyapunov in ("riccati", "neural")
+        riccati = fitted_v and given.Q is None
+        auto_alpha = given.alpha is None and (sys_.alpha is None or fitted_v)
+        if not (riccati or auto_alpha or given.policy == "lqr"):
             return
-        if self.design is None:
-            from ni4c_learn.design import linear_design
+        from ni4c_learn.design import decay_alpha, linear_design, redesign
 
+        if self.design is None:
             tc = self.train_config
             self.design = linear_design(self.env, region=mc.region, source=tc.data,
                                         obs_noise=tc.obs_noise)
             self.samples_used += self.design.queries
-        from ni4c_learn.design import decay_alpha
-
-        updates: dict[str, Any] = {}
+        if given.gain_r is not None and given.gain_r != self.design.r:
+            self.design = redesign(self.design, sys_, float(given.gain_r))
+        updates: dict[str, Any] = {"gain_r": float(self.design.r)}
         if riccati:
             S = self.design.S
             updates["Q"] = (S * np.trace(sys_.Q) / np.trace(S)).tolist()
         if auto_alpha:
-            Q = lyapunov_weight(sys_, dataclasses.replace(mc, **updates))
+            Q = lyapunov_weight(sys_, dataclasses.replace(given, **updates))
             updates["alpha"] = decay_alpha(self.design, Q)
-        self.model_config = dataclasses.replace(mc, **updates)
+        self.model_config = dataclasses.replace(given, **updates)
 
     def _fit_config(self, **overrides: Any) -> TrainConfig:
         """This fit's TrainConfig: the agent's with ``overrides`` (None values ignored)."""
@@ -284,15 +291,11 @@ class NI4C:
                 torch.manual_seed(self.seed + 1)
                 if not skip_stage1:
                     scales = compute_scales(self.system, data, self.model_config, tc)
-                    self.model = NI4CModel(self.system, self.model_config, scales)
-                    if self.model_config.policy == "lqr":
-                        pi = self.model.pi
-                        pi.gain.copy_(torch.as_tensor(self.design.K))
-                        xn = self.model.emap.normalise(torch.as_tensor(data.x, dtype=torch.float32))
-                        xn_eq = self.model.emap.normalise(self.model.emap.x_eq)
-                        pi.reach.copy_((xn - xn_eq).abs().amax(0))
+                    self._build_model(scales, data, tc)
                     gen = torch.Generator().manual_seed(self.seed + 2)
                     run_stage(self._stage1(data, val, tc), gen, log, ckpt, progress)
+                    if self.model.f0 is not None and self._given_config.gain_r is None:
+                        self._choose_gain(scales, data, tc)
                     if on_stage_end is not None:
                         on_stage_end("stage1", self)
                 torch.manual_seed(self.seed + 3)  # stage 2 starts alike after a resume
@@ -322,19 +325,54 @@ class NI4C:
             torch.set_flush_denormal(flushed_before)
         self.model.eval()
 
+    def _build_model(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig,
+                     identified: dict[str, torch.Tensor] | None = None) -> None:
+        """A fresh model for this config and data: the LQR seed in π, f̂₀'s anchor ``f(x_eq, 0)``
+        (one counted sample from the data's source) or, given ``identified``, ĝ and f̂₀ kept."""
+        self.model = m = NI4CModel(self.system, self.model_config, scales)
+        if identified is not None:
+            m.load_state_dict({**m.state_dict(), **identified})
+        elif m.f0 is not None:
+            sys_ = self.system
+            at_eq = self.collect_data(1, self.seed, tc, x=sys_.x_eq[None],
+                                      u=np.zeros((1, sys_.action_dim)))
+            m.f0.f_eq.copy_(torch.as_tensor(at_eq.f0[0], dtype=torch.float32))
+        if self.model_config.policy == "lqr":
+            m.pi.gain.copy_(torch.as_tensor(self.design.K))
+            xn = m.emap.normalise(torch.as_tensor(data.x, dtype=torch.float32))
+            m.pi.reach.copy_((xn - m.emap.normalise(m.emap.x_eq)).abs().amax(0))
+
+    def _choose_gain(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig) -> None:
+        """``gain_choice="model"``: pick r on the learned model (`ni4c_learn.surrogate`), then
+        rebuild P, f_s and π for that design around the trained ĝ and f̂₀."""
+        from ni4c_learn.surrogate import choose_gain
+
+        r, scores = choose_gain(self, tc.select_starts, tc.select_horizon)
+        self.design_choice = {"r": r, "model_roa": scores, "starts": int(tc.select_starts),
+                              "horizon": float(tc.select_horizon),
+                              "region_choice": float(self.design.r)}
+        if r == self.design.r:
+            return
+        identified = {k: v for k, v in self.model.state_dict().items()
+                      if k.startswith(("g.", "f0."))}
+        self.model_config = dataclasses.replace(self.model_config, gain_r=r)
+        self.prepare_design()
+        self._build_model(scales, data, tc, identified)
+
     def _stage1(self, data: Dataset, val: Dataset, tc: TrainConfig) -> Stage:
         m = self.model
-        return Stage("stage1", list(m.g.parameters()), stage1_loss(m), stage1_tensors(m, data),
-                     stage1_tensors(m, val), [m.g], tc.epochs, tc.batch_size, tc.lr, tc.lr_decay,
-                     min(tc.lr_min, tc.lr), tc.weight_decay)
+        params = [*m.g.parameters(), *([] if m.f0 is None else m.f0.parameters())]
+        return Stage("stage1", params, stage1_loss(m), stage1_tensors(m, data),
+                     stage1_tensors(m, val), [m.g] if m.f0 is None else [m.g, m.f0], tc.epochs,
+                     tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr), tc.weight_decay)
 
     def _stage2(self, data: Dataset, val: Dataset, tc: TrainConfig, reduce) -> Stage:
         m = self.model
         m.g.eval()  # frozen ĝ: no dropout in stage 2
         m.g.requires_grad_(False)
-        params = [*m.p.parameters(), *m.pi.parameters()]
+        params = [*m.p.parameters(), *m.pi.parameters(), *m.fs.V.parameters()]
         return Stage("stage2", params, stage2_loss(m, reduce), stage2_tensors(m, data, tc),
-                     stage2_tensors(m, val, tc), [m.p, m.pi], tc.epochs_stage2 or tc.epochs,
+                     stage2_tensors(m, val, tc), [m.p, m.pi, m.fs.V], tc.epochs_stage2 or tc.epochs,
                      tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr))
 
     # ------------------------------------------------------------------ Algorithm 2
@@ -405,17 +443,26 @@ class NI4C:
         return np.clip(u, self.system.u_low, self.system.u_high)
 
     def lyapunov_function(self) -> Callable[[np.ndarray], np.ndarray]:
-        """The learner's own ``V(x) = eᵀQe`` (the model's Q: the system's, or the Riccati one
-        with ``lyapunov="riccati"``) as a batched numpy callable ``(B, nx) -> (B,)``; its
-        attribute ``S`` is that Q (what `ni4c_learn.certify` certifies sublevel sets of)."""
-        S = self.model.fs.Q.double().numpy().copy()
-        system = self.system
+        """The learner's own V (`ni4c_learn.lyapunov`: ``eᵀQe`` with the system's, the Riccati
+        or the trained Q, or the convex neural V) as a batched numpy callable
+        ``(B, nx) -> (B,)``; for a quadratic V its attribute ``S`` is Q (what
+        `ni4c_learn.certify` certifies sublevel sets of)."""
+        V_net, system = self.model.fs.V, self.system
+        if isinstance(V_net, QuadraticV):
+            S = V_net.matrix().detach().double().numpy().copy()
+
+            def V(x: np.ndarray) -> np.ndarray:
+                e = system.error(np.asarray(x, dtype=np.float64))
+                return np.einsum("...i,ij,...j->...", e, S, e)
+
+            V.S = S
+            return V
 
         def V(x: np.ndarray) -> np.ndarray:
             e = system.error(np.asarray(x, dtype=np.float64))
-            return np.einsum("...i,ij,...j->...", e, S, e)
+            with torch.no_grad():
+                return V_net(torch.as_tensor(e, dtype=torch.float32)).double().numpy()
 
-        V.S = S
         return V
 
     # ------------------------------------------------------------------ persistence

@@ -1,0 +1,96 @@
+"""The learned model as a plant: NI4C judges candidate designs on ``f̂(x, u) = f̂₀(x) + ĝ(x, u)``.
+
+After stage 1 a model with a drift net (``gain_choice="model"``) is a full model of the plant,
+learned from the same data (`ni4c_learn.nets.DriftNet`, `ni4c_learn.nets.InputEffectNet`).
+`learned_plant` wraps it as a `ControlSystem` with the true plant's facts (bounds, regions, dt, Q)
+and that vector field, so the project's one rollout (`ni4c_learn.rollout.rollout`, RK4 over dt,
+the ROA rule) simulates it. `choose_gain` compares the seeded policy for every input weight of
+the design's grid by its simulated ROA on that model: what the LQR baseline does on the true
+plant with plant rollouts, here for no plant samples at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from ni4c_envs.system import ControlSystem, EquilibriumWarning
+from ni4c_learn.design import R_SCALES, held_input_radius, redesign
+from ni4c_learn.rollout import rollout, wrap_starts
+
+if TYPE_CHECKING:
+    from ni4c_learn.trainer import NI4C
+
+__all__ = ["learned_plant", "model_roa", "choose_gain", "CANDIDATE_R"]
+
+CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
+
+
+def learned_plant(model, system: ControlSystem) -> ControlSystem:
+    """``system`` with its vector field replaced by the model's ``f̂₀ + ĝ`` (float32 nets,
+    float64 in and out). Raises ValueError if the model has no drift net."""
+    if model.f0 is None:
+        raise ValueError("the model has no drift net: build it with gain_choice='model'")
+    model.eval()
+
+    def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            xt = torch.as_tensor(x, dtype=torch.float32)
+            ut = torch.as_tensor(u, dtype=torch.float32)
+            return (model.f0(xt) + model.g(xt, ut)).double().numpy()
+
+    with warnings.catch_warnings():
+        # a learned model's f(x_eq, u_eq) is ~0 only up to its fit error
+        warnings.simplefilter("ignore", EquilibriumWarning)
+        return dataclasses.replace(system, f=f, name=f"{system.name} (learned model)")
+
+
+def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int) -> float:
+    """Fraction of ``n`` uniform starts of the ROA box that ``policy`` brings to x_eq on
+    ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`)."""
+    rng = np.random.default_rng(seed)
+    box = plant.region("roa")
+    x0 = wrap_starts(plant, rng.uniform(box[0], box[1], size=(int(n), plant.state_dim)))
+    steps = max(1, int(round(float(horizon) / plant.dt)))
+    return float(rollout(plant, policy, x0, steps).success.mean())
+
+
+def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, float]]:
+    """The input weight r whose seeded policy has the largest simulated ROA on the learned model.
+
+    Every candidate (`CANDIDATE_R` and the design's own r) whose linear loop is stable with the
+    input held over dt (`ni4c_learn.design.held_input_radius` < 1) is tried with the agent's policy
+    network as it stands after stage 1 (its learned part still zero: the saturated LQR law of
+    that r) on the same starts; ties keep the design's own r. The policy's gain is restored.
+
+    Returns
+    -------
+    r : float
+    scores : dict
+        ``{"%g" % r: model ROA fraction}`` per candidate (kept in ``agent.design_choice``).
+    """
+    design, system, pi = agent.design, agent.system, agent.model.pi
+    plant = learned_plant(agent.model, system)
+    seed = agent.seed + 11
+    gain = pi.gain.clone()
+    scores: dict[float, float] = {}
+    try:
+        for r in sorted({float(design.r), *CANDIDATE_R}):
+            try:
+                K = redesign(design, system, r).K
+            except ValueError:
+                continue
+            if held_input_radius(design.A, design.B, K, system.dt) >= 1.0:
+                continue
+            pi.gain.copy_(torch.as_tensor(K, dtype=torch.float32))
+            scores[r] = model_roa(plant, agent.policy, n, horizon, seed)
+    finally:
+        pi.gain.copy_(gain)
+    best = max(scores, key=lambda r: (scores[r], r == float(design.r)))
+    return best, {f"{r:g}": s for r, s in scores.items()}
+
+
