@@ -50,9 +50,10 @@ class RandomWeights(Study):
         rows, fields = [], {}
         for seed in s["seeds"]:
             agent = get_method("ni4c-paper")(env, seed=int(seed))  # random weights, no fit
-            fs = agent.model.fs
-            Q = fs.Q.double().numpy()
+            fs = agent.model.fs  # the Theorem-1 hypothesis f_s(x) on the error rows
+            Q = np.asarray(agent.lyapunov_function().S, dtype=np.float64)  # V = eᵀQe
             cfg = agent.model_config
+            alpha = float(cfg.alpha if cfg.alpha is not None else system.alpha)
             torch.manual_seed(int(seed))
             layers: list[torch.nn.Module] = []
             width = 2
@@ -84,13 +85,13 @@ class RandomWeights(Study):
                 v0 = np.einsum("bi,ij,bj->b", x0, Q, x0)
                 v1 = np.einsum("bi,ij,bj->b", end, Q, end)
                 # Theorem 1's bound V(x_T) <= V(x_0) exp(-alpha T), with 1% slack
-                conv = float(np.mean(v1 <= 1.01 * v0 * np.exp(-fs.alpha * steps * system.dt)))
+                conv = float(np.mean(v1 <= 1.01 * v0 * np.exp(-alpha * steps * system.dt)))
                 fx = field(xg)
                 vdot = np.einsum("bi,ij,bj->b", 2 * xg, Q, fx)
                 v = np.einsum("bi,ij,bj->b", xg, Q, xg)
-                margin = float(np.max(vdot + fs.alpha * v))
+                margin = float(np.max(vdot + alpha * v))
                 rows.append({"seed": int(seed), "field": kind, "converged": conv,
-                             "max_vdot_plus_alpha_v": margin, "alpha": float(fs.alpha)})
+                             "max_vdot_plus_alpha_v": margin, "alpha": alpha})
                 if seed == s["seeds"][0]:
                     fields[kind] = (mi, mj, fx[:, 0].reshape(mi.shape),
                                     fx[:, 1].reshape(mi.shape), traj)

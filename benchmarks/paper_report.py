@@ -1,0 +1,271 @@
+"""Write the README's *Results* and *Does it reproduce?* sections from committed tables.
+
+Usage::
+
+    python -m benchmarks.paper_report [--results benchmarks/results/paper \\
+        --results benchmarks/results/paper_budget] [--readme README.md] [--print]
+
+Every number written comes from a table a bench or suite run committed: per plant, the first
+``--results`` folder holding ``<plant>/results.json`` (the head-to-head) and, for the studies,
+``<folder>/studies/<name>/table.json``. What no folder holds is reported as *not run*, never
+filled in. The generated Markdown replaces what lies between ``<!-- paper-results -->`` /
+``<!-- /paper-results -->`` and ``<!-- paper-reproduce -->`` / ``<!-- /paper-reproduce -->``
+in the README (atomic write); ``--print`` prints it instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from benchmarks.cells import env_tag
+from benchmarks.suite_def import PAPER_METHODS, PAPER_PLANTS
+from ni4c_learn.io import atomic_write_text
+
+__all__ = ["results_section", "reproduce_section", "update_readme", "main", "MARKERS"]
+
+DEFAULT_RESULTS = ("benchmarks/results/paper", "benchmarks/results/paper_budget")
+MARKERS = {"results": ("<!-- paper-results -->", "<!-- /paper-results -->"),
+           "reproduce": ("<!-- paper-reproduce -->", "<!-- /paper-reproduce -->")}
+COMPARABLE = 0.02  # "comparable" ROA: within 2 percentage points
+
+
+def _f(v: Any, d: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return f"{v:.{d}f}" if isinstance(v, float) else str(v)
+
+
+def _label(env_id: str, kw: dict[str, Any]) -> str:
+    return env_id + (" (" + ", ".join(f"{k}={v}" for k, v in sorted(kw.items())) + ")"
+                     if kw else "")
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _plant_results(folders: Sequence[Path], tag: str) -> tuple[Path | None, dict | None]:
+    for f in folders:
+        res = _load(f / tag / "results.json")
+        if res is not None:
+            return f / tag, res
+    return None, None
+
+
+def _study(folders: Sequence[Path], name: str) -> tuple[Path | None, dict | None]:
+    for f in folders:
+        tab = _load(f / "studies" / name / "table.json")
+        if tab is not None:
+            return f / "studies" / name, tab
+    return None, None
+
+
+def _method_stats(res: dict[str, Any], method: str) -> dict[str, Any] | None:
+    """Mean ± std over seeds and the union of the per-seed 95% intervals, from results.json."""
+    summ = (res.get("summary") or {}).get(method)
+    if not summ or not summ.get("seeds_ok"):
+        return None
+    cis = [c["roa"]["ci95"] for c in res.get("cells", [])
+           if c.get("method") == method and c.get("status") == "ok" and c.get("roa")]
+    out = {k: summ.get(k) or {} for k in ("roa_fraction", "roa_inside_train",
+                                          "roa_outside_train", "plant_samples", "fit_seconds")}
+    out["ci"] = [min(c[0] for c in cis), max(c[1] for c in cis)] if cis else None
+    out["seeds"] = f"{len(summ['seeds_ok'])}/{len(summ.get('seeds') or [])}"
+    return out
+
+
+def _ms(stat: dict[str, Any], d: int = 3) -> str:
+    if not stat or stat.get("mean") is None:
+        return "–"
+    return f"{stat['mean']:.{d}f} ± {(stat.get('std') or 0.0):.{d}f}"
+
+
+def results_section(folders: Sequence[Path], root: Path) -> str:
+    """The Results table (every plant × method) and the key figures, as Markdown."""
+    lines = ["| plant | method | seeds ok | ROA (mean ± std) | 95% interval | inside train | "
+             "outside train | plant samples | fit time [s] | source |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    figs = []
+    for env_id, kw in PAPER_PLANTS:
+        tag = env_tag(env_id, kw)
+        where, res = _plant_results(folders, tag)
+        for m in PAPER_METHODS:
+            st = _method_stats(res, m) if res else None
+            if st is None:
+                lines.append(f"| {_label(env_id, kw)} | {m} | – | not run | | | | | | |")
+                continue
+            ci = st["ci"]
+            src = where.relative_to(root) if where.is_relative_to(root) else where
+            lines.append(
+                f"| {_label(env_id, kw)} | {m} | {st['seeds']} | {_ms(st['roa_fraction'])} | "
+                + (f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "–")
+                + f" | {_ms(st['roa_inside_train'])} | {_ms(st['roa_outside_train'])} | "
+                f"{_ms(st['plant_samples'], 0)} | {_ms(st['fit_seconds'], 1)} | `{src}` |")
+        if where is not None and (where / "roa_maps.png").exists():
+            figs.append(f"[{_label(env_id, kw)}]({(where / 'roa_maps.png').relative_to(root)})"
+                        if (where / "roa_maps.png").is_relative_to(root) else "")
+    notes = ["", "ROA: fraction of the plant's shared evaluation starts the closed loop brings to "
+             "x_eq (the README's rule); mean ± std over seeds; 95% interval: the union of the "
+             "per-seed Wilson intervals; plant samples: each method's own count (`plant_samples`)."
+             " *not run*: no committed table holds that cell yet."]
+    if figs:
+        notes.append("ROA maps: " + " · ".join(f for f in figs if f) + ".")
+    studies = []
+    for f in folders:
+        for fig in sorted((f / "studies").glob("*/figure.png")):
+            if fig.is_relative_to(root):
+                studies.append(f"[{fig.parent.name}]({fig.relative_to(root)})")
+        if studies:
+            break
+    notes.append("Study figures: " + (" · ".join(studies) if studies else
+                                      "not run yet (`ni4c-bench --suite paper`)") + ".")
+    return "\n".join(lines + notes)
+
+
+def _roa(folders: Sequence[Path], env_id: str, kw: dict, method: str) -> float | None:
+    _, res = _plant_results(folders, env_tag(env_id, kw))
+    st = _method_stats(res, method) if res else None
+    return None if st is None else st["roa_fraction"].get("mean")
+
+
+def _rows(folders: Sequence[Path], name: str) -> list[dict[str, Any]] | None:
+    _, tab = _study(folders, name)
+    return None if tab is None else list(tab.get("rows") or [])
+
+
+def _verdict(ok: bool | None) -> str:
+    return "not run" if ok is None else ("holds" if ok else "does not hold")
+
+
+def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
+    """``(claim, paper's method (ni4c-paper), ours (ni4c), verdict)`` rows."""
+    out = []
+    for env_id, kw in PAPER_PLANTS:
+        p = _roa(folders, env_id, kw, "ni4c-paper")
+        o = _roa(folders, env_id, kw, "ni4c")
+        base = [v for v in (_roa(folders, env_id, kw, m) for m in ("lqr", "ppo")) if v is not None]
+        ok = None if p is None or not base else p >= max(base) - COMPARABLE
+        best = f"; best baseline {max(base):.3f}" if base else ""
+        out.append((f"{_label(env_id, kw)}: ROA larger than or comparable (within "
+                    f"{COMPARABLE:.2f}) to the baselines'", _f(p), _f(o) + best, _verdict(ok)))
+    rw = _rows(folders, "random_weights")
+    if rw:
+        th = [r for r in rw if r["field"].startswith("Theorem")]
+        pl = [r for r in rw if r["field"].startswith("plain")]
+        ok = all(r["converged"] == 1.0 and r["max_vdot_plus_alpha_v"] <= 1e-4 for r in th)
+        out.append(("Random weights: Theorem-1 f_s is stable without training, a plain MLP is "
+                    "not (starts decayed at rate α)",
+                    _f(min(r["converged"] for r in th)),
+                    f"plain MLP {_f(max(r['converged'] for r in pl))}", _verdict(ok)))
+    else:
+        out.append(("Random weights: Theorem-1 f_s is stable without training", "–", "–",
+                    _verdict(None)))
+    al = _rows(folders, "alpha")
+    if al:
+        def spread(plant: str) -> float | None:
+            ts = [r.get("settling_s") for r in al if r["plant"] == plant]
+            ts = [t for t in ts if t is not None]
+            return (max(ts) - min(ts)) if len(ts) >= 2 else None
+
+        pend = [spread("NLinkPendulum-v0 (n=2)"), spread("CartPole-NI4C-v0")]
+        veh = spread("VehiclePath-v0")
+        ok = None if veh is None or None in pend else min(pend) > veh
+        out.append(("α changes the pendulums' responses much more than the vehicle's "
+                    "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)",
+                    " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–", _verdict(ok)))
+    else:
+        out.append(("α changes the pendulums' responses more than the vehicle's", "–", "–",
+                    _verdict(None)))
+    dp = _rows(folders, "depth")
+    if dp:
+        def delta(plant: str) -> float | None:
+            r2 = next((r.get("roa") for r in dp if r["plant"] == plant and r["depth"] == 2), None)
+            r3 = next((r.get("roa") for r in dp if r["plant"] == plant and r["depth"] == 3), None)
+            return None if r2 is None or r3 is None else r2 - r3
+
+        d2, dv = delta("NLinkPendulum-v0 (n=2)"), delta("VehiclePath-v0")
+        ok = None if d2 is None or dv is None else (d2 < 0 and abs(dv) <= COMPARABLE)
+        out.append(("Depth: 2 layers reduce the 2-link's ROA slightly, the vehicle's barely "
+                    "(ROA(2) − ROA(3), 2-link / vehicle)", f"{_f(d2)} / {_f(dv)}", "–",
+                    _verdict(ok)))
+    else:
+        out.append(("Depth: 2 vs 3 hidden layers", "–", "–", _verdict(None)))
+    a2 = _rows(folders, "algorithm2")
+    if a2:
+        rounds = [r for r in a2 if isinstance(r.get("round"), int)]
+        ok = len(rounds) >= 2 and rounds[-1]["roa"] > rounds[0]["roa"]
+        out.append(("Algorithm 2: the ROA grows from round 1 to the last round (2-link)",
+                    " → ".join(_f(r["roa"]) for r in rounds), "–", _verdict(ok)))
+    else:
+        out.append(("Algorithm 2: the ROA grows round by round", "–", "–", _verdict(None)))
+    mc = _rows(folders, "mc_dropout")
+    if mc:
+        r = next((r for r in mc if r["region"] == "outside training box"), None)
+        v = None if r is None else r.get("never_fails")
+        ok = None if v is None else v >= 0.1
+        out.append(("MC dropout: never fails on a significant part (≥ 10%) of the slice outside "
+                    "the training box", _f(v), "–", _verdict(ok)))
+    else:
+        out.append(("MC dropout: robust outside the training domain", "–", "–", _verdict(None)))
+    return out
+
+
+def reproduce_section(folders: Sequence[Path]) -> str:
+    """The 'Does it reproduce?' table as Markdown."""
+    lines = ["| paper claim | paper's method (`ni4c-paper`) | ours (`ni4c`) | verdict |",
+             "|---|---|---|---|"]
+    lines += [f"| {c} | {p} | {o} | {v} |" for c, p, o, v in _claims(folders)]
+    lines += ["", "The paper states these claims from figures, without numbers; the numbers here "
+              "are this project's runs of the paper's method (`ni4c-paper`) and of its default "
+              "learner (`ni4c`). *not run*: the study's table is not committed yet."]
+    return "\n".join(lines)
+
+
+def update_readme(readme: Path, sections: dict[str, str]) -> None:
+    """Replace the text between each section's markers (both must be present)."""
+    text = readme.read_text()
+    for name, body in sections.items():
+        start, end = MARKERS[name]
+        i, j = text.find(start), text.find(end)
+        if i < 0 or j < i:
+            raise ValueError(f"{readme} lacks the markers {start} ... {end}")
+        text = text[: i + len(start)] + "\n" + body.strip() + "\n" + text[j:]
+    atomic_write_text(readme, text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.paper_report", description=__doc__
+                                .split("\n")[0])
+    p.add_argument("--results", action="append", default=None,
+                   help=f"results folder, repeatable, first wins (default {DEFAULT_RESULTS})")
+    p.add_argument("--readme", default="README.md")
+    p.add_argument("--print", action="store_true", help="print instead of editing the README")
+    args = p.parse_args(argv)
+    folders = [Path(f) for f in (args.results or DEFAULT_RESULTS)]
+    readme = Path(args.readme)
+    root = readme.resolve().parent
+    folders = [f.resolve() for f in folders]
+    sections = {"results": results_section(folders, root), "reproduce": reproduce_section(folders)}
+    if args.print:
+        print("\n\n".join(sections.values()))
+        return 0
+    try:
+        update_readme(readme, sections)
+    except (OSError, ValueError) as exc:
+        print(f"paper_report: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
