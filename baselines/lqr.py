@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs.system import ControlSystem, as_batch
+from ni4c_learn.design import feedforward_table, phase_lookup
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 from ni4c_learn.linearize import linearize  # the project's one linearisation (re-exported)
 
@@ -220,45 +221,16 @@ class LQR:
         return K, np.linalg.eigvals(Ae - Be @ Ke)
 
     def _feedforward_table(self, f: Any) -> tuple[int | None, np.ndarray | None, int]:
-        """Newton solve of ``f_e(x_eq with phase phi, u) = 0`` on a phase grid.
-
-        Returns the phase index, the ``(n_phase, nu)`` table and the queries spent.
-        """
-        sysm = self.system
-        exo = [i for i in range(sysm.state_dim) if i not in sysm.error_indices]
-        if not self.feedforward or len(exo) != 1 or exo[0] not in sysm.angle_indices:
+        """`ni4c_learn.design.feedforward_table` of this plant (none when turned off)."""
+        if not self.feedforward:
             return None, None, 0
-        j, e, nu = exo[0], list(sysm.error_indices), sysm.action_dim
-        phases = np.linspace(-np.pi, np.pi, self.n_phase, endpoint=False)
-        X = np.repeat(sysm.x_eq[None, :], self.n_phase, axis=0)
-        X[:, j] = phases
-        u = np.repeat(sysm.u_eq[None, :], self.n_phase, axis=0)
-        h = self.fd_step * np.maximum(1.0, np.abs(sysm.u_eq))
-        n_q = 0
-        for _ in range(6):
-            F = np.asarray(f(X, u), dtype=np.float64)[:, e]
-            n_q += self.n_phase
-            if np.abs(F).max() < 1e-9:
-                break
-            Bk = np.empty((self.n_phase, len(e), nu))
-            for k in range(nu):
-                d = np.zeros(nu)
-                d[k] = h[k]
-                Bk[:, :, k] = (f(X, u + d)[:, e] - f(X, u - d)[:, e]) / (2.0 * h[k])
-                n_q += 2 * self.n_phase
-            u = u - np.einsum("pij,pj->pi", np.linalg.pinv(Bk), F)
-        return j, np.clip(u, sysm.u_low, sysm.u_high), n_q
+        return feedforward_table(f, self.system, self.n_phase, self.fd_step)
 
     def _u_ref(self, x: np.ndarray) -> np.ndarray:
         """``u_eq``, or the feed-forward table interpolated at each state's phase."""
         if self.ff_u is None:
             return self.system.u_eq
-        n = self.ff_u.shape[0]
-        pos = (x[:, self.ff_index] + np.pi) / (2.0 * np.pi) * n
-        lo = np.floor(pos)
-        w = (pos - lo)[:, None]
-        i0 = lo.astype(np.int64) % n
-        return (1.0 - w) * self.ff_u[i0] + w * self.ff_u[(i0 + 1) % n]
+        return phase_lookup(self.ff_u, x[:, self.ff_index])
 
     def fit(self, *, log_dir: str | None = None, quiet: bool = False, **budget: Any) -> LQR:
         """Linearise, choose R (unless given) and compute the gain.

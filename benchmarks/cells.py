@@ -47,7 +47,7 @@ __all__ = [
 
 SCHEMA = 2
 # Fitted attributes worth keeping in a cell's JSON when a method has them (LQR: R, K, ...).
-EXTRA_ATTRS = ("tuning_steps", "R", "K", "eigenvalues", "hyperparameters")
+EXTRA_ATTRS = ("tuning_steps", "R", "K", "eigenvalues", "hyperparameters", "design_choice")
 # Distributions whose versions change a cell's numbers: part of every cell's key.
 KEY_DISTRIBUTIONS = ("ni4c", "torch", "numpy", "gymnasium", "stable-baselines3")
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -192,8 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     def mark(stage: str, ag: NI4C) -> None:
         if stage == "stage1":  # what --resume picks up: weights, counts and curves
             save_state(ag.model, marker)
-            atomic_write_json(marker.with_suffix(".json"), {
-                "learning_curves": ag.learning_curves, "samples_used": int(ag.samples_used)})
+            atomic_write_json(marker.with_suffix(".json"), to_jsonable({
+                "learning_curves": ag.learning_curves, "samples_used": int(ag.samples_used),
+                "gain_r": ag.model_config.gain_r, "design_choice": ag.design_choice}))
 
     agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
               checkpoint_dir=dirs["checkpoints"], progress=args.progress, on_stage_end=mark)
@@ -214,6 +216,11 @@ def _resume_stage1(agent, data, marker: Path) -> None:
 
     from ni4c_learn.model import NI4CModel, compute_scales
 
+    info = marker.with_suffix(".json")
+    rec = json.loads(info.read_text()) if info.exists() else {}
+    if rec.get("gain_r") is not None:  # the input weight stage 1 chose on the learned model
+        agent.model_config = dataclasses.replace(agent.model_config, gain_r=float(rec["gain_r"]))
+        agent.design_choice = rec.get("design_choice")
     agent.prepare_design()  # the same V, alpha and gain choices as the interrupted run
     scales = compute_scales(agent.system, data, agent.model_config, agent.train_config)
     with torch.random.fork_rng(devices=[]):
@@ -221,9 +228,7 @@ def _resume_stage1(agent, data, marker: Path) -> None:
         agent.model = NI4CModel(agent.system, agent.model_config, scales)
     state = torch.load(marker, map_location="cpu", weights_only=True)
     agent.model.load_state_dict(state, strict=True)
-    info = marker.with_suffix(".json")
-    if info.exists():
-        rec = json.loads(info.read_text())
+    if rec:
         agent.learning_curves = {k: list(v) for k, v in rec.get("learning_curves", {}).items()}
         agent.samples_used = int(rec.get("samples_used", agent.samples_used))
         agent._lr_steps = len(agent.learning_curves.get("stage1/val_loss", []))

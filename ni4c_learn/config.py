@@ -25,8 +25,10 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     linear design at x_eq (`ni4c_learn.design`): ``lyapunov="riccati"`` (V = the Riccati
     solution, α half its decay rate along the LQR loop) and ``policy="lqr"`` (π's linear part is
     the LQR gain, so the true closed loop is Hurwitz whenever the black-box linearisation is
-    right; a gated MLP learns the rest where the data are), trained with batches of 128 for 100
-    epochs per stage (the paper's data budget in ~1/12 of its optimiser steps).
+    right; a gated MLP learns the rest where the data are), with the design's input weight
+    chosen by simulated ROA on the model learned in stage 1 (``gain_choice="model"``), trained
+    with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
+    optimiser steps).
 """
 
 from __future__ import annotations
@@ -195,6 +197,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_NEAR_EQ,
         "lyapunov": "riccati",
         "policy": "lqr",
+        "gain_choice": "model",
         "batch_size": 128,
         "epochs": 100,
     },

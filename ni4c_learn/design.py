@@ -2,7 +2,8 @@
 
 NI4C uses it to choose α when a plant gives none, to seed its policy and to fit its Lyapunov
 function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries of
-``env.unwrapped.f`` (counted in ``query_count`` and in the design's ``queries``):
+``env.unwrapped.f`` (counted in the design's ``queries``), plus, for a tracking task's reference
+phase, the queries of a feed-forward table (`feedforward_table`, shared with the LQR baseline):
 
 1. ``A = ∂f/∂x``, ``B = ∂f/∂u`` at ``(x_eq, u_eq)`` by central differences
    (`ni4c_learn.linearize.linearize`), restricted to the error coordinates;
@@ -11,7 +12,10 @@ function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries o
    sublevel set of ``V_S`` that lies inside both the saturation-free set ``|K e| ≤ ū`` and the
    training region has the largest volume: the classical certified region of a saturated LQR
    loop, computed from the linearisation alone (the LQR baseline instead tunes ``r`` by
-   simulated ROA, which costs plant rollouts);
+   simulated ROA, which costs plant rollouts; NI4C's ``gain_choice="model"`` does that on its
+   learned model, `ni4c_learn.surrogate`, and `redesign` gives the design of the chosen r).
+   Only gains whose loop stays stable with the input held over dt count
+   (`held_input_radius`);
 3. ``S``: the Riccati solution, so ``V_S = eᵀSe`` is a Lyapunov function of the linear closed
    loop with ``V̇_S = −eᵀ(Q + KᵀRK)e ≤ −λ V_S``, ``λ = λ_min(S^{-1/2}(Q + KᵀRK)S^{-1/2})``;
    ``decay_rate`` is that λ.
@@ -19,6 +23,7 @@ function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries o
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +36,9 @@ __all__ = [
     "linear_design",
     "redesign",
     "held_input_radius",
+    "phase_coordinate",
+    "feedforward_table",
+    "phase_lookup",
     "decay_alpha",
     "linear_region_level",
     "R_SCALES",
@@ -57,7 +65,11 @@ class LinearDesign:
         ``λ`` with ``V̇_S ≤ −λ V_S`` on the linear closed loop.
     closed_loop_eigenvalues : numpy.ndarray
     queries : int
-        Black-box queries spent.
+        Black-box queries spent (the feed-forward table's included).
+    ff_index, ff_table : int and numpy.ndarray, or None
+        A tracking task's phase coordinate and its feed-forward table (`feedforward_table`):
+        the design is then made at ``u_ff(φ_eq)`` and π holds the error at zero along the
+        reference with it.
     """
 
     A: np.ndarray
@@ -68,6 +80,8 @@ class LinearDesign:
     decay_rate: float
     closed_loop_eigenvalues: np.ndarray
     queries: int
+    ff_index: int | None = None
+    ff_table: np.ndarray | None = None
 
 
 def linear_region_level(system, S: np.ndarray, K: np.ndarray, region: str) -> float:
@@ -84,7 +98,8 @@ def linear_region_level(system, S: np.ndarray, K: np.ndarray, region: str) -> fl
 
 
 def linear_design(env, Q=None, region: str = "train", fd_step: float | None = None,
-                  source: str = "derivatives", obs_noise: float = 0.0) -> LinearDesign:
+                  source: str = "derivatives", obs_noise: float = 0.0,
+                  feedforward: bool = True) -> LinearDesign:
     """The black-box LQR design of ``env``'s plant at x_eq (see the module docstring).
 
     Parameters
@@ -103,6 +118,9 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float | None = No
         observable.
     obs_noise : float
         Observation noise of the transitions (as in `ni4c_learn.data.collect`).
+    feedforward : bool
+        For a plant with a reference phase (`phase_coordinate`), also solve the phase
+        feed-forward table (``n_phase · (1 + 2 nu)`` queries per Newton step, at most 6).
 
     Returns
     -------
@@ -116,11 +134,11 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float | None = No
     base = env.unwrapped
     system = base.system
     err = list(system.error_indices)
+    used: list[int] = []
     if source == "transitions":
         from ni4c_learn.data import transition_derivatives
 
         rng = np.random.default_rng(0)
-        used = []
 
         def f(x, u):
             f_hat, _, steps = transition_derivatives(env, x, u, rng, obs_noise)
@@ -128,13 +146,20 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float | None = No
             return f_hat
 
         # a wider step than for exact derivatives: the estimates carry O(dt²) and noise errors
-        A, B, _ = linearize(f, system.x_eq, system.u_eq, 2e-2 if fd_step is None else fd_step)
-        queries = int(sum(used))
+        step = 2e-2 if fd_step is None else fd_step
     else:
-        q0 = int(getattr(base, "query_count", 0))
-        A, B, n_q = linearize(base.f, system.x_eq, system.u_eq,
-                              1e-5 if fd_step is None else fd_step)
-        queries = int(getattr(base, "query_count", q0 + n_q)) - q0 or n_q
+
+        def f(x, u):
+            used.append(len(x))
+            return base.f(x, u)
+
+        step = 1e-5 if fd_step is None else fd_step
+    ff_index, ff_table, _ = feedforward_table(f, system, fd_step=step) if feedforward else (
+        None, None, 0)
+    u_lin = system.u_eq if ff_table is None else phase_lookup(
+        ff_table, system.x_eq[None, ff_index])[0]
+    A, B, _ = linearize(f, system.x_eq, u_lin, step)
+    queries = int(sum(used))
     Ae, Be = A[np.ix_(err, err)], B[err]
     Q = system.Q if Q is None else np.asarray(Q, dtype=np.float64)
     ubar = 0.5 * (system.u_high - system.u_low)
@@ -154,7 +179,8 @@ def linear_design(env, Q=None, region: str = "train", fd_step: float | None = No
             best_r, best = r, log_volume
     if best_r is None:
         raise ValueError(f"{system.name}: no LQR design found (is (A, B) stabilisable at x_eq?)")
-    return redesign(LinearDesign(Ae, Be, None, None, 0.0, 0.0, None, queries), system, best_r, Q)
+    found = LinearDesign(Ae, Be, None, None, 0.0, 0.0, None, queries, ff_index, ff_table)
+    return redesign(found, system, best_r, Q)
 
 
 def _lqr(Ae, Be, Q, ubar, r) -> tuple[np.ndarray, np.ndarray] | None:
@@ -182,6 +208,65 @@ def held_input_radius(A: np.ndarray, B: np.ndarray, K: np.ndarray, dt: float) ->
     return float(np.abs(np.linalg.eigvals(E[:ne, :ne] - E[:ne, ne:] @ K)).max())
 
 
+def phase_coordinate(system) -> int | None:
+    """The exogenous coordinate when it is the only one and an angle (a tracking task's
+    reference phase), else None: where holding the error at zero needs a phase feed-forward."""
+    exo = [i for i in range(system.state_dim) if i not in system.error_indices]
+    return exo[0] if len(exo) == 1 and exo[0] in system.angle_indices else None
+
+
+def feedforward_table(f, system, n_phase: int = 128, fd_step: float = 1e-5
+                      ) -> tuple[int | None, np.ndarray | None, int]:
+    """Newton solve of ``f_e(x_eq with phase φ, u) = 0`` on ``n_phase`` phases.
+
+    ``f`` is the black box (every evaluation of a phase batch counts ``n_phase`` queries; the
+    input Jacobian is a central difference). Used by NI4C's design and the LQR baseline alike.
+
+    Returns
+    -------
+    index : int or None
+        The phase coordinate (`phase_coordinate`); None (and no queries) when there is none.
+    table : numpy.ndarray or None
+        ``(n_phase, nu)`` inputs on ``linspace(-π, π, n_phase, endpoint=False)``, clipped to
+        the bound (read with `phase_lookup`).
+    queries : int
+    """
+    j = phase_coordinate(system)
+    if j is None:
+        return None, None, 0
+    e, nu = list(system.error_indices), system.action_dim
+    phases = np.linspace(-np.pi, np.pi, int(n_phase), endpoint=False)
+    X = np.repeat(system.x_eq[None, :], len(phases), axis=0)
+    X[:, j] = phases
+    u = np.repeat(system.u_eq[None, :], len(phases), axis=0)
+    h = fd_step * np.maximum(1.0, np.abs(system.u_eq))
+    n_q = 0
+    for _ in range(6):
+        F = np.asarray(f(X, u), dtype=np.float64)[:, e]
+        n_q += len(phases)
+        if np.abs(F).max() < 1e-9:
+            break
+        Bk = np.empty((len(phases), len(e), nu))
+        for k in range(nu):
+            d = np.zeros(nu)
+            d[k] = h[k]
+            Bk[:, :, k] = (f(X, u + d)[:, e] - f(X, u - d)[:, e]) / (2.0 * h[k])
+            n_q += 2 * len(phases)
+        u = u - np.einsum("pij,pj->pi", np.linalg.pinv(Bk), F)
+    return j, np.clip(u, system.u_low, system.u_high), n_q
+
+
+def phase_lookup(table: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """``table`` (n_phase, nu) of `feedforward_table` at phases ``phase`` (B,): periodic
+    linear interpolation, (B, nu)."""
+    n = table.shape[0]
+    pos = (np.asarray(phase, dtype=np.float64) + np.pi) / (2.0 * np.pi) * n
+    lo = np.floor(pos)
+    w = (pos - lo)[:, None]
+    i0 = lo.astype(np.int64) % n
+    return (1.0 - w) * table[i0] + w * table[(i0 + 1) % n]
+
+
 def redesign(design: LinearDesign, system, r: float, Q=None) -> LinearDesign:
     """``design``'s linearisation with the LQR gain, Riccati V and decay rate of input weight
     ``r`` (no new queries: ``queries`` is kept). Raises ValueError if ``r`` has no solution."""
@@ -194,8 +279,8 @@ def redesign(design: LinearDesign, system, r: float, Q=None) -> LinearDesign:
     R = r * np.diag(1.0 / ubar**2)
     Li = np.linalg.inv(np.linalg.cholesky(S))
     decay = float(eigvalsh(Li @ (Q + K.T @ R @ K) @ Li.T).min())
-    return LinearDesign(design.A, design.B, K, S, float(r), decay,
-                        np.linalg.eigvals(design.A - design.B @ K), design.queries)
+    return dataclasses.replace(design, K=K, S=S, r=float(r), decay_rate=decay,
+                               closed_loop_eigenvalues=np.linalg.eigvals(design.A - design.B @ K))
 
 
 def decay_alpha(design: LinearDesign, Q) -> float:

@@ -19,6 +19,7 @@ from torch import nn
 
 from ni4c_learn.config import ModelConfig, TrainConfig
 from ni4c_learn.data import Dataset
+from ni4c_learn.design import phase_coordinate
 from ni4c_learn.lyapunov import make_lyapunov
 from ni4c_learn.nets import (
     BoundedPolicy,
@@ -99,7 +100,8 @@ class NI4CModel(nn.Module):
         V = make_lyapunov(cfg.lyapunov, Q, cfg.lyapunov_trained, err_half, cfg.hidden)
         self.fs = StableHypothesis(self.p, V, alpha, cfg.eps)
         self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw,
-                                seeded=cfg.policy == "lqr", ne=ne)
+                                seeded=cfg.policy == "lqr", ne=ne,
+                                phase_index=phase_coordinate(system))
         # the learned drift f̂₀, only where a design is judged on the learned model
         self.f0 = None
         if cfg.gain_choice == "model":
@@ -249,7 +251,7 @@ def stage2_loss(
         if trained_v:
             v, grad = fs.V.value_grad(e)
             g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
-        un = (pi.action(pi.logits(xn, e)) - g.u_center) / g.u_scale
+        un = (pi.action(pi.logits(xn, e), xn) - g.u_center) / g.u_scale
         # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
         hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
         for layer in h_rest:

@@ -83,6 +83,7 @@ def save(agent, path: str | os.PathLike) -> Path:
         "fit_seconds": float(agent.fit_seconds),
         "learning_curves": agent.learning_curves,
         "history": to_jsonable(agent.history),
+        "design_choice": to_jsonable(agent.design_choice),
     })
     return path
 
@@ -134,6 +135,7 @@ def load(cls, path: str | os.PathLike, env):
     agent.fit_seconds = float(meta.get("fit_seconds", 0.0))
     agent.learning_curves = {k: list(v) for k, v in meta.get("learning_curves", {}).items()}
     agent.history = list(meta.get("history", []))
+    agent.design_choice = meta.get("design_choice")
     curves = agent.learning_curves
     agent._lr_steps = sum(len(v) for k, v in curves.items() if k.endswith("val_loss"))
     return agent

@@ -339,6 +339,8 @@ class NI4C:
             m.f0.f_eq.copy_(torch.as_tensor(at_eq.f0[0], dtype=torch.float32))
         if self.model_config.policy == "lqr":
             m.pi.gain.copy_(torch.as_tensor(self.design.K))
+            if m.pi.phase_index is not None:
+                m.pi.ff_table.copy_(torch.as_tensor(self.design.ff_table))
             xn = m.emap.normalise(torch.as_tensor(data.x, dtype=torch.float32))
             m.pi.reach.copy_((xn - m.emap.normalise(m.emap.x_eq)).abs().amax(0))
 
@@ -412,7 +414,8 @@ class NI4C:
         with torch.no_grad():
             u = self.model.pi(xt).double().numpy()
         u = self.system.clip_action(u)
-        u[(arr == self.system.x_eq).all(axis=1)] = self.system.u_eq
+        if self.model.pi.phase_index is None:  # else x_eq's input is the feed-forward's
+            u[(arr == self.system.x_eq).all(axis=1)] = self.system.u_eq
         return u[0] if single else u
 
     __call__ = policy

@@ -93,7 +93,7 @@ def test_lqr_seeded_policy_has_the_design_gain_as_its_linear_part_after_training
 
     torch.set_num_threads(1)
     env = _linear_env(10.0)
-    agent = NI4C(env, seed=0, policy="lqr", lyapunov="riccati")
+    agent = NI4C(env, seed=0, policy="lqr", lyapunov="riccati", gain_choice="region")
     agent.fit(n_train=400, n_val=100, epochs=3, quiet=True)
     d = agent.design
     # ∂π/∂x(x_eq) = −K exactly (up to float32 and the FD step), whatever the MLP learned

@@ -239,6 +239,9 @@ def test_training_losses_match_the_reference_modules(weighting):
     f0e = torch.as_tensor(data.f0)[:, list(sys_.error_indices)]
     with torch.no_grad():
         ref1 = ((m.g.normalised(x, u) - gn) ** 2).sum(-1).mean()
+        if m.f0 is not None:  # the drift of the learned model, trained in stage 1 as well
+            f0 = torch.as_tensor(data.f0)
+            ref1 = ref1 + (((m.f0(x) - f0) / m.f0.out_scale) ** 2).sum(-1).mean()
         fast1 = stage1_loss(m)(*stage1_tensors(m, data))
         r2 = (m.closed_loop_residual(x, f0e) ** 2).sum(-1)
         if weighting == "none":

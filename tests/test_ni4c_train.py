@@ -30,8 +30,9 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
     assert J.shape == (2, 2)
     assert np.linalg.eigvals(J).real.max() < 0
     # an untrained policy of the same architecture need not stabilise: the test is informative
-    # the data's two queries per sample plus the black-box linear design's 2 (nx + nu)
-    assert di_agent.samples_used == 2 * (1000 + 300) + di_agent.design.queries == 2606
+    # the data's two queries per sample, the black-box linear design's 2 (nx + nu) and the
+    # learned model's anchor f(x_eq, 0) (one sample: two queries)
+    assert di_agent.samples_used == 2 * (1000 + 300) + di_agent.design.queries + 2 == 2608
     curves = di_agent.learning_curves
     assert set(curves) == {
         "stage1/train_loss",
@@ -146,7 +147,8 @@ def test_dataset_save_load_and_transitions_source(tmp_path):
         Dataset.load(tmp_path / "bad.npz")
     agent = NI4C(env, seed=0, data="transitions", obs_noise=1e-4)
     agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
-    assert agent.samples_used == 4 * 400 + agent.design.queries  # env steps, not queries
+    # env steps, not queries (the learned model's anchor f(x_eq, 0) is one more sample)
+    assert agent.samples_used == 4 * 400 + agent.design.queries + 4
     assert agent.design.queries == 2 * 2 * (2 + 1)  # two held-input steps per FD point
     assert agent.policy(np.zeros((1, 2))).shape == (1, 1)
 
@@ -215,7 +217,9 @@ def test_cli_resume_equals_an_uninterrupted_run_and_keeps_counts_and_curves(tmp_
     b = torch.load(cut / "model" / "model.pt", weights_only=True)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     ma, mb = (json.loads((d / "model" / "config.json").read_text()) for d in (full, cut))
-    assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50) + 2 * (4 + 2)
+    # data, the linear design's 2 (nx + nu) and the learned model's anchor f(x_eq, 0)
+    assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50) + 2 * (4 + 2) + 2
+    assert mb["model"]["gain_r"] == ma["model"]["gain_r"]  # the choice made in stage 1 kept
     assert mb["learning_curves"] == ma["learning_curves"]
     assert f"samples used {ma['samples_used']}" in text
 

@@ -1,0 +1,102 @@
+"""The learned model as a plant, the design choice on it, held-input stability, feed-forward."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ni4c_envs  # noqa: F401
+from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn import NI4C
+from ni4c_learn.design import held_input_radius, phase_lookup, redesign
+from ni4c_learn.rollout import rollout
+from ni4c_learn.surrogate import choose_gain, learned_plant, model_roa
+
+A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded basin
+B_TRUE = np.array([[0.0], [1.0]])
+
+
+def _linear_env() -> ControlEnv:
+    return ControlEnv(ControlSystem(
+        name="linear", state_dim=2, action_dim=1, dt=0.01,
+        f=lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
+        u_low=[-3.0], u_high=[3.0], state_bounds=[[-4, -4], [4, 4]],
+        train_region=[[-2, -2], [2, 2]], Q=np.diag([1.0, 0.1]),
+    ))
+
+
+def test_held_input_radius_is_the_sampled_loops_for_a_scalar_plant():
+    a, b, k, dt = 2.0, 1.0, 5.0, 0.1
+    ad, bd = np.exp(a * dt), (np.exp(a * dt) - 1.0) / a * b
+    rho = held_input_radius(np.array([[a]]), np.array([[b]]), np.array([[k]]), dt)
+    assert rho == pytest.approx(abs(ad - bd * k), rel=1e-10)
+    # a gain stable in continuous time (a − bk < 0) can be unstable once held over dt
+    assert held_input_radius(np.array([[a]]), np.array([[b]]), np.array([[50.0]]), dt) > 1.0
+
+
+@pytest.fixture(scope="module")
+def linear_agent():
+    torch.set_num_threads(1)
+    env = _linear_env()
+    agent = NI4C(env, seed=0, select_starts=200, select_horizon=4.0)
+    agent.fit(n_train=2000, n_val=500, epochs=20, quiet=True)
+    return env, agent
+
+
+def test_learned_plant_matches_the_plant_and_is_exact_at_x_eq(linear_agent):
+    env, agent = linear_agent
+    plant = learned_plant(agent.model, env.unwrapped.system)
+    x = np.random.default_rng(0).uniform(-2, 2, size=(500, 2))
+    u = np.random.default_rng(1).uniform(-3, 3, size=(500, 1))
+    true = x @ A_TRUE.T + u @ B_TRUE.T
+    err = np.abs(plant.f(x, u) - true).max(0) / np.abs(true).max(0)
+    assert np.all(err < 0.1)
+    np.testing.assert_allclose(plant.f(np.zeros((1, 2)), np.zeros((1, 1))), 0.0, atol=1e-6)
+    sysm = env.unwrapped.system  # the plant's own facts, only f differs
+    assert np.array_equal(plant.Q, sysm.Q) and plant.dt == sysm.dt
+    assert np.array_equal(plant.state_bounds, sysm.state_bounds)
+
+
+def test_design_choice_ranks_like_the_true_plant(linear_agent):
+    env, agent = linear_agent
+    system = env.unwrapped.system
+    choice = agent.design_choice
+    assert choice["r"] == agent.model_config.gain_r == agent.design.r
+    # every score is the model's ROA of the seeded policy of that r; recompute on the plant
+    true = {}
+    for key, score in choice["model_roa"].items():
+        K = redesign(agent.design, system, float(key)).K
+        true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3), 200, 4.0,
+                              agent.seed + 11)
+        assert abs(score - true[key]) < 0.12, (key, score, true[key])
+    best_true = max(true.values())
+    assert true[f"{choice['r']:g}"] >= best_true - 0.05
+    # the saved model keeps its choice
+    assert agent.design_choice["starts"] == 200
+
+
+def test_choose_gain_restores_the_policy_gain(linear_agent):
+    _, agent = linear_agent
+    before = agent.model.pi.gain.clone()
+    choose_gain(agent, 20, 0.5)
+    assert torch.equal(agent.model.pi.gain, before)
+
+
+def test_tracking_policy_holds_the_error_at_zero_along_the_reference():
+    env = gym.make("NLinkPendulumTrack-v0")
+    system = env.unwrapped.system
+    agent = NI4C(env, seed=0, select_starts=20, select_horizon=0.5)
+    agent.fit(n_train=300, n_val=100, epochs=2, quiet=True)
+    table, j = agent.design.ff_table, agent.design.ff_index
+    assert j == 4 and table.shape == (128, 2)
+    phases = np.linspace(-3.0, 3.0, 13)
+    x = np.repeat(system.x_eq[None], len(phases), axis=0)
+    x[:, j] = phases
+    u = agent.policy(x)
+    np.testing.assert_allclose(u, phase_lookup(table, phases), rtol=1e-4, atol=1e-4)
+    # with that input the error does not move: the reference is followed exactly
+    err = list(system.error_indices)
+    assert np.abs(system.f(x, u)[:, err]).max() < 1e-2
+    # and it is kept: from e = 0 the loop stays near the reference for 2 s
+    res = rollout(system, agent.policy, x, 200, v_threshold=1e-4)
+    assert res.success.all()
