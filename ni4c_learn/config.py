@@ -85,7 +85,9 @@ class ModelConfig:
     weight r: "region" (largest saturation-free Riccati ellipsoid inside the training box, from
     the linearisation alone) or "model" (largest simulated ROA of the seeded policy on the
     learned model ``f̂₀ + ĝ`` after stage 1: adds a drift net f̂₀ to the model, trained in
-    stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`)."""
+    stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`). With "model" the
+    fit also ends by comparing the trained π with its seed (the saturated LQR law) on that model
+    and keeps the better one (`ni4c_learn.surrogate.keep_better_policy`)."""
     gain_r: float | None = None
     """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps
     its design); given by hand it overrides ``gain_choice``."""

@@ -25,7 +25,7 @@ from ni4c_learn.rollout import rollout, wrap_starts
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["learned_plant", "model_roa", "choose_gain", "CANDIDATE_R"]
+__all__ = ["learned_plant", "model_roa", "choose_gain", "keep_better_policy", "CANDIDATE_R"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 
@@ -94,3 +94,24 @@ def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, f
     return best, {f"{r:g}": s for r, s in scores.items()}
 
 
+
+
+def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:
+    """After stage 2: the trained π against its seed (π with its learned part set to zero: the
+    saturated LQR law) on the learned model, the same ``n`` starts for both; where the seed's
+    simulated ROA is larger, the learned part is zeroed (the model's evidence is that stage 2
+    made the loop worse). Returns both scores and which was kept."""
+    pi = agent.model.pi
+    plant = learned_plant(agent.model, agent.system)
+    seed = agent.seed + 13
+    trained = model_roa(plant, agent.policy, n, horizon, seed)
+    out = pi.m.out
+    kept = {k: v.clone() for k, v in out.state_dict().items()}
+    with torch.no_grad():
+        out.weight.zero_()
+        out.bias.zero_()
+    seeded = model_roa(plant, agent.policy, n, horizon, seed)
+    if trained >= seeded:
+        out.load_state_dict(kept)
+    return {"trained": trained, "seed": seeded, "kept": "trained" if trained >= seeded else "seed",
+            "starts": int(n)}

@@ -305,6 +305,11 @@ class NI4C:
                     run_stage(stage, gen, log, ckpt, progress)
                 finally:
                     self.model.g.requires_grad_(True)
+                if self.model.f0 is not None and self.model.pi.seeded:
+                    from ni4c_learn.surrogate import keep_better_policy
+
+                    final = keep_better_policy(self, 2 * tc.select_starts, tc.select_horizon)
+                    self.design_choice = {**(self.design_choice or {}), "final": final}
                 if on_stage_end is not None:
                     on_stage_end("stage2", self)
             self.last_fit = {"train": dataclasses.asdict(tc), "n_train": len(data),

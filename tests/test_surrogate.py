@@ -100,3 +100,16 @@ def test_tracking_policy_holds_the_error_at_zero_along_the_reference():
     # and it is kept: from e = 0 the loop stays near the reference for 2 s
     res = rollout(system, agent.policy, x, 200, v_threshold=1e-4)
     assert res.success.all()
+
+
+def test_fit_ends_with_the_better_of_the_trained_policy_and_its_seed(linear_agent):
+    env, agent = linear_agent
+    final = agent.design_choice["final"]
+    zeroed = bool(torch.all(agent.model.pi.m.out.weight == 0))
+    assert (final["kept"] == "seed") == zeroed
+    kept_score = final["seed"] if zeroed else final["trained"]
+    assert kept_score == max(final["trained"], final["seed"])
+    plant = learned_plant(agent.model, env.unwrapped.system)
+    again = model_roa(plant, agent.policy, final["starts"], agent.train_config.select_horizon,
+                      agent.seed + 13)
+    assert again == kept_score  # the policy kept is the one that scored
