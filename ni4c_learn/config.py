@@ -81,13 +81,17 @@ class ModelConfig:
     gain, a gated MLP adding the nonlinear part: the true closed loop's Jacobian at x_eq is the
     LQR loop's, Hurwitz whenever the linearisation is; see `ni4c_learn.nets.BoundedPolicy`)."""
     gain_choice: str = "region"
-    """How the black-box LQR design (``policy="lqr"`` / ``lyapunov="riccati"``) picks its input
-    weight r: "region" (largest saturation-free Riccati ellipsoid inside the training box, from
-    the linearisation alone) or "model" (largest simulated ROA of the seeded policy on the
-    learned model ``f̂₀ + ĝ`` after stage 1: adds a drift net f̂₀ to the model, trained in
-    stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`). With "model" the
-    fit also ends by comparing the trained π with its seed (the saturated LQR law) on that model
-    and keeps the better one (`ni4c_learn.surrogate.keep_better_policy`)."""
+    """How the black-box LQR design picks its input weight r: "region" (largest
+    saturation-free Riccati ellipsoid inside the training box, from the linearisation alone) or
+    "model" (largest simulated ROA of the seeded policy on the learned model ``f̂₀ + ĝ`` after
+    stage 1; with ``policy="lqr"`` only, else "region" applies): adds a drift net f̂₀ to the
+    model, trained in stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`.
+    With "model" the fit also ends by comparing the trained π with its seed (the saturated LQR
+    law) on that model and keeps the better one (`ni4c_learn.surrogate.keep_better_policy`)."""
+    feedforward: bool = True
+    """With ``policy="lqr"`` on a plant with a reference phase (one exogenous angle, a tracking
+    task): a phase feed-forward table from the black box (`ni4c_learn.design.feedforward_table`)
+    replaces ``u_eq`` in π, so π holds the error at zero along the whole reference."""
     gain_r: float | None = None
     """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps
     its design); given by hand it overrides ``gain_choice``."""
@@ -158,7 +162,8 @@ class TrainConfig:
     """Adam (L2) weight decay of stage 1 (the authors' code used 3e-7)."""
     select_starts: int = 300
     """Starts (uniform in the ROA box) of each simulated ROA on the learned model that
-    ``gain_choice="model"`` compares designs by."""
+    ``gain_choice="model"`` compares designs by (twice as many for the final comparison of the
+    trained policy with its seed)."""
     select_horizon: float = 10.0
     """Seconds simulated per start in those comparisons."""
 

@@ -244,6 +244,11 @@ def feedforward_table(f, system, n_phase: int = 128, fd_step: float = 1e-5
     for _ in range(6):
         F = np.asarray(f(X, u), dtype=np.float64)[:, e]
         n_q += len(phases)
+        if not np.isfinite(F).all():
+            raise ValueError(
+                f"{system.name}: f is not finite on the reference at some phases of coordinate "
+                f"{j}; a feed-forward table needs f along the whole circle (feedforward=False "
+                "turns it off)")
         if np.abs(F).max() < 1e-9:
             break
         Bk = np.empty((len(phases), len(e), nu))

@@ -18,11 +18,14 @@ quadratic part's Q.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import torch
 from torch import nn
 from torch.nn.functional import softplus
 
-__all__ = ["QuadraticV", "ConvexV", "make_lyapunov"]
+__all__ = ["QuadraticV", "ConvexV", "make_lyapunov", "numpy_lyapunov"]
 
 
 class QuadraticV(nn.Module):
@@ -44,7 +47,7 @@ class QuadraticV(nn.Module):
         if not self.trainable:
             return self.Q
         L = torch.tril(self.L)
-        return L @ L.T + self.eps * torch.eye(L.shape[0], dtype=L.dtype)
+        return L @ L.T + self.eps * torch.eye(L.shape[0], dtype=L.dtype, device=L.device)
 
     def value_grad(self, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         Qe = e @ self.matrix()  # Q symmetric
@@ -91,7 +94,8 @@ class ConvexV(nn.Module):
         self.quad = QuadraticV(Q, trainable=True)
         half = torch.as_tensor(half, dtype=torch.float32)
         self.register_buffer("box_half", half)
-        # s: the quadratic part's value at the box corner, so both parts start commensurate
+        # s: the quadratic part's value at the box corner per coordinate, so both parts start
+        # commensurate
         corner = float(half @ torch.as_tensor(Q, dtype=torch.float32) @ half)
         self.register_buffer("scale", torch.tensor(corner / half.numel()))
         self.c = _ConvexNet(len(half), int(hidden), max(1, int(depth)))
@@ -100,7 +104,7 @@ class ConvexV(nn.Module):
         return self.quad.matrix()
 
     def _value(self, e: torch.Tensor) -> torch.Tensor:
-        zero = torch.zeros(1, e.shape[-1], dtype=e.dtype, requires_grad=True)
+        zero = torch.zeros(1, e.shape[-1], dtype=e.dtype, device=e.device, requires_grad=True)
         c0 = self.c(zero)
         (dc0,) = torch.autograd.grad(c0.sum(), zero, create_graph=True)
         y = e / self.box_half
@@ -124,3 +128,25 @@ def make_lyapunov(kind: str, Q, trained: bool, half, hidden: int = 64) -> nn.Mod
     if kind == "neural":
         return ConvexV(Q, half, hidden=hidden)
     return QuadraticV(Q, trainable=trained)
+
+
+def numpy_lyapunov(V_net: nn.Module, system) -> Callable[[np.ndarray], np.ndarray]:
+    """``V_net`` as a batched numpy callable of states ``(B, nx) -> (B,)`` (error coordinates
+    taken with ``system.error``); a quadratic V is evaluated in float64 from its Q, which the
+    callable carries as attribute ``S``."""
+    if isinstance(V_net, QuadraticV):
+        S = V_net.matrix().detach().double().numpy().copy()
+
+        def V(x: np.ndarray) -> np.ndarray:
+            e = system.error(np.asarray(x, dtype=np.float64))
+            return np.einsum("...i,ij,...j->...", e, S, e)
+
+        V.S = S
+        return V
+
+    def V(x: np.ndarray) -> np.ndarray:
+        e = system.error(np.asarray(x, dtype=np.float64))
+        with torch.no_grad():
+            return V_net(torch.as_tensor(e, dtype=torch.float32)).double().numpy()
+
+    return V

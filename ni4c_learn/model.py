@@ -101,10 +101,10 @@ class NI4CModel(nn.Module):
         self.fs = StableHypothesis(self.p, V, alpha, cfg.eps)
         self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw,
                                 seeded=cfg.policy == "lqr", ne=ne,
-                                phase_index=phase_coordinate(system))
+                                phase_index=phase_coordinate(system) if cfg.feedforward else None)
         # the learned drift f̂₀, only where a design is judged on the learned model
         self.f0 = None
-        if cfg.gain_choice == "model":
+        if cfg.gain_choice == "model" and cfg.policy == "lqr":
             self.f0 = DriftNet(self.emap, nx, scales.get("f0_scale", np.ones(nx)), cfg.hidden,
                                cfg.depth)
         res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)

@@ -22,7 +22,7 @@ from ni4c_learn import persist
 from ni4c_learn.config import TrainConfig, option_names, resolve_config, split_options
 from ni4c_learn.data import Dataset, collect
 from ni4c_learn.io import to_jsonable
-from ni4c_learn.lyapunov import QuadraticV
+from ni4c_learn.lyapunov import numpy_lyapunov
 from ni4c_learn.model import (
     NI4CModel,
     compute_scales,
@@ -225,7 +225,8 @@ class NI4C:
 
     def prepare_design(self) -> None:
         """Apply the black-box linear design (`ni4c_learn.design`, ``2(nx + nu)`` counted
-        queries, once per agent) where the options ask for it: a Riccati V
+        queries plus a tracking task's feed-forward table, once per agent) where the options ask
+        for it: a Riccati V
         (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for a plant
         that gives none. The design uses the input weight ``gain_r`` once one is chosen. The
         choices of Q, α and r go into the model's config (saved with it). `fit` calls it; so
@@ -242,7 +243,8 @@ class NI4C:
         if self.design is None:
             tc = self.train_config
             self.design = linear_design(self.env, region=mc.region, source=tc.data,
-                                        obs_noise=tc.obs_noise)
+                                        obs_noise=tc.obs_noise,
+                                        feedforward=given.feedforward and given.policy == "lqr")
             self.samples_used += self.design.queries
         if given.gain_r is not None and given.gain_r != self.design.r:
             self.design = redesign(self.design, sys_, float(given.gain_r))
@@ -333,7 +335,8 @@ class NI4C:
     def _build_model(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig,
                      identified: dict[str, torch.Tensor] | None = None) -> None:
         """A fresh model for this config and data: the LQR seed in π, f̂₀'s anchor ``f(x_eq, 0)``
-        (one counted sample from the data's source) or, given ``identified``, ĝ and f̂₀ kept."""
+        (one sample from the data's source: two counted queries) or, given ``identified``, ĝ and
+        f̂₀ kept."""
         self.model = m = NI4CModel(self.system, self.model_config, scales)
         if identified is not None:
             m.load_state_dict({**m.state_dict(), **identified})
@@ -364,6 +367,8 @@ class NI4C:
                       if k.startswith(("g.", "f0."))}
         self.model_config = dataclasses.replace(self.model_config, gain_r=r)
         self.prepare_design()
+        # V's mean over the data for the new Q (ĝ's and f̂₀'s scales do not depend on it)
+        scales = compute_scales(self.system, data, self.model_config, tc)
         self._build_model(scales, data, tc, identified)
 
     def _stage1(self, data: Dataset, val: Dataset, tc: TrainConfig) -> Stage:
@@ -411,8 +416,9 @@ class NI4C:
     def policy(self, x: Any) -> np.ndarray:
         """``π(x)`` in physical units: (B, nx) -> (B, nu) (or (nx,) -> (nu,)), inside the bound.
 
-        Exactly ``u_eq`` at ``x_eq``; finite for every finite ``x`` (states beyond 1000 box
-        half-widths are clamped there: the policy is bounded by construction).
+        Exactly ``u_eq`` at ``x_eq`` (the feed-forward's input there on a tracking task); finite
+        for every finite ``x`` (states beyond 1000 box half-widths are clamped there: the policy
+        is bounded by construction).
         """
         arr, xt, single = self._as_tensor(x)
         self.model.eval()
@@ -455,23 +461,7 @@ class NI4C:
         or the trained Q, or the convex neural V) as a batched numpy callable
         ``(B, nx) -> (B,)``; for a quadratic V its attribute ``S`` is Q (what
         `ni4c_learn.certify` certifies sublevel sets of)."""
-        V_net, system = self.model.fs.V, self.system
-        if isinstance(V_net, QuadraticV):
-            S = V_net.matrix().detach().double().numpy().copy()
-
-            def V(x: np.ndarray) -> np.ndarray:
-                e = system.error(np.asarray(x, dtype=np.float64))
-                return np.einsum("...i,ij,...j->...", e, S, e)
-
-            V.S = S
-            return V
-
-        def V(x: np.ndarray) -> np.ndarray:
-            e = system.error(np.asarray(x, dtype=np.float64))
-            with torch.no_grad():
-                return V_net(torch.as_tensor(e, dtype=torch.float32)).double().numpy()
-
-        return V
+        return numpy_lyapunov(self.model.fs.V, self.system)
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> Path:

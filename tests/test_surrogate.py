@@ -113,3 +113,22 @@ def test_fit_ends_with_the_better_of_the_trained_policy_and_its_seed(linear_agen
     again = model_roa(plant, agent.policy, final["starts"], agent.train_config.select_horizon,
                       agent.seed + 13)
     assert again == kept_score  # the policy kept is the one that scored
+
+
+def test_models_saved_before_the_learned_model_still_load_as_they_were_made():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "paper_budget"
+    env = gym.make("NLinkPendulumTrack-v0")
+    agent = NI4C.load(root / "NLinkPendulumTrack-v0" / "cells" / "ni4c_seed0_model" / "model", env)
+    mc = agent.model_config
+    assert (mc.gain_choice, mc.feedforward, mc.lyapunov_trained) == ("region", False, False)
+    assert agent.model.f0 is None and agent.model.pi.phase_index is None
+    x = env.unwrapped.system.x_eq[None]
+    np.testing.assert_allclose(agent.policy(x), env.unwrapped.system.u_eq[None])
+
+
+def test_an_mlp_policy_under_the_default_preset_has_no_model_choice():
+    env = _linear_env()
+    agent = NI4C(env, seed=0, policy="mlp").fit(n_train=200, n_val=50, epochs=1, quiet=True)
+    assert agent.model.f0 is None and agent.design_choice is None
