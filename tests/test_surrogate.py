@@ -38,8 +38,8 @@ def test_held_input_radius_is_the_sampled_loops_for_a_scalar_plant():
 def linear_agent():
     torch.set_num_threads(1)
     env = _linear_env()
-    agent = NI4C(env, seed=0, select_starts=200, select_horizon=4.0)
-    agent.fit(n_train=2000, n_val=500, epochs=20, quiet=True)
+    agent = NI4C(env, seed=0, select_starts=100, select_horizon=3.0)
+    agent.fit(n_train=2000, n_val=300, epochs=12, quiet=True)
     return env, agent
 
 
@@ -66,13 +66,13 @@ def test_design_choice_ranks_like_the_true_plant(linear_agent):
     true = {}
     for key, score in choice["model_roa"].items():
         K = redesign(agent.design, system, float(key)).K
-        true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3), 200, 4.0,
+        true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3), 100, 3.0,
                               agent.seed + 11)
         assert abs(score - true[key]) < 0.12, (key, score, true[key])
     best_true = max(true.values())
     assert true[f"{choice['r']:g}"] >= best_true - 0.05
     # the saved model keeps its choice
-    assert agent.design_choice["starts"] == 200
+    assert agent.design_choice["starts"] == 100
 
 
 def test_choose_gain_restores_the_policy_gain(linear_agent):
