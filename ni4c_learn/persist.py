@@ -89,7 +89,7 @@ def save(agent, path: str | os.PathLike) -> Path:
 
 
 # ModelConfig fields newer than some saved files, with the behaviour those files were made with
-_BEFORE_FIELDS = {"gain_choice": "region", "feedforward": False, "lyapunov_trained": False}
+_BEFORE_FIELDS = {"gain_choice": "region", "lyapunov_trained": False}
 
 
 def load(cls, path: str | os.PathLike, env):
@@ -128,7 +128,7 @@ def load(cls, path: str | os.PathLike, env):
     if "fs.Q" in state:  # files written before V became a module of its own
         state["fs.V.Q"] = state.pop("fs.Q")
     # fields added since a file was written take the behaviour it was made with
-    model_cfg = {**_BEFORE_FIELDS, **model_cfg}
+    model_cfg = {**_BEFORE_FIELDS, "feedforward": "pi.ff_table" in state, **model_cfg}
     # the saved model fields override the preset's; the preset's training options are the
     # defaults of a later refit (training options are never restored)
     agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"), **model_cfg)

@@ -82,7 +82,7 @@ def test_choose_gain_restores_the_policy_gain(linear_agent):
     assert torch.equal(agent.model.pi.gain, before)
 
 
-def test_tracking_policy_holds_the_error_at_zero_along_the_reference():
+def test_tracking_policy_holds_the_error_at_zero_along_the_reference(tmp_path):
     env = gym.make("NLinkPendulumTrack-v0")
     system = env.unwrapped.system
     agent = NI4C(env, seed=0, select_starts=20, select_horizon=0.5)
@@ -100,6 +100,16 @@ def test_tracking_policy_holds_the_error_at_zero_along_the_reference():
     # and it is kept: from e = 0 the loop stays near the reference for 2 s
     res = rollout(system, agent.policy, x, 200, v_threshold=1e-4)
     assert res.success.all()
+    # a file written before ModelConfig.feedforward existed: its weights say it had the table
+    import json
+
+    agent.save(tmp_path / "m")
+    cfg_file = tmp_path / "m" / "config.json"
+    meta = json.loads(cfg_file.read_text())
+    del meta["model"]["feedforward"]
+    cfg_file.write_text(json.dumps(meta))
+    back = NI4C.load(tmp_path / "m", env)
+    np.testing.assert_allclose(back.policy(x), u, rtol=1e-6, atol=1e-6)
 
 
 def test_fit_ends_with_the_better_of_the_trained_policy_and_its_seed(linear_agent):
