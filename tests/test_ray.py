@@ -31,7 +31,7 @@ from benchmarks.ray_backend import RayBackend
 MARKERS_ENV = "NI4C_TEST_RAY_MARKERS"
 ENV = ["--env", "VehiclePath-v0"]
 TINY = ["--budget", "tiny", "--n-eval", "50", "--grid", "5", "--no-figures"]
-TIMING = {"fit_seconds", "eval_seconds"}
+TIMING = {"fit_seconds", "eval_seconds", "certified_seconds"}  # wall times differ run to run
 
 
 # ----------------------------------------------------------------------------- a test method
