@@ -160,10 +160,11 @@ class TrainConfig:
     """Learning-rate floor (the authors' code: 1e-4)."""
     weight_decay: float = 0.0
     """Adam (L2) weight decay of stage 1 (the authors' code used 3e-7)."""
-    select_starts: int = 300
+    select_starts: int | None = None
     """Starts (uniform in the ROA box) of each simulated ROA on the learned model that
     ``gain_choice="model"`` compares designs by (twice as many for the final comparison of the
-    trained policy with its seed)."""
+    trained policy with its seed). None: one per 30 training samples, between 20 and 300 (300
+    at the paper's 10K: a model fitted to little data is not worth many rollouts)."""
     select_horizon: float = 10.0
     """Seconds simulated per start in those comparisons."""
 
@@ -175,7 +176,7 @@ class TrainConfig:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
-        for name in ("epochs", "batch_size", "select_starts"):
+        for name in ("epochs", "batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.epochs_stage2 is not None and int(self.epochs_stage2) < 1:
@@ -184,6 +185,8 @@ class TrainConfig:
             raise ValueError(
                 f"lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}"
             )
+        if self.select_starts is not None and int(self.select_starts) < 1:
+            raise ValueError(f"select_starts must be >= 1, got {self.select_starts}")
         if not self.select_horizon > 0:
             raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:

@@ -310,7 +310,8 @@ class NI4C:
                 if self.model.f0 is not None and self.model.pi.seeded:
                     from ni4c_learn.surrogate import keep_better_policy
 
-                    final = keep_better_policy(self, 2 * tc.select_starts, tc.select_horizon)
+                    final = keep_better_policy(self, 2 * _select_starts(tc, len(data)),
+                                               tc.select_horizon)
                     self.design_choice = {**(self.design_choice or {}), "final": final}
                 if on_stage_end is not None:
                     on_stage_end("stage2", self)
@@ -357,8 +358,9 @@ class NI4C:
         rebuild P, f_s and π for that design around the trained ĝ and f̂₀."""
         from ni4c_learn.surrogate import choose_gain
 
-        r, scores = choose_gain(self, tc.select_starts, tc.select_horizon)
-        self.design_choice = {"r": r, "model_roa": scores, "starts": int(tc.select_starts),
+        starts = _select_starts(tc, len(data))
+        r, scores = choose_gain(self, starts, tc.select_horizon)
+        self.design_choice = {"r": r, "model_roa": scores, "starts": starts,
                               "horizon": float(tc.select_horizon),
                               "region_choice": float(self.design.r)}
         if r == self.design.r:
@@ -473,6 +475,13 @@ class NI4C:
         """Load a model written by `save` for ``env`` (weights-only loading: no code runs);
         corrupt or mismatched files raise ValueError."""
         return persist.load(cls, path, env)
+
+
+def _select_starts(tc: TrainConfig, n_data: int) -> int:
+    """``tc.select_starts``, or its default for ``n_data`` training samples (see TrainConfig)."""
+    if tc.select_starts is not None:
+        return int(tc.select_starts)
+    return int(min(300, max(20, n_data // 30)))
 
 
 def _stderr_is_terminal() -> bool:
