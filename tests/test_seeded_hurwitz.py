@@ -9,17 +9,11 @@ import numpy as np
 import pytest
 
 import ni4c_envs  # noqa: F401
+from benchmarks.suite_def import PAPER_PLANTS
 from ni4c_learn import NI4C
 from ni4c_learn.linearize import closed_loop_jacobian
 
-PLANTS = [
-    ("NLinkPendulum-v0", {"n": 2}),
-    ("NLinkPendulum-v0", {"n": 3}),
-    ("CartPole-NI4C-v0", {}),
-    ("VehiclePath-v0", {}),
-    ("VehiclePath-v0", {"curvature": 0.1}),
-    ("NLinkPendulumTrack-v0", {}),
-]
+PLANTS = PAPER_PLANTS  # every registered plant, in the configurations the bench compares
 
 
 def _max_real_eig(env_id, kwargs, seed, **fit):
