@@ -343,8 +343,12 @@ class BoundedPolicy(nn.Module):
         j = self.phase_index
         return torch.cat([xn_eq[..., :j], xn[..., j : j + 1], xn_eq[..., j + 1 :]], -1)
 
-    def logits(self, xn: torch.Tensor, e: torch.Tensor, masks=None) -> torch.Tensor:
-        """``z`` for normalised states ``xn`` and their error coordinates ``e`` (see above)."""
+    def logits(self, xn: torch.Tensor, e: torch.Tensor, masks=None, gain=None,
+               learned=None) -> torch.Tensor:
+        """``z`` for normalised states ``xn`` and their error coordinates ``e`` (see above).
+
+        Seeded only: ``gain`` (B, nu, ne) replaces K row by row and ``learned`` (B, 1) scales
+        the learned part row by row (0: the seed), so variants of π share one batch."""
         xn_ref = self._reference_inputs(xn)
         if masks is not None:
             z = self.m(xn, masks) - self.m(xn_ref, masks)
@@ -363,7 +367,12 @@ class BoundedPolicy(nn.Module):
             beyond = torch.relu(d.abs() - self.reach) / self.gate
             window = torch.exp(-(beyond * beyond).sum(-1, keepdim=True))
             slope = self.reference(xn)[2]
-            z = z * (window * rho2 / (self.gate**2 + rho2)) - (e @ self.gain.T) / slope
+            if learned is not None:
+                window = window * learned
+            linear = e @ self.gain.T if gain is None else torch.einsum("bij,bj->bi", gain, e)
+            z = z * (window * rho2 / (self.gate**2 + rho2)) - linear / slope
+        elif gain is not None or learned is not None:
+            raise ValueError("gain and learned apply to a seeded policy only")
         return z
 
     def action(self, z: torch.Tensor, xn: torch.Tensor | None = None) -> torch.Tensor:
@@ -374,9 +383,9 @@ class BoundedPolicy(nn.Module):
         u_ref, b, _ = self.reference(xn)
         return u_ref + self.span * (torch.sigmoid(z + b) - torch.sigmoid(b))
 
-    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, masks=None, gain=None, learned=None) -> torch.Tensor:
         xn = self.emap.normalise(x)
-        z = self.logits(xn, self.emap.error(x), masks)
+        z = self.logits(xn, self.emap.error(x), masks, gain, learned)
         at_eq = (x == self.emap.x_eq).all(-1, keepdim=True)
         z = torch.where(at_eq, torch.zeros_like(z), z)
         return self.action(z, xn)

@@ -25,7 +25,8 @@ from ni4c_learn.rollout import rollout, wrap_starts
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["learned_plant", "model_roa", "choose_gain", "keep_better_policy", "CANDIDATE_R"]
+__all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "keep_better_policy",
+           "CANDIDATE_R"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 
@@ -52,11 +53,35 @@ def learned_plant(model, system: ControlSystem) -> ControlSystem:
 def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int) -> float:
     """Fraction of ``n`` uniform starts of the ROA box that ``policy`` brings to x_eq on
     ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`)."""
+    x0 = _starts(plant, n, seed)
+    return float(rollout(plant, policy, x0, _steps(plant, horizon)).success.mean())
+
+
+def variants_roa(agent: NI4C, plant: ControlSystem, gains: torch.Tensor, learned: torch.Tensor,
+                 n: int, horizon: float, seed: int) -> np.ndarray:
+    """`model_roa` of several variants of the agent's seeded π at once: variant k uses the gain
+    ``gains[k]`` (nu, ne) and its learned part times ``learned[k]`` (1: as trained, 0: the
+    seed), all on the same ``n`` starts, in one batched rollout (the per-step cost of the small
+    nets is overhead, not arithmetic). Returns the (C,) fractions."""
+    c, n = len(gains), int(n)
+    x0 = np.tile(_starts(plant, n, seed), (c, 1))
+
+    def policy(x, rows):
+        k = torch.as_tensor(rows // n)
+        return agent.policy(x, gain=gains[k], learned=learned[k, None])
+
+    res = rollout(plant, policy, x0, _steps(plant, horizon), rows_arg=True)
+    return res.success.reshape(c, n).mean(axis=1)
+
+
+def _starts(plant: ControlSystem, n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     box = plant.region("roa")
-    x0 = wrap_starts(plant, rng.uniform(box[0], box[1], size=(int(n), plant.state_dim)))
-    steps = max(1, int(round(float(horizon) / plant.dt)))
-    return float(rollout(plant, policy, x0, steps).success.mean())
+    return wrap_starts(plant, rng.uniform(box[0], box[1], size=(int(n), plant.state_dim)))
+
+
+def _steps(plant: ControlSystem, horizon: float) -> int:
+    return max(1, int(round(float(horizon) / plant.dt)))
 
 
 def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, float]]:
@@ -65,7 +90,7 @@ def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, f
     Every candidate (`CANDIDATE_R` and the design's own r) whose linear loop is stable with the
     input held over dt (`ni4c_learn.design.held_input_radius` < 1) is tried with the agent's policy
     network as it stands after stage 1 (its learned part still zero: the saturated LQR law of
-    that r) on the same starts; ties keep the design's own r. The policy's gain is restored.
+    that r) on the same starts (`variants_roa`); ties keep the design's own r.
 
     Returns
     -------
@@ -73,45 +98,38 @@ def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, f
     scores : dict
         ``{"%g" % r: model ROA fraction}`` per candidate (kept in ``agent.design_choice``).
     """
-    design, system, pi = agent.design, agent.system, agent.model.pi
-    plant = learned_plant(agent.model, system)
-    seed = agent.seed + 11
-    gain = pi.gain.clone()
-    scores: dict[float, float] = {}
-    try:
-        for r in sorted({float(design.r), *CANDIDATE_R}):
-            try:
-                K = redesign(design, system, r).K
-            except ValueError:
-                continue
-            if held_input_radius(design.A, design.B, K, system.dt) >= 1.0:
-                continue
-            pi.gain.copy_(torch.as_tensor(K, dtype=torch.float32))
-            scores[r] = model_roa(plant, agent.policy, n, horizon, seed)
-    finally:
-        pi.gain.copy_(gain)
+    design, system = agent.design, agent.system
+    gains: dict[float, np.ndarray] = {}
+    for r in sorted({float(design.r), *CANDIDATE_R}):
+        try:
+            K = redesign(design, system, r).K
+        except ValueError:
+            continue
+        if held_input_radius(design.A, design.B, K, system.dt) < 1.0:
+            gains[r] = K
+    if not gains:
+        return float(design.r), {}
+    stacked = torch.as_tensor(np.stack(list(gains.values())), dtype=torch.float32)
+    fractions = variants_roa(agent, learned_plant(agent.model, system), stacked,
+                             torch.zeros(len(gains)), n, horizon, agent.seed + 11)
+    scores = dict(zip(gains, (float(f) for f in fractions), strict=True))
     best = max(scores, key=lambda r: (scores[r], r == float(design.r)))
     return best, {f"{r:g}": s for r, s in scores.items()}
 
 
-
-
 def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:
     """After stage 2: the trained π against its seed (π with its learned part set to zero: the
-    saturated LQR law) on the learned model, the same ``n`` starts for both; where the seed's
-    simulated ROA is larger, the learned part is zeroed (the model's evidence is that stage 2
-    made the loop worse). Returns both scores and which was kept."""
+    saturated LQR law) on the learned model, the same ``n`` starts for both (`variants_roa`);
+    where the seed's simulated ROA is larger, the learned part is zeroed (the model's evidence is
+    that stage 2 made the loop worse). Returns both scores and which was kept."""
     pi = agent.model.pi
-    plant = learned_plant(agent.model, agent.system)
-    seed = agent.seed + 13
-    trained = model_roa(plant, agent.policy, n, horizon, seed)
-    out = pi.m.out
-    kept = {k: v.clone() for k, v in out.state_dict().items()}
-    with torch.no_grad():
-        out.weight.zero_()
-        out.bias.zero_()
-    seeded = model_roa(plant, agent.policy, n, horizon, seed)
-    if trained >= seeded:
-        out.load_state_dict(kept)
+    gain = pi.gain.detach().clone().expand(2, -1, -1)
+    trained, seeded = (float(f) for f in variants_roa(
+        agent, learned_plant(agent.model, agent.system), gain, torch.tensor([1.0, 0.0]), n,
+        horizon, agent.seed + 13))
+    if trained < seeded:
+        with torch.no_grad():
+            pi.m.out.weight.zero_()
+            pi.m.out.bias.zero_()
     return {"trained": trained, "seed": seeded, "kept": "trained" if trained >= seeded else "seed",
             "starts": int(n)}

@@ -415,17 +415,18 @@ class NI4C:
         clamped = np.clip(arr, center - far, center + far)
         return arr, torch.as_tensor(clamped, dtype=torch.float32), single
 
-    def policy(self, x: Any) -> np.ndarray:
+    def policy(self, x: Any, gain=None, learned=None) -> np.ndarray:
         """``π(x)`` in physical units: (B, nx) -> (B, nu) (or (nx,) -> (nu,)), inside the bound.
 
         Exactly ``u_eq`` at ``x_eq`` (the feed-forward's input there on a tracking task); finite
         for every finite ``x`` (states beyond 1000 box half-widths are clamped there: the policy
-        is bounded by construction).
+        is bounded by construction). ``gain``/``learned``: per-row variants of a seeded π
+        (`ni4c_learn.nets.BoundedPolicy.logits`).
         """
         arr, xt, single = self._as_tensor(x)
         self.model.eval()
         with torch.no_grad():
-            u = self.model.pi(xt).double().numpy()
+            u = self.model.pi(xt, gain=gain, learned=learned).double().numpy()
         u = self.system.clip_action(u)
         if self.model.pi.phase_index is None:  # else x_eq's input is the feed-forward's
             u[(arr == self.system.x_eq).all(axis=1)] = self.system.u_eq

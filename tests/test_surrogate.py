@@ -10,7 +10,7 @@ from ni4c_envs import ControlEnv, ControlSystem
 from ni4c_learn import NI4C
 from ni4c_learn.design import held_input_radius, phase_lookup, redesign
 from ni4c_learn.rollout import rollout
-from ni4c_learn.surrogate import choose_gain, learned_plant, model_roa
+from ni4c_learn.surrogate import choose_gain, learned_plant, model_roa, variants_roa
 
 A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded basin
 B_TRUE = np.array([[0.0], [1.0]])
@@ -75,11 +75,48 @@ def test_design_choice_ranks_like_the_true_plant(linear_agent):
     assert agent.design_choice["starts"] == 100
 
 
-def test_choose_gain_restores_the_policy_gain(linear_agent):
-    _, agent = linear_agent
-    before = agent.model.pi.gain.clone()
+def test_variants_share_one_rollout_and_score_as_each_alone(linear_agent):
+    env, agent = linear_agent
+    pi, system = agent.model.pi, env.unwrapped.system
+    before = pi.gain.clone()
     choose_gain(agent, 20, 0.5)
-    assert torch.equal(agent.model.pi.gain, before)
+    assert torch.equal(pi.gain, before)  # the choice never touches the policy's own gain
+    # per-row variants of π equal π with that gain set, or with its learned part zeroed
+    x = np.random.default_rng(3).uniform(-2, 2, size=(64, 2))
+    K2 = torch.as_tensor(redesign(agent.design, system, 10.0).K, dtype=torch.float32)
+    trained = {k: v.clone() for k, v in pi.m.out.state_dict().items()}
+    with torch.no_grad():
+        pi.m.out.weight.normal_(0.0, 0.5)  # a learned part that matters
+    gains, learned = torch.stack([before, K2]), torch.tensor([1.0, 0.0])
+    half = np.repeat([0, 1], 32)
+    both = agent.policy(x, gain=gains[half], learned=learned[half, None])
+    with torch.no_grad():
+        kept = {k: v.clone() for k, v in pi.m.out.state_dict().items()}
+        try:
+            alone_first = agent.policy(x[:32])
+            pi.gain.copy_(K2)
+            pi.m.out.weight.zero_()
+            pi.m.out.bias.zero_()
+            alone_second = agent.policy(x[32:])
+        finally:
+            pi.gain.copy_(before)
+            pi.m.out.load_state_dict(kept)
+    assert not np.allclose(alone_first, alone_second)
+    np.testing.assert_allclose(both, np.concatenate([alone_first, alone_second]), atol=1e-6)
+    # one batched rollout of two variants scores each as its own rollout does
+    plant = learned_plant(agent.model, system)
+    fractions = variants_roa(agent, plant, gains, learned, 60, 2.0, 5)
+    for k in range(2):
+        one = variants_roa(agent, plant, gains[k : k + 1], learned[k : k + 1], 60, 2.0, 5)[0]
+        assert fractions[k] == one
+    assert fractions[0] == model_roa(plant, agent.policy, 60, 2.0, 5)
+    pi.m.out.load_state_dict(trained)
+    pi.seeded = False
+    try:
+        with pytest.raises(ValueError, match="seeded"):
+            pi(torch.zeros(1, 2), gain=gains[:1])
+    finally:
+        pi.seeded = True
 
 
 def test_tracking_policy_holds_the_error_at_zero_along_the_reference(tmp_path):
