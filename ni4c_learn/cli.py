@@ -195,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             save_state(ag.model, marker)
             atomic_write_json(marker.with_suffix(".json"), to_jsonable({
                 "learning_curves": ag.learning_curves, "samples_used": int(ag.samples_used),
-                "gain_r": ag.model_config.gain_r, "design_choice": ag.design_choice}))
+                "gain_r": ag.model_config.gain_r, "gain_q": ag.model_config.gain_q,
+                "design_choice": ag.design_choice}))
 
     agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
               checkpoint_dir=dirs["checkpoints"], progress=args.progress, on_stage_end=mark)
@@ -218,8 +219,9 @@ def _resume_stage1(agent, data, marker: Path) -> None:
 
     info = marker.with_suffix(".json")
     rec = json.loads(info.read_text()) if info.exists() else {}
-    if rec.get("gain_r") is not None:  # the input weight stage 1 chose on the learned model
-        agent.model_config = dataclasses.replace(agent.model_config, gain_r=float(rec["gain_r"]))
+    if rec.get("gain_r") is not None:  # the design stage 1 chose on the learned model
+        agent.model_config = dataclasses.replace(agent.model_config, gain_r=float(rec["gain_r"]),
+                                                 gain_q=rec.get("gain_q"))
         agent.design_choice = rec.get("design_choice")
     agent.prepare_design()  # the same V, alpha and gain choices as the interrupted run
     scales = compute_scales(agent.system, data, agent.model_config, agent.train_config)

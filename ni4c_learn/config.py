@@ -25,8 +25,9 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     linear design at x_eq (`ni4c_learn.design`): ``lyapunov="riccati"`` (V = the Riccati
     solution, α half its decay rate along the LQR loop) and ``policy="lqr"`` (π's linear part is
     the LQR gain, so the true closed loop is Hurwitz whenever the black-box linearisation is
-    right; a gated MLP learns the rest where the data are), with the design's input weight
-    chosen by simulated ROA on the model learned in stage 1 (``gain_choice="model"``), trained
+    right; a gated MLP learns the rest where the data are), with the design (its input
+    weight and, among up to 32 more designs tried, its state-cost weights) chosen by simulated
+    ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps).
 """
@@ -34,6 +35,7 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,6 +97,10 @@ class ModelConfig:
     gain_r: float | None = None
     """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps
     its design); given by hand it overrides ``gain_choice``."""
+    gain_q: list | None = None
+    """The chosen design's state-cost weights, one per error coordinate: the LQR design uses
+    ``D Q D`` with ``D = diag(√gain_q)`` and the system's Q (None: Q itself). Set by the fit's
+    design search (`TrainConfig.design_search`) and saved; needs ``gain_r``."""
 
     def __post_init__(self) -> None:
         _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
@@ -103,6 +109,12 @@ class ModelConfig:
         _one_of("gain_choice", self.gain_choice, ("region", "model"))
         if self.gain_r is not None and not self.gain_r > 0:
             raise ValueError(f"gain_r must be > 0, got {self.gain_r}")
+        if self.gain_q is not None:
+            if self.gain_r is None:
+                raise ValueError("gain_q needs gain_r (the design's input weight)")
+            self.gain_q = [float(w) for w in self.gain_q]
+            if not all(w > 0 and math.isfinite(w) for w in self.gain_q):
+                raise ValueError(f"gain_q must be finite weights > 0, got {self.gain_q}")
         for name in ("hidden", "depth"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -167,6 +179,24 @@ class TrainConfig:
     at the paper's 10K: a model fitted to little data is not worth many rollouts)."""
     select_horizon: float = 10.0
     """Seconds simulated per start in those comparisons."""
+    design_search: int | None = 0
+    """Designs tried on the learned model besides the r grid (``gain_choice="model"``): LQR
+    designs with the system's Q reweighted per error coordinate and their own r, half drawn
+    log-uniformly (weights 1e-2..1e2, r 1e-4..1e2), half around the best design so far
+    (`ni4c_learn.surrogate.search_designs`); 0: the r grid only; None: one per 300 training
+    samples, at most 32 (32 at the paper's 10K)."""
+
+    def starts_for(self, n_data: int) -> int:
+        """``select_starts``, or its default for ``n_data`` training samples (see above)."""
+        if self.select_starts is not None:
+            return int(self.select_starts)
+        return int(min(300, max(20, n_data // 30)))
+
+    def search_for(self, n_data: int) -> int:
+        """``design_search``, or its default for ``n_data`` training samples (see above)."""
+        if self.design_search is not None:
+            return int(self.design_search)
+        return int(min(32, n_data // 300))
 
     def __post_init__(self) -> None:
         _one_of("data", self.data, ("derivatives", "transitions"))
@@ -187,6 +217,8 @@ class TrainConfig:
             )
         if self.select_starts is not None and int(self.select_starts) < 1:
             raise ValueError(f"select_starts must be >= 1, got {self.select_starts}")
+        if self.design_search is not None and int(self.design_search) < 0:
+            raise ValueError(f"design_search must be >= 0, got {self.design_search}")
         if not self.select_horizon > 0:
             raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:
@@ -208,6 +240,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "lyapunov": "riccati",
         "policy": "lqr",
         "gain_choice": "model",
+        "design_search": None,
         "batch_size": 128,
         "epochs": 100,
     },

@@ -35,6 +35,7 @@ __all__ = [
     "LinearDesign",
     "linear_design",
     "redesign",
+    "design_weight",
     "held_input_radius",
     "phase_coordinate",
     "feedforward_table",
@@ -286,6 +287,19 @@ def redesign(design: LinearDesign, system, r: float, Q=None) -> LinearDesign:
     decay = float(eigvalsh(Li @ (Q + K.T @ R @ K) @ Li.T).min())
     return dataclasses.replace(design, K=K, S=S, r=float(r), decay_rate=decay,
                                closed_loop_eigenvalues=np.linalg.eigvals(design.A - design.B @ K))
+
+
+def design_weight(system, gain_q=None) -> np.ndarray:
+    """The LQR state cost of weights ``gain_q`` (one per error coordinate): ``D Q D`` with
+    ``D = diag(√gain_q)`` and the system's Q (Q itself for None)."""
+    Q = np.asarray(system.Q, dtype=np.float64)
+    if gain_q is None:
+        return Q
+    d = np.sqrt(np.asarray(gain_q, dtype=np.float64))
+    if d.shape != (Q.shape[0],):
+        raise ValueError(f"gain_q must have one weight per error coordinate ({Q.shape[0]}), "
+                         f"got {len(d)}")
+    return d[:, None] * Q * d[None, :]
 
 
 def decay_alpha(design: LinearDesign, Q) -> float:

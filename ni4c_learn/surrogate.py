@@ -13,20 +13,20 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from ni4c_envs.system import ControlSystem, EquilibriumWarning
-from ni4c_learn.design import R_SCALES, held_input_radius, redesign
+from ni4c_learn.design import R_SCALES, design_weight, held_input_radius, redesign
 from ni4c_learn.rollout import rollout, wrap_starts
 
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "keep_better_policy",
-           "CANDIDATE_R"]
+__all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
+           "keep_better_policy", "CANDIDATE_R"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 
@@ -84,37 +84,80 @@ def _steps(plant: ControlSystem, horizon: float) -> int:
     return max(1, int(round(float(horizon) / plant.dt)))
 
 
-def choose_gain(agent: NI4C, n: int, horizon: float) -> tuple[float, dict[str, float]]:
-    """The input weight r whose seeded policy has the largest simulated ROA on the learned model.
+def choose_gain(agent: NI4C, n: int, horizon: float,
+                search: int = 0) -> tuple[float, list | None, dict[str, Any]]:
+    """The LQR design whose seeded policy has the largest simulated ROA on the learned model.
 
-    Every candidate (`CANDIDATE_R` and the design's own r) whose linear loop is stable with the
-    input held over dt (`ni4c_learn.design.held_input_radius` < 1) is tried with the agent's policy
-    network as it stands after stage 1 (its learned part still zero: the saturated LQR law of
-    that r) on the same starts (`variants_roa`); ties keep the design's own r.
+    Candidates: the system's Q with every input weight of `CANDIDATE_R` and the design's own r,
+    then ``search`` designs of `search_designs`; each is tried with the agent's policy network
+    as it stands after stage 1 (its learned part still zero: the saturated LQR law of that
+    design) on the same starts (`variants_roa`). A design whose linear loop is unstable with the
+    input held over dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a candidate; ties
+    keep the design's own r, then the r grid.
 
     Returns
     -------
     r : float
-    scores : dict
-        ``{"%g" % r: model ROA fraction}`` per candidate (kept in ``agent.design_choice``).
+    q : list or None
+        The chosen state-cost weights (`ni4c_learn.design.design_weight`); None: the system's Q.
+    record : dict
+        ``{"model_roa": {"%g" % r: fraction} over the r grid, "search": [{"r", "q",
+        "model_roa"}, ...]}`` (kept in ``agent.design_choice``).
     """
     design, system = agent.design, agent.system
-    gains: dict[float, np.ndarray] = {}
-    for r in sorted({float(design.r), *CANDIDATE_R}):
+    plant = learned_plant(agent.model, system)
+    grid = [(r, None) for r in sorted({float(design.r), *CANDIDATE_R})]
+    scored = _score_designs(agent, plant, grid, n, horizon)
+    rng = np.random.default_rng(agent.seed + 17)
+    own = float(design.r)
+    rank = lambda c: (c[2], c[1] is None and c[0] == own, c[1] is None)  # noqa: E731
+    local = int(search) // 2
+    for k, near_best in ((int(search) - local, False), (local, True)):
+        around = max(scored, key=rank)[:2] if near_best and scored else None
+        if k > 0:
+            more = search_designs(rng, len(system.error_indices), k, around)
+            scored += _score_designs(agent, plant, more, n, horizon)
+    r, q, _ = max(scored, key=rank) if scored else (own, None, 0.0)
+    record = {"model_roa": {f"{c[0]:g}": c[2] for c in scored if c[1] is None},
+              "search": [{"r": c[0], "q": c[1], "model_roa": c[2]} for c in scored
+                         if c[1] is not None]}
+    return r, q, record
+
+
+def search_designs(rng: np.random.Generator, ne: int, k: int,
+                   around: tuple[float, list | None] | None = None) -> list:
+    """``k`` random designs ``(r, q)``: log-uniform (q in 1e-2..1e2 per error coordinate, r in
+    1e-4..1e2), or, ``around`` a design, log-normal steps of 0.3 decades from it."""
+    if around is None:
+        q = 10.0 ** rng.uniform(-2.0, 2.0, size=(k, ne))
+        r = 10.0 ** rng.uniform(-4.0, 2.0, size=k)
+    else:
+        r0, q0 = around
+        q = np.ones(ne) if q0 is None else np.asarray(q0, dtype=np.float64)
+        q = q * 10.0 ** rng.normal(0.0, 0.3, size=(k, ne))
+        r = r0 * 10.0 ** rng.normal(0.0, 0.3, size=k)
+    return [(float(ri), [float(w) for w in qi]) for ri, qi in zip(r, q, strict=True)]
+
+
+def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
+                   horizon: float) -> list[tuple[float, list | None, float]]:
+    """``(r, q, model ROA)`` of every admissible design, all in one batched rollout."""
+    design, system = agent.design, agent.system
+    gains, kept = [], []
+    for r, q in designs:
         try:
-            K = redesign(design, system, r).K
-        except ValueError:
+            K = redesign(design, system, r, Q=design_weight(system, q)).K
+        except (ValueError, np.linalg.LinAlgError):
             continue
         if held_input_radius(design.A, design.B, K, system.dt) < 1.0:
-            gains[r] = K
-    if not gains:
-        return float(design.r), {}
-    stacked = torch.as_tensor(np.stack(list(gains.values())), dtype=torch.float32)
-    fractions = variants_roa(agent, learned_plant(agent.model, system), stacked,
-                             torch.zeros(len(gains)), n, horizon, agent.seed + 11)
-    scores = dict(zip(gains, (float(f) for f in fractions), strict=True))
-    best = max(scores, key=lambda r: (scores[r], r == float(design.r)))
-    return best, {f"{r:g}": s for r, s in scores.items()}
+            gains.append(K)
+            kept.append((r, q))
+    if not kept:
+        return []
+    stacked = torch.as_tensor(np.stack(gains), dtype=torch.float32)
+    fractions = variants_roa(agent, plant, stacked, torch.zeros(len(kept)), n, horizon,
+                             agent.seed + 11)
+    return [(r, q, float(f)) for (r, q), f in zip(kept, fractions, strict=True)]
 
 
 def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:

@@ -226,19 +226,18 @@ class NI4C:
     def prepare_design(self) -> None:
         """Apply the black-box linear design (`ni4c_learn.design`, ``2(nx + nu)`` counted
         queries plus a tracking task's feed-forward table, once per agent) where the options ask
-        for it: a Riccati V
-        (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for a plant
-        that gives none. The design uses the input weight ``gain_r`` once one is chosen. The
-        choices of Q, α and r go into the model's config (saved with it). `fit` calls it; so
-        does ``ni4c-train --resume`` before it rebuilds a model."""
+        for it: a Riccati V (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``),
+        or an α for a plant that gives none. The design uses ``gain_r`` and ``gain_q`` once
+        chosen. The choices of Q, α, r and q go into the model's config (saved with it). `fit`
+        calls it; so does ``ni4c-train --resume`` before it rebuilds a model."""
         mc, sys_ = self.model_config, self.system
-        given = dataclasses.replace(self._given_config, gain_r=mc.gain_r)
+        given = dataclasses.replace(self._given_config, gain_r=mc.gain_r, gain_q=mc.gain_q)
         fitted_v = given.lyapunov in ("riccati", "neural")
         riccati = fitted_v and given.Q is None
         auto_alpha = given.alpha is None and (sys_.alpha is None or fitted_v)
         if not (riccati or auto_alpha or given.policy == "lqr"):
             return
-        from ni4c_learn.design import decay_alpha, linear_design, redesign
+        from ni4c_learn.design import decay_alpha, design_weight, linear_design, redesign
 
         if self.design is None:
             tc = self.train_config
@@ -246,9 +245,10 @@ class NI4C:
                                         obs_noise=tc.obs_noise,
                                         feedforward=given.feedforward and given.policy == "lqr")
             self.samples_used += self.design.queries
-        if given.gain_r is not None and given.gain_r != self.design.r:
-            self.design = redesign(self.design, sys_, float(given.gain_r))
-        updates: dict[str, Any] = {"gain_r": float(self.design.r)}
+        if given.gain_r is not None and (given.gain_r != self.design.r or given.gain_q):
+            self.design = redesign(self.design, sys_, float(given.gain_r),
+                                   Q=design_weight(sys_, given.gain_q))
+        updates: dict[str, Any] = {"gain_r": float(self.design.r), "gain_q": given.gain_q}
         if riccati:
             S = self.design.S
             updates["Q"] = (S * np.trace(sys_.Q) / np.trace(S)).tolist()
@@ -310,7 +310,7 @@ class NI4C:
                 if self.model.f0 is not None and self.model.pi.seeded:
                     from ni4c_learn.surrogate import keep_better_policy
 
-                    final = keep_better_policy(self, 2 * _select_starts(tc, len(data)),
+                    final = keep_better_policy(self, 2 * tc.starts_for(len(data)),
                                                tc.select_horizon)
                     self.design_choice = {**(self.design_choice or {}), "final": final}
                 if on_stage_end is not None:
@@ -354,20 +354,21 @@ class NI4C:
             m.pi.reach.copy_((xn - m.emap.normalise(m.emap.x_eq)).abs().amax(0))
 
     def _choose_gain(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig) -> None:
-        """``gain_choice="model"``: pick r on the learned model (`ni4c_learn.surrogate`), then
-        rebuild P, f_s and π for that design around the trained ĝ and f̂₀."""
+        """``gain_choice="model"``: pick the design on the learned model
+        (`ni4c_learn.surrogate.choose_gain`), then rebuild P, f_s and π for it around the
+        trained ĝ and f̂₀."""
         from ni4c_learn.surrogate import choose_gain
 
-        starts = _select_starts(tc, len(data))
-        r, scores = choose_gain(self, starts, tc.select_horizon)
-        self.design_choice = {"r": r, "model_roa": scores, "starts": starts,
+        starts = tc.starts_for(len(data))
+        r, q, record = choose_gain(self, starts, tc.select_horizon, tc.search_for(len(data)))
+        self.design_choice = {"r": r, "q": q, **record, "starts": starts,
                               "horizon": float(tc.select_horizon),
                               "region_choice": float(self.design.r)}
-        if r == self.design.r:
+        if r == self.design.r and q is None:
             return
         identified = {k: v for k, v in self.model.state_dict().items()
                       if k.startswith(("g.", "f0."))}
-        self.model_config = dataclasses.replace(self.model_config, gain_r=r)
+        self.model_config = dataclasses.replace(self.model_config, gain_r=r, gain_q=q)
         self.prepare_design()
         # V's mean over the data for the new Q (ĝ's and f̂₀'s scales do not depend on it)
         scales = compute_scales(self.system, data, self.model_config, tc)
@@ -476,13 +477,6 @@ class NI4C:
         """Load a model written by `save` for ``env`` (weights-only loading: no code runs);
         corrupt or mismatched files raise ValueError."""
         return persist.load(cls, path, env)
-
-
-def _select_starts(tc: TrainConfig, n_data: int) -> int:
-    """``tc.select_starts``, or its default for ``n_data`` training samples (see TrainConfig)."""
-    if tc.select_starts is not None:
-        return int(tc.select_starts)
-    return int(min(300, max(20, n_data // 30)))
 
 
 def _stderr_is_terminal() -> bool:

@@ -10,7 +10,13 @@ from ni4c_envs import ControlEnv, ControlSystem
 from ni4c_learn import NI4C
 from ni4c_learn.design import held_input_radius, phase_lookup, redesign
 from ni4c_learn.rollout import rollout
-from ni4c_learn.surrogate import choose_gain, learned_plant, model_roa, variants_roa
+from ni4c_learn.surrogate import (
+    choose_gain,
+    learned_plant,
+    model_roa,
+    search_designs,
+    variants_roa,
+)
 
 A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded basin
 B_TRUE = np.array([[0.0], [1.0]])
@@ -69,8 +75,8 @@ def test_design_choice_ranks_like_the_true_plant(linear_agent):
         true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3), 100, 3.0,
                               agent.seed + 11)
         assert abs(score - true[key]) < 0.12, (key, score, true[key])
-    best_true = max(true.values())
-    assert true[f"{choice['r']:g}"] >= best_true - 0.05
+    if choice["q"] is None:  # a grid design won: it is (nearly) the grid's best on the plant
+        assert true[f"{choice['r']:g}"] >= max(true.values()) - 0.05
     # the saved model keeps its choice
     assert agent.design_choice["starts"] == 100
 
@@ -179,3 +185,76 @@ def test_an_mlp_policy_under_the_default_preset_has_no_model_choice():
     env = _linear_env()
     agent = NI4C(env, seed=0, policy="mlp").fit(n_train=200, n_val=50, epochs=1, quiet=True)
     assert agent.model.f0 is None and agent.design_choice is None
+
+
+def test_search_designs_draws_in_its_ranges_and_steps_around_a_design():
+    rng = np.random.default_rng(0)
+    far = search_designs(rng, 3, 2000)
+    r = np.array([d[0] for d in far])
+    q = np.array([d[1] for d in far])
+    assert q.shape == (2000, 3)
+    assert r.min() >= 1e-4 and r.max() <= 1e2 and q.min() >= 1e-2 and q.max() <= 1e2
+    assert np.log10(r).std() > 1.5  # spread over the decades, not clustered
+    assert search_designs(np.random.default_rng(0), 3, 2000) == far  # seeded
+    near = search_designs(rng, 3, 2000, around=(0.1, [4.0, 1.0, 0.25]))
+    steps = np.log10(np.array([d[1] for d in near]) / np.array([4.0, 1.0, 0.25]))
+    assert np.abs(np.median(steps, 0)).max() < 0.03
+    np.testing.assert_allclose(steps.std(0), 0.3, rtol=0.1)
+    assert np.log10(np.array([d[0] for d in near]) / 0.1).std() == pytest.approx(0.3, rel=0.1)
+    # around the system's own Q (q = None): steps from weights of 1
+    unit = search_designs(np.random.default_rng(1), 2, 500, around=(1.0, None))
+    assert np.abs(np.median(np.log10([d[1] for d in unit]), 0)).max() < 0.05
+
+
+def test_a_given_state_cost_gives_python_controls_lqr_gain():
+    import control
+
+    from ni4c_learn.design import design_weight
+
+    env = _linear_env()
+    system = env.unwrapped.system
+    with pytest.raises(ValueError, match="gain_q needs gain_r"):
+        NI4C(env, gain_q=[1.0, 1.0])
+    with pytest.raises(ValueError, match="gain_q must be"):
+        NI4C(env, gain_r=1.0, gain_q=[1.0, -2.0])
+    with pytest.raises(ValueError, match="one weight per error coordinate"):
+        design_weight(system, [1.0, 2.0, 3.0])
+    agent = NI4C(env, seed=0, gain_r=0.1, gain_q=[4.0, 0.25])
+    agent.prepare_design()
+    Qd = np.diag([2.0, 0.5]) @ system.Q @ np.diag([2.0, 0.5])
+    np.testing.assert_allclose(design_weight(system, [4.0, 0.25]), Qd)
+    K, S, _ = control.lqr(A_TRUE, B_TRUE, Qd, 0.1 * np.diag([1.0 / 9.0]))
+    np.testing.assert_allclose(agent.design.K, K, rtol=1e-3)  # A, B from the black box
+    assert agent.model_config.gain_q == [4.0, 0.25] and agent.design.r == 0.1
+
+
+def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linear_agent,
+                                                                          tmp_path):
+    env, agent = linear_agent
+    system = env.unwrapped.system
+    choice = agent.design_choice
+    search = choice["search"]
+    assert len(search) == agent.train_config.search_for(2000) == 6
+    scores = [*choice["model_roa"].values(), *(c["model_roa"] for c in search)]
+    chosen = [c["model_roa"] for c in search if (c["r"], c["q"]) == (choice["r"], choice["q"])]
+    if choice["q"] is None:
+        chosen = [choice["model_roa"][f"{choice['r']:g}"]]
+    assert chosen and chosen[0] == max(scores)
+    # the policy's gain is the chosen design's, and the model records it
+    mc = agent.model_config
+    assert (mc.gain_r, mc.gain_q) == (choice["r"], choice["q"])
+    from ni4c_learn.design import design_weight
+
+    K = redesign(agent.design, system, choice["r"], Q=design_weight(system, choice["q"])).K
+    np.testing.assert_allclose(agent.model.pi.gain.numpy(), K, rtol=1e-5, atol=1e-6)
+    # every searched design's model score is its true-plant score, up to the model's error
+    for c in search:
+        Kc = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
+        true = model_roa(system, lambda x, K=Kc: np.clip(-x @ K.T, -3, 3), 100, 3.0,
+                         agent.seed + 11)
+        assert abs(c["model_roa"] - true) < 0.12, (c, true)
+    agent.save(tmp_path / "m")
+    back = NI4C.load(tmp_path / "m", env)
+    assert back.model_config.gain_q == mc.gain_q
+    x = np.random.default_rng(2).uniform(-2, 2, size=(16, 2))
+    np.testing.assert_allclose(back.policy(x), agent.policy(x), atol=1e-6)
