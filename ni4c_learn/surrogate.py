@@ -26,9 +26,11 @@ if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
 __all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
-           "keep_better_policy", "CANDIDATE_R"]
+           "keep_better_policy", "CANDIDATE_R",
+           "FINALISTS"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
+FINALISTS = 5  # designs of a search scored again on all starts
 
 
 def learned_plant(model, system: ControlSystem) -> ControlSystem:
@@ -89,11 +91,13 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     """The LQR design whose seeded policy has the largest simulated ROA on the learned model.
 
     Candidates: the system's Q with every input weight of `CANDIDATE_R` and the design's own r,
-    then ``search`` designs of `search_designs`; each is tried with the agent's policy network
-    as it stands after stage 1 (its learned part still zero: the saturated LQR law of that
-    design) on the same starts (`variants_roa`). A design whose linear loop is unstable with the
-    input held over dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a candidate; ties
-    keep the design's own r, then the r grid.
+    then ``search`` designs of `search_designs` (half drawn at random, half around the best so
+    far); each is tried with the agent's policy network as it stands after stage 1 (its learned
+    part still zero: the saturated LQR law of that design), all on the same starts
+    (`variants_roa`). With a search, every candidate is screened on ``n // 4`` starts (at least
+    20) and the `FINALISTS` best are scored again on all ``n``. A design whose linear loop is
+    unstable with the input held over dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a
+    candidate; ties keep the design's own r, then the r grid.
 
     Returns
     -------
@@ -101,13 +105,15 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     q : list or None
         The chosen state-cost weights (`ni4c_learn.design.design_weight`); None: the system's Q.
     record : dict
-        ``{"model_roa": {"%g" % r: fraction} over the r grid, "search": [{"r", "q",
-        "model_roa"}, ...]}`` (kept in ``agent.design_choice``).
+        ``"model_roa"`` (``{"%g" % r: fraction}`` over the r grid) and ``"search"`` (``[{"r",
+        "q", "model_roa"}]``), both on ``"screen_starts"`` starts, and ``"finalists"`` on ``n``
+        (kept in ``agent.design_choice``).
     """
     design, system = agent.design, agent.system
     plant = learned_plant(agent.model, system)
+    screen = min(int(n), max(20, int(n) // 4)) if search else int(n)
     grid = [(r, None) for r in sorted({float(design.r), *CANDIDATE_R})]
-    scored = _score_designs(agent, plant, grid, n, horizon)
+    scored = _score_designs(agent, plant, grid, screen, horizon)
     rng = np.random.default_rng(agent.seed + 17)
     own = float(design.r)
     rank = lambda c: (c[2], c[1] is None and c[0] == own, c[1] is None)  # noqa: E731
@@ -116,12 +122,20 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
         around = max(scored, key=rank)[:2] if near_best and scored else None
         if k > 0:
             more = search_designs(rng, len(system.error_indices), k, around)
-            scored += _score_designs(agent, plant, more, n, horizon)
-    r, q, _ = max(scored, key=rank) if scored else (own, None, 0.0)
+            scored += _score_designs(agent, plant, more, screen, horizon)
+    finalists = scored
+    if screen < n:
+        best = sorted(scored, key=rank, reverse=True)[:FINALISTS]
+        finalists = _score_designs(agent, plant, [c[:2] for c in best], n, horizon)
+    r, q, _ = max(finalists, key=rank) if finalists else (own, None, 0.0)
     record = {"model_roa": {f"{c[0]:g}": c[2] for c in scored if c[1] is None},
-              "search": [{"r": c[0], "q": c[1], "model_roa": c[2]} for c in scored
-                         if c[1] is not None]}
+              "search": [_entry(c) for c in scored if c[1] is not None],
+              "screen_starts": screen, "finalists": [_entry(c) for c in finalists]}
     return r, q, record
+
+
+def _entry(c: tuple[float, list | None, float]) -> dict[str, Any]:
+    return {"r": c[0], "q": c[1], "model_roa": c[2]}
 
 
 def search_designs(rng: np.random.Generator, ne: int, k: int,

@@ -11,6 +11,7 @@ from ni4c_learn import NI4C
 from ni4c_learn.design import held_input_radius, phase_lookup, redesign
 from ni4c_learn.rollout import rollout
 from ni4c_learn.surrogate import (
+    FINALISTS,
     choose_gain,
     learned_plant,
     model_roa,
@@ -72,8 +73,8 @@ def test_design_choice_ranks_like_the_true_plant(linear_agent):
     true = {}
     for key, score in choice["model_roa"].items():
         K = redesign(agent.design, system, float(key)).K
-        true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3), 100, 3.0,
-                              agent.seed + 11)
+        true[key] = model_roa(system, lambda x, K=K: np.clip(-x @ K.T, -3, 3),
+                              choice["screen_starts"], 3.0, agent.seed + 11)
         assert abs(score - true[key]) < 0.12, (key, score, true[key])
     if choice["q"] is None:  # a grid design won: it is (nearly) the grid's best on the plant
         assert true[f"{choice['r']:g}"] >= max(true.values()) - 0.05
@@ -235,11 +236,19 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     choice = agent.design_choice
     search = choice["search"]
     assert len(search) == agent.train_config.search_for(2000) == 6
-    scores = [*choice["model_roa"].values(), *(c["model_roa"] for c in search)]
-    chosen = [c["model_roa"] for c in search if (c["r"], c["q"]) == (choice["r"], choice["q"])]
-    if choice["q"] is None:
-        chosen = [choice["model_roa"][f"{choice['r']:g}"]]
-    assert chosen and chosen[0] == max(scores)
+    screened = {(float(r), None): v for r, v in choice["model_roa"].items()}
+    screened.update({(c["r"], tuple(c["q"])): c["model_roa"] for c in search})
+    finalists = choice["finalists"]  # the best screened, scored again on all starts
+    assert choice["screen_starts"] == 25 and choice["starts"] == 100
+    assert len(finalists) == FINALISTS
+    fifth = sorted(screened.values())[-FINALISTS]
+    for c in finalists:
+        key = (c["r"], None if c["q"] is None else tuple(c["q"]))
+        key = min(screened, key=lambda k: abs(k[0] - key[0]) + (k[1] != key[1])) if (
+            key[1] is None) else key  # grid keys went through "%g"
+        assert screened[key] >= fifth
+    chosen = [c["model_roa"] for c in finalists if (c["r"], c["q"]) == (choice["r"], choice["q"])]
+    assert chosen and chosen[0] == max(c["model_roa"] for c in finalists)
     # the policy's gain is the chosen design's, and the model records it
     mc = agent.model_config
     assert (mc.gain_r, mc.gain_q) == (choice["r"], choice["q"])
@@ -250,7 +259,7 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     # every searched design's model score is its true-plant score, up to the model's error
     for c in search:
         Kc = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
-        true = model_roa(system, lambda x, K=Kc: np.clip(-x @ K.T, -3, 3), 100, 3.0,
+        true = model_roa(system, lambda x, K=Kc: np.clip(-x @ K.T, -3, 3), 25, 3.0,
                          agent.seed + 11)
         assert abs(c["model_roa"] - true) < 0.12, (c, true)
     agent.save(tmp_path / "m")
