@@ -41,7 +41,8 @@ _METHOD_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "ni4c": {
         "paper": {"init": {}, "fit": {"n_train": 10_000, "n_val": 5_000}},
         "quick": {"init": {}, "fit": {"n_train": 2_000, "n_val": 1_000, "epochs": 30}},
-        "tiny": {"init": {}, "fit": {"n_train": 300, "n_val": 150, "epochs": 2}},
+        "tiny": {"init": {}, "fit": {"n_train": 300, "n_val": 150, "epochs": 2,
+                                    "select_horizon": 2.0}},
     },
     # the paper's method exactly (preset "paper"): data and training as in sec. IV-A
     "ni4c-paper": {

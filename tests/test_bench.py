@@ -296,6 +296,7 @@ def test_real_methods_end_to_end(tmp_path):
     assert float(lqr["roa_inside_train"]) > 0.5
 
 
+@pytest.mark.slow  # minutes: all three methods at the quick budget (tiny twin above)
 def test_readme_quick_command_runs_all_three_methods(tmp_path):
     """`ni4c-bench --env NLinkPendulum-v0 --method ni4c,ppo,lqr --quick` (the README's first
     command) finishes every cell and writes every output."""
