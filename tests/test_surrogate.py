@@ -231,11 +231,17 @@ def test_a_given_state_cost_gives_python_controls_lqr_gain():
 
 def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linear_agent,
                                                                           tmp_path):
+    from ni4c_learn.design import design_weight
+
     env, agent = linear_agent
     system = env.unwrapped.system
     choice = agent.design_choice
     search = choice["search"]
-    assert len(search) == agent.train_config.search_for(2000) == 6
+    # 20 drawn (one per 100 samples); a design unstable with the input held over dt is dropped
+    assert agent.train_config.search_for(2000) == 20 and 10 <= len(search) <= 20
+    for c in search:
+        Kc = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
+        assert held_input_radius(agent.design.A, agent.design.B, Kc, system.dt) < 1.0
     screened = {(float(r), None): v for r, v in choice["model_roa"].items()}
     screened.update({(c["r"], tuple(c["q"])): c["model_roa"] for c in search})
     finalists = choice["finalists"]  # the best screened, scored again on all starts
@@ -252,7 +258,6 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     # the policy's gain is the chosen design's, and the model records it
     mc = agent.model_config
     assert (mc.gain_r, mc.gain_q) == (choice["r"], choice["q"])
-    from ni4c_learn.design import design_weight
 
     K = redesign(agent.design, system, choice["r"], Q=design_weight(system, choice["q"])).K
     np.testing.assert_allclose(agent.model.pi.gain.numpy(), K, rtol=1e-5, atol=1e-6)
