@@ -26,8 +26,7 @@ if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
 __all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
-           "keep_better_policy", "CANDIDATE_R",
-           "FINALISTS"]
+           "keep_better_policy", "CANDIDATE_R", "FINALISTS"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 FINALISTS = 5  # designs of a search scored again on all starts
@@ -117,12 +116,13 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     rng = np.random.default_rng(agent.seed + 17)
     own = float(design.r)
     rank = lambda c: (c[2], c[1] is None and c[0] == own, c[1] is None)  # noqa: E731
-    local = int(search) // 2
-    for k, near_best in ((int(search) - local, False), (local, True)):
-        around = max(scored, key=rank)[:2] if near_best and scored else None
-        if k > 0:
-            more = search_designs(rng, len(system.error_indices), k, around)
-            scored += _score_designs(agent, plant, more, screen, horizon)
+    ne, local = len(system.error_indices), int(search) // 2
+    if search - local > 0:  # half drawn over the whole family
+        far = search_designs(rng, ne, int(search) - local)
+        scored += _score_designs(agent, plant, far, screen, horizon)
+    if local > 0:  # half around the best so far
+        near = search_designs(rng, ne, local, max(scored, key=rank)[:2] if scored else None)
+        scored += _score_designs(agent, plant, near, screen, horizon)
     finalists = scored
     if screen < n:
         best = sorted(scored, key=rank, reverse=True)[:FINALISTS]
