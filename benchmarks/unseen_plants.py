@@ -7,7 +7,7 @@ default preset at the paper's data budget (10K + 5K samples), and the `LQR` base
 ``--seeds`` (default 0, 1, 2), judged by `estimate_roa` on the same 10,000 starts (seed 12345).
 Plant samples are counted as in the bench. Writes ``benchmarks/results/unseen_plants.json``.
 
-    python -m benchmarks.unseen_plants [--seeds 0,1,2] [--n-eval 10000]
+    python -m benchmarks.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle] [--n-eval 10000]
 """
 
 from __future__ import annotations
@@ -62,12 +62,17 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--plants", default=",".join(PLANTS), help=f"comma-separated, of {list(PLANTS)}")
     p.add_argument("--n-eval", type=int, default=10_000)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     rows = []
-    for name, make in PLANTS.items():
+    names = args.plants.split(",")
+    unknown = sorted(set(names) - set(PLANTS))
+    if unknown:
+        p.error(f"unknown plants {unknown}; expected some of {list(PLANTS)}")
+    for name, make in ((n, PLANTS[n]) for n in names):
         for seed in (int(s) for s in args.seeds.split(",")):
             for method in ("ni4c", "lqr"):
                 env = make()
