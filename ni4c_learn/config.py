@@ -26,7 +26,7 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     solution, α half its decay rate along the LQR loop) and ``policy="lqr"`` (π's linear part is
     the LQR gain, so the true closed loop is Hurwitz whenever the black-box linearisation is
     right; a gated MLP learns the rest where the data are), with the design (its input
-    weight and, among up to 96 more designs tried, its state-cost weights) chosen by simulated
+    weight and, among up to 192 more designs tried, its state-cost weights) chosen by simulated
     ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps).
@@ -181,10 +181,10 @@ class TrainConfig:
     """Seconds simulated per start in those comparisons."""
     design_search: int | None = 0
     """Designs tried on the learned model besides the r grid (``gain_choice="model"``): LQR
-    designs with the system's Q reweighted per error coordinate and their own r, half drawn
-    log-uniformly (weights 1e-2..1e2, r 1e-4..1e2), half around the best design so far
-    (`ni4c_learn.surrogate.search_designs`); 0: the r grid only; None: one per 100 training
-    samples, at most 96 (96 at the paper's 10K)."""
+    designs with the system's Q reweighted per error coordinate and their own r: a third drawn
+    log-uniformly (weights 1e-2..1e2, r 1e-4..1e2), then rounds of 16 around the 8 best designs
+    so far (a cross-entropy search, `ni4c_learn.surrogate.choose_gain`); 0: the r grid only;
+    None: one per 50 training samples, at most 192 (192 at the paper's 10K)."""
 
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""
@@ -196,7 +196,7 @@ class TrainConfig:
         """``design_search``, or its default for ``n_data`` training samples (see above)."""
         if self.design_search is not None:
             return int(self.design_search)
-        return int(min(96, n_data // 100))
+        return int(min(192, n_data // 50))
 
     def __post_init__(self) -> None:
         _one_of("data", self.data, ("derivatives", "transitions"))

@@ -105,6 +105,7 @@ def rollout(
     record: bool = False,
     exempt: Sequence[int] = (),
     also_exempt: Sequence[Sequence[int]] = (),
+    settle: float | None = None,
 ) -> Rollout:
     """Simulate ``dx/dt = f(x, policy(x))`` from every row of ``x0`` for ``n_steps`` steps.
 
@@ -130,12 +131,20 @@ def rollout(
         Coordinates left out of the energy of the verdict (see `energy_function`).
     also_exempt : sequence of sequences of int
         Further exempt sets whose V̄ is kept too (``Rollout.v_bar_also``; ``()`` = full V).
+    settle : float, optional
+        Judge a row converged once both V̄ and V(x) are at most ``settle · v_threshold`` and stop
+        integrating it (its ``v_bar`` is the V̄ of that step). An approximate verdict that saves
+        the steps spent at rest, for comparisons on a learned model; None (the ROA rule) runs
+        every row to the end. Not with ``also_exempt`` or ``record``.
 
     Returns
     -------
     Rollout
     """
     nx, nu = system.state_dim, system.action_dim
+    if settle is not None and (also_exempt or record or not 0.0 < float(settle) <= 1.0):
+        raise ValueError("settle must be in (0, 1] and cannot be combined with also_exempt "
+                         f"or record, got settle={settle}")
     starts = np.asarray(x0, dtype=np.float64)
     N = starts.shape[0]
     reason = np.zeros(N, dtype=np.int8)
@@ -203,7 +212,14 @@ def rollout(
             if record:
                 states[k, idx] = x
             v_bar *= s
-            v_bar += one_minus_s * energy(x)
+            v_now = energy(x)
+            v_bar += one_minus_s * v_now
+            if settle is not None:
+                rest = (v_bar <= settle * v_threshold) & (v_now <= settle * v_threshold)
+                if rest.any():
+                    x_final[idx[rest]], v_bar_out[idx[rest]] = x[rest], v_bar[rest]
+                    keep = ~rest
+                    idx, x, v_bar = idx[keep], x[keep], v_bar[keep]
             for v, en in zip(v_also, extra, strict=True):
                 v *= s
                 v += one_minus_s * en(x)

@@ -26,10 +26,16 @@ if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
 __all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
-           "keep_better_policy", "CANDIDATE_R", "FINALISTS"]
+           "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND", "ELITES", "STEP"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 FINALISTS = 5  # designs of a search scored again on all starts
+ROUND = 16  # designs drawn per later round of the search (the first: a third of them, ≥ ROUND)
+ELITES = 8  # best designs so far that a later round is drawn around
+STEP = 0.15  # least spread of a later round, decades
+# a row whose V̄ and V fall to a tenth of the ROA threshold is judged converged on the model
+# (`rollout`'s ``settle``): the same verdicts on every plant measured, in ~1/2 of the steps
+SETTLE = 0.1
 
 
 def learned_plant(model, system: ControlSystem) -> ControlSystem:
@@ -71,7 +77,7 @@ def variants_roa(agent: NI4C, plant: ControlSystem, gains: torch.Tensor, learned
         k = torch.as_tensor(rows // n)
         return agent.policy(x, gain=gains[k], learned=learned[k, None])
 
-    res = rollout(plant, policy, x0, _steps(plant, horizon), rows_arg=True)
+    res = rollout(plant, policy, x0, _steps(plant, horizon), rows_arg=True, settle=SETTLE)
     return res.success.reshape(c, n).mean(axis=1)
 
 
@@ -90,13 +96,15 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     """The LQR design whose seeded policy has the largest simulated ROA on the learned model.
 
     Candidates: the system's Q with every input weight of `CANDIDATE_R` and the design's own r,
-    then ``search`` designs of `search_designs` (half drawn at random, half around the best so
-    far); each is tried with the agent's policy network as it stands after stage 1 (its learned
-    part still zero: the saturated LQR law of that design), all on the same starts
-    (`variants_roa`). With a search, every candidate is screened on ``n // 4`` starts (at least
-    20) and the `FINALISTS` best are scored again on all ``n``. A design whose linear loop is
-    unstable with the input held over dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a
-    candidate; ties keep the design's own r, then the r grid.
+    then ``search`` designs of `search_designs`: a third of them (at least `ROUND`) drawn over
+    the whole family, then rounds of `ROUND` around the `ELITES` best designs so far (a
+    cross-entropy search). Each is tried with the agent's policy network as it stands after
+    stage 1 (its learned part still zero: the saturated LQR law of that design), a round's
+    designs all on the same starts in one rollout (`variants_roa`). With a search, every
+    candidate is screened on ``n // 8`` starts (at least 20) and the `FINALISTS` best are
+    scored again on all ``n``. A design whose linear loop is unstable with the input held over
+    dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a candidate (a drawn one is
+    replaced); ties keep the design's own r, then the r grid.
 
     Returns
     -------
@@ -105,31 +113,35 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
         The chosen state-cost weights (`ni4c_learn.design.design_weight`); None: the system's Q.
     record : dict
         ``"model_roa"`` (``{"%g" % r: fraction}`` over the r grid) and ``"search"`` (``[{"r",
-        "q", "model_roa"}]``), both on ``"screen_starts"`` starts, and ``"finalists"`` on ``n``
-        (kept in ``agent.design_choice``).
+        "q", "model_roa", "round"}]``), both on ``"screen_starts"`` starts, and ``"finalists"``
+        on ``n`` (kept in ``agent.design_choice``).
     """
     design, system = agent.design, agent.system
     plant = learned_plant(agent.model, system)
-    screen = min(int(n), max(20, int(n) // 4)) if search else int(n)
+    search = int(search)
+    screen = min(int(n), max(20, int(n) // 8)) if search else int(n)
     grid = [(r, None) for r in sorted({float(design.r), *CANDIDATE_R})]
-    scored = _score_designs(agent, plant, grid, screen, horizon)
+    scored = _score_designs(agent, plant, _admissible(agent, grid), screen, horizon)
+    n_grid = len(scored)
     rng = np.random.default_rng(agent.seed + 17)
     own = float(design.r)
     rank = lambda c: (c[2], c[1] is None and c[0] == own, c[1] is None)  # noqa: E731
-    ne, local = len(system.error_indices), int(search) // 2
-    if search - local > 0:  # half drawn over the whole family
-        far = search_designs(rng, ne, int(search) - local)
-        scored += _score_designs(agent, plant, far, screen, horizon)
-    if local > 0:  # half around the best so far
-        near = search_designs(rng, ne, local, max(scored, key=rank)[:2] if scored else None)
-        scored += _score_designs(agent, plant, near, screen, horizon)
+    ne, rounds = len(system.error_indices), []
+    first = min(search, max(ROUND, search // 3))
+    for k, start in enumerate([0, *range(first, search, ROUND)] if search else []):
+        elites = sorted(scored, key=rank, reverse=True)[:ELITES] if k else None
+        drawn = _draw(agent, rng, first if k == 0 else min(ROUND, search - start), ne, elites)
+        scored += _score_designs(agent, plant, drawn, screen, horizon)
+        rounds += [k] * (len(scored) - n_grid - len(rounds))
     finalists = scored
     if screen < n:
         best = sorted(scored, key=rank, reverse=True)[:FINALISTS]
-        finalists = _score_designs(agent, plant, [c[:2] for c in best], n, horizon)
+        finalists = _score_designs(agent, plant, _admissible(agent, [c[:2] for c in best]), n,
+                                   horizon)
     r, q, _ = max(finalists, key=rank) if finalists else (own, None, 0.0)
+    searched = [c for c in scored if c[1] is not None]
     record = {"model_roa": {f"{c[0]:g}": c[2] for c in scored if c[1] is None},
-              "search": [_entry(c) for c in scored if c[1] is not None],
+              "search": [{**_entry(c), "round": k} for c, k in zip(searched, rounds, strict=True)],
               "screen_starts": screen, "finalists": [_entry(c) for c in finalists]}
     return r, q, record
 
@@ -139,39 +151,61 @@ def _entry(c: tuple[float, list | None, float]) -> dict[str, Any]:
 
 
 def search_designs(rng: np.random.Generator, ne: int, k: int,
-                   around: tuple[float, list | None] | None = None) -> list:
+                   elites: list | None = None) -> list:
     """``k`` random designs ``(r, q)``: log-uniform (q in 1e-2..1e2 per error coordinate, r in
-    1e-4..1e2), or, ``around`` a design, log-normal steps of 0.3 decades from it."""
-    if around is None:
+    1e-4..1e2), or, given ``elites`` (designs ``(r, q)``, q None for all ones), normal in
+    ``(log r, log q)`` with the elites' mean and per-coordinate spread (at least `STEP` decades:
+    a single elite gives steps of `STEP` around it)."""
+    if elites is None:
         q = 10.0 ** rng.uniform(-2.0, 2.0, size=(k, ne))
         r = 10.0 ** rng.uniform(-4.0, 2.0, size=k)
     else:
-        r0, q0 = around
-        q = np.ones(ne) if q0 is None else np.asarray(q0, dtype=np.float64)
-        q = q * 10.0 ** rng.normal(0.0, 0.3, size=(k, ne))
-        r = r0 * 10.0 ** rng.normal(0.0, 0.3, size=k)
+        theta = np.array([[np.log10(r), *(np.zeros(ne) if q is None else np.log10(q))]
+                          for r, q in elites])
+        spread = np.maximum(theta.std(axis=0), STEP)
+        drawn = 10.0 ** (theta.mean(axis=0) + spread * rng.normal(size=(k, ne + 1)))
+        r, q = drawn[:, 0], drawn[:, 1:]
     return [(float(ri), [float(w) for w in qi]) for ri, qi in zip(r, q, strict=True)]
 
 
-def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
-                   horizon: float) -> list[tuple[float, list | None, float]]:
-    """``(r, q, model ROA)`` of every admissible design, all in one batched rollout."""
+def _admissible(agent: NI4C, designs: list) -> list[tuple[float, list | None, np.ndarray]]:
+    """``(r, q, K)`` of every design with an LQR solution whose loop is stable with the input
+    held over dt."""
     design, system = agent.design, agent.system
-    gains, kept = [], []
+    kept = []
     for r, q in designs:
         try:
             K = redesign(design, system, r, Q=design_weight(system, q)).K
         except (ValueError, np.linalg.LinAlgError):
             continue
         if held_input_radius(design.A, design.B, K, system.dt) < 1.0:
-            gains.append(K)
-            kept.append((r, q))
-    if not kept:
+            kept.append((r, q, K))
+    return kept
+
+
+def _draw(agent: NI4C, rng: np.random.Generator, k: int, ne: int,
+          elites: list | None) -> list[tuple[float, list | None, np.ndarray]]:
+    """``k`` admissible designs of `search_designs` (inadmissible draws replaced; fewer only if
+    50 tries in a row find none)."""
+    kept, tries = [], 0
+    while len(kept) < k and tries < 50:
+        more = _admissible(agent, search_designs(rng, ne, k - len(kept),
+                                                 None if elites is None else
+                                                 [c[:2] for c in elites]))
+        tries = 0 if more else tries + 1
+        kept += more
+    return kept
+
+
+def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
+                   horizon: float) -> list[tuple[float, list | None, float]]:
+    """``(r, q, model ROA)`` of admissible designs ``(r, q, K)``, all in one batched rollout."""
+    if not designs:
         return []
-    stacked = torch.as_tensor(np.stack(gains), dtype=torch.float32)
-    fractions = variants_roa(agent, plant, stacked, torch.zeros(len(kept)), n, horizon,
+    stacked = torch.as_tensor(np.stack([K for _, _, K in designs]), dtype=torch.float32)
+    fractions = variants_roa(agent, plant, stacked, torch.zeros(len(designs)), n, horizon,
                              agent.seed + 11)
-    return [(r, q, float(f)) for (r, q), f in zip(kept, fractions, strict=True)]
+    return [(r, q, float(f)) for (r, q, _), f in zip(designs, fractions, strict=True)]
 
 
 def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:

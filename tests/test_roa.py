@@ -256,3 +256,23 @@ def test_fast_energy_and_bounds_match_system_methods():
             x[:, idx] = (x[:, idx] + np.pi) % (2 * np.pi) - np.pi
         np.testing.assert_allclose(_energy(sysm)(x), sysm.lyapunov(x), rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(_bounds_checker(sysm)(x), sysm.in_bounds(x))
+
+
+def test_settle_keeps_the_verdicts_in_fewer_steps():
+    from ni4c_learn.rollout import rollout
+
+    sysm = _cubic_system()
+    x0 = np.random.default_rng(4).uniform(-1.5, 1.5, size=(500, 2))
+    full = rollout(sysm, zero_policy, x0, 2000)
+    fast = rollout(sysm, zero_policy, x0, 2000, settle=0.1)
+    r = np.abs(x0).max(axis=1)
+    decided = np.abs(r - 1.0) > 0.02
+    np.testing.assert_array_equal(fast.success[decided], full.success[decided])
+    assert 0 < fast.success.mean() < 1
+    # the converged rows stop once V̄ and V are at a tenth of the threshold
+    assert fast.plant_steps < 0.5 * full.plant_steps
+    assert (fast.v_bar[fast.success] <= 1e-4).all()
+    with pytest.raises(ValueError, match="settle"):
+        rollout(sysm, zero_policy, x0, 10, settle=0.1, record=True)
+    with pytest.raises(ValueError, match="settle"):
+        rollout(sysm, zero_policy, x0, 10, settle=2.0)

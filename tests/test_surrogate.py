@@ -12,6 +12,8 @@ from ni4c_learn.design import held_input_radius, phase_lookup, redesign
 from ni4c_learn.rollout import rollout
 from ni4c_learn.surrogate import (
     FINALISTS,
+    ROUND,
+    STEP,
     choose_gain,
     learned_plant,
     model_roa,
@@ -188,7 +190,7 @@ def test_an_mlp_policy_under_the_default_preset_has_no_model_choice():
     assert agent.model.f0 is None and agent.design_choice is None
 
 
-def test_search_designs_draws_in_its_ranges_and_steps_around_a_design():
+def test_search_designs_draws_in_its_ranges_and_around_its_elites():
     rng = np.random.default_rng(0)
     far = search_designs(rng, 3, 2000)
     r = np.array([d[0] for d in far])
@@ -197,14 +199,18 @@ def test_search_designs_draws_in_its_ranges_and_steps_around_a_design():
     assert r.min() >= 1e-4 and r.max() <= 1e2 and q.min() >= 1e-2 and q.max() <= 1e2
     assert np.log10(r).std() > 1.5  # spread over the decades, not clustered
     assert search_designs(np.random.default_rng(0), 3, 2000) == far  # seeded
-    near = search_designs(rng, 3, 2000, around=(0.1, [4.0, 1.0, 0.25]))
+    # one elite: steps of STEP decades around it
+    near = search_designs(rng, 3, 2000, elites=[(0.1, [4.0, 1.0, 0.25])])
     steps = np.log10(np.array([d[1] for d in near]) / np.array([4.0, 1.0, 0.25]))
-    assert np.abs(np.median(steps, 0)).max() < 0.03
-    np.testing.assert_allclose(steps.std(0), 0.3, rtol=0.1)
-    assert np.log10(np.array([d[0] for d in near]) / 0.1).std() == pytest.approx(0.3, rel=0.1)
-    # around the system's own Q (q = None): steps from weights of 1
-    unit = search_designs(np.random.default_rng(1), 2, 500, around=(1.0, None))
-    assert np.abs(np.median(np.log10([d[1] for d in unit]), 0)).max() < 0.05
+    assert np.abs(np.median(steps, 0)).max() < 0.02
+    np.testing.assert_allclose(steps.std(0), STEP, rtol=0.1)
+    assert np.log10(np.array([d[0] for d in near]) / 0.1).std() == pytest.approx(STEP, rel=0.1)
+    # several: their mean and spread per coordinate (the system's Q, q = None, is all ones)
+    two = search_designs(rng, 2, 4000, elites=[(1.0, [1.0, 100.0]), (100.0, None)])
+    lr, lq = np.log10([d[0] for d in two]), np.log10([d[1] for d in two])
+    assert np.median(lr) == pytest.approx(1.0, abs=0.05) and lr.std() == pytest.approx(1.0, rel=0.1)
+    assert np.median(lq[:, 1]) == pytest.approx(1.0, abs=0.05)
+    np.testing.assert_allclose(lq.std(0), [STEP, 1.0], rtol=0.1)
 
 
 def test_a_given_state_cost_gives_python_controls_lqr_gain():
@@ -237,15 +243,17 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     system = env.unwrapped.system
     choice = agent.design_choice
     search = choice["search"]
-    # 20 drawn (one per 100 samples); a design unstable with the input held over dt is dropped
-    assert agent.train_config.search_for(2000) == 20 and 10 <= len(search) <= 20
+    # 40 drawn (one per 50 samples): ROUND over the family, then rounds of ROUND around the
+    # ELITES best; a design unstable with the input held over dt is replaced
+    assert agent.train_config.search_for(2000) == 40 and len(search) == 40
+    assert [c["round"] for c in search] == [0] * ROUND + [1] * ROUND + [2] * (40 - 2 * ROUND)
     for c in search:
         Kc = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
         assert held_input_radius(agent.design.A, agent.design.B, Kc, system.dt) < 1.0
     screened = {(float(r), None): v for r, v in choice["model_roa"].items()}
     screened.update({(c["r"], tuple(c["q"])): c["model_roa"] for c in search})
     finalists = choice["finalists"]  # the best screened, scored again on all starts
-    assert choice["screen_starts"] == 25 and choice["starts"] == 100
+    assert choice["screen_starts"] == 20 and choice["starts"] == 100
     assert len(finalists) == FINALISTS
     fifth = sorted(screened.values())[-FINALISTS]
     for c in finalists:
