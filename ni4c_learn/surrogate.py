@@ -136,9 +136,8 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     finalists = scored
     if screen < n:
         best = sorted(scored, key=rank, reverse=True)[:FINALISTS]
-        finalists = _score_designs(agent, plant, _admissible(agent, [c[:2] for c in best]), n,
-                                   horizon)
-    r, q, _ = max(finalists, key=rank) if finalists else (own, None, 0.0)
+        finalists = _score_designs(agent, plant, [(*c[:2], c[3]) for c in best], n, horizon)
+    r, q = max(finalists, key=rank)[:2] if finalists else (own, None)
     searched = [c for c in scored if c[1] is not None]
     record = {"model_roa": {f"{c[0]:g}": c[2] for c in scored if c[1] is None},
               "search": [{**_entry(c), "round": k} for c, k in zip(searched, rounds, strict=True)],
@@ -146,7 +145,7 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     return r, q, record
 
 
-def _entry(c: tuple[float, list | None, float]) -> dict[str, Any]:
+def _entry(c: tuple) -> dict[str, Any]:
     return {"r": c[0], "q": c[1], "model_roa": c[2]}
 
 
@@ -198,14 +197,15 @@ def _draw(agent: NI4C, rng: np.random.Generator, k: int, ne: int,
 
 
 def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
-                   horizon: float) -> list[tuple[float, list | None, float]]:
-    """``(r, q, model ROA)`` of admissible designs ``(r, q, K)``, all in one batched rollout."""
+                   horizon: float) -> list[tuple[float, list | None, float, np.ndarray]]:
+    """``(r, q, model ROA, K)`` of admissible designs ``(r, q, K)``, all in one batched
+    rollout."""
     if not designs:
         return []
     stacked = torch.as_tensor(np.stack([K for _, _, K in designs]), dtype=torch.float32)
     fractions = variants_roa(agent, plant, stacked, torch.zeros(len(designs)), n, horizon,
                              agent.seed + 11)
-    return [(r, q, float(f)) for (r, q, _), f in zip(designs, fractions, strict=True)]
+    return [(r, q, float(f), K) for (r, q, K), f in zip(designs, fractions, strict=True)]
 
 
 def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:
