@@ -236,13 +236,15 @@ def run_bench(args: argparse.Namespace, backend: Backend | None = None) -> dict[
 
 
 def _run_locked(args: argparse.Namespace, out: Path, backend: Backend,
-                extra_tasks: Sequence[Task] = ()) -> dict[str, Path]:
+                extra_tasks: Sequence[Task] = (),
+                run_only: set[str] | None = None) -> dict[str, Path]:
     """Run the cells of ``args`` plus ``extra_tasks`` (a suite's study cells, written under
-    their own ``out_dir``) in one backend run; write the head-to-head tables and figures."""
+    their own ``out_dir``) in one backend run; write the head-to-head tables and figures.
+    ``run_only``: cell keys of the head-to-head cells to run (None: all of them)."""
     from tqdm.auto import tqdm
 
     head = make_tasks(args, out)
-    tasks = head + list(extra_tasks)
+    tasks = [t for t in head if run_only is None or t.cell_key in run_only] + list(extra_tasks)
     if not args.rerun:
         conflicts = store.key_conflicts(tasks)
         if conflicts:

@@ -13,6 +13,12 @@ same data (seed 0's), each in its own fresh process so they do not share warm ca
   models stacked with ``torch.func.stack_module_state`` and the per-seed losses mapped with
   ``torch.func.vmap`` (per seed = total / K).
 
+A fourth path, ``default``, times what a user runs: the shipped default learner
+(``NI4C(env)``, preset ``"seeded"``) fitting at the paper budget (10K / 5K samples it collects
+itself, its own epochs and batches) on each plant of ``--default-envs``, split into data +
+stage 1, the design choice on the learned model, stage 2 and the final policy comparison; the
+issue's aim is ≤ 120 s per fit on one core. ``--epochs`` does not apply to it.
+
 Reports wall and process-CPU seconds per seed, µs per optimiser step and the best validation
 losses; writes ``benchmarks/results/training.json`` (atomic). Not a test; ``--epochs`` shortens
 the run (the per-step figures are what compare).
@@ -21,6 +27,7 @@ Usage::
 
     python -m benchmarks.bench_training [--epochs 300] [--n-train 10000] [--n-val 5000]
                                         [--stack 3] [--paths hand-written,autograd,...]
+                                        [--default-envs NLinkPendulum-v0:n=2,CartPole-NI4C-v0]
 """
 
 from __future__ import annotations
@@ -39,6 +46,9 @@ RESULTS = Path(__file__).resolve().parent / "results" / "training.json"
 REPO = Path(__file__).resolve().parents[1]
 LEGACY_REV = "0300ddc"  # the last commit with the hand-written training steps
 PATHS = ("hand-written", "autograd", "autograd-stacked")
+ALL_PATHS = (*PATHS, "default")
+DEFAULT_ENVS = ("NLinkPendulum-v0:n=2,NLinkPendulum-v0:n=3,CartPole-NI4C-v0,VehiclePath-v0,"
+                "NLinkPendulumTrack-v0")
 # the configuration the legacy trainer ran by default: the near-x_eq preset, paper batches
 SAME_AS_LEGACY = {"preset": "near-eq", "batch_size": 32}
 
@@ -172,6 +182,53 @@ def run_stacked(args) -> dict:
             "stage2_best_val": best["stage2"][0]}
 
 
+def _parse_env(spec: str) -> tuple[str, dict]:
+    """``"Id:k=v:k=v"`` -> (id, kwargs); values are ints, floats or strings."""
+    env_id, *pairs = spec.split(":")
+    kwargs = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"expected Id:key=value[:key=value...], got {spec!r}")
+        for cast in (int, float, str):
+            try:
+                kwargs[key] = cast(value)
+                break
+            except ValueError:
+                continue
+    return env_id, kwargs
+
+
+def run_default(args) -> dict:
+    """The shipped default learner's whole paper-budget fit, per plant, split into phases."""
+    return {spec: _fit_default(spec, args) for spec in args.default_envs.split(",")}
+
+
+def _fit_default(spec: str, args) -> dict:
+    import gymnasium as gym
+
+    import ni4c_envs  # noqa: F401
+    from ni4c_learn import NI4C
+
+    env_id, kwargs = _parse_env(spec)
+    agent = NI4C(gym.make(env_id, **kwargs), seed=0)
+    ends: dict[str, float] = {}
+
+    def mark(stage: str, _agent) -> None:
+        ends[stage] = time.perf_counter()
+
+    t0 = time.perf_counter()
+    timed = _timed(lambda: agent.fit(args.n_train, args.n_val, quiet=True,
+                                     on_stage_end=mark) and None)
+    choice = agent.design_choice or {}
+    search = float(choice.get("seconds", 0.0))
+    final = float((choice.get("final") or {}).get("seconds", 0.0))
+    stage1 = ends["stage1"] - t0
+    return {**timed, "plant_samples": agent.plant_samples, "phases": {
+        "data_and_stage1": stage1 - search, "design_choice": search,
+        "stage2": ends["stage2"] - t0 - stage1 - final, "final_comparison": final}}
+
+
 def _child(path: str, args: argparse.Namespace) -> dict:
     """Run one path in a fresh interpreter (the legacy one from a git extraction)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -183,7 +240,8 @@ def _child(path: str, args: argparse.Namespace) -> dict:
             env["PYTHONPATH"] = tmp
         argv = [sys.executable, "-m", "benchmarks.bench_training", "--child", path,
                 "--epochs", str(args.epochs), "--n-train", str(args.n_train),
-                "--n-val", str(args.n_val), "--stack", str(args.stack)]
+                "--n-val", str(args.n_val), "--stack", str(args.stack),
+                "--default-envs", args.default_envs]
         cwd = tmp if path == "hand-written" else str(REPO)
         if path == "hand-written":  # import `benchmarks` from the repo, the rest from tmp
             os.symlink(REPO / "benchmarks", Path(tmp) / "benchmarks")
@@ -199,7 +257,9 @@ def main(argv=None) -> int:
     p.add_argument("--n-train", type=int, default=10_000)
     p.add_argument("--n-val", type=int, default=5_000)
     p.add_argument("--stack", type=int, default=3)
-    p.add_argument("--paths", default=",".join(PATHS))
+    p.add_argument("--paths", default=",".join(ALL_PATHS))
+    p.add_argument("--default-envs", default=DEFAULT_ENVS,
+                   help="plants of the default path: Id[:key=value...], comma-separated")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -208,7 +268,7 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(1)
         fn = {"hand-written": run_hand_written, "autograd": run_autograd,
-              "autograd-stacked": run_stacked}[args.child]
+              "autograd-stacked": run_stacked, "default": run_default}[args.child]
         print(json.dumps(fn(args)))
         return 0
     from ni4c_learn.io import atomic_write_json
@@ -219,22 +279,52 @@ def main(argv=None) -> int:
                           "legacy_rev": LEGACY_REV, "steps_per_seed": steps},
                "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                            "load_avg": os.getloadavg()}}
-    for path in args.paths.split(","):
+    paths = args.paths.split(",")
+    unknown = sorted(set(paths) - set(ALL_PATHS))
+    if unknown:
+        p.error(f"unknown --paths {unknown}; expected some of {list(ALL_PATHS)}")
+    for path in paths:
         r = _child(path, args)
+        if path == "default":
+            results[path] = r
+            for spec, fit in r.items():
+                phases = "  ".join(f"{k} {v:.1f}" for k, v in fit["phases"].items())
+                print(f"default {spec:28s} {fit['seconds']:7.1f} s wall {fit['cpu_seconds']:7.1f}"
+                      f" s CPU  ({phases})", flush=True)
+            continue
         r["us_per_step"] = 1e6 * r["seconds"] / steps
         r["cpu_us_per_step"] = 1e6 * r["cpu_seconds"] / steps
         results[path] = r
         print(f"{path:17s} {r['seconds']:8.1f} s/seed wall {r['cpu_seconds']:8.1f} s/seed CPU "
               f"{r['cpu_us_per_step']:7.0f} µs/step  best val {r['stage1_best_val']:.3g} / "
               f"{r['stage2_best_val']:.3g}", flush=True)
-    fastest = min(results[q]["cpu_seconds"] for q in PATHS if q in results)
-    for q in PATHS:
-        if q in results:
-            results[q]["cpu_ratio_to_fastest"] = results[q]["cpu_seconds"] / fastest
+    legacy = [q for q in PATHS if q in results]
+    fastest = min((results[q]["cpu_seconds"] for q in legacy), default=None)
+    for q in legacy:
+        results[q]["cpu_ratio_to_fastest"] = results[q]["cpu_seconds"] / fastest
     results["machine"]["load_avg_end"] = os.getloadavg()
-    atomic_write_json(Path(args.out), results)
+    new = {q: results[q] for q in paths}
+    if "default" in new:
+        new["default"] = {"config": {"n_train": args.n_train, "n_val": args.n_val,
+                                     "preset": "default", "threads": 1},
+                          "machine": results["machine"], "fits": new["default"]}
+    if legacy:  # the shared config and machine describe the three training paths
+        new["config"], new["machine"] = results["config"], results["machine"]
+    out = Path(args.out)
+    atomic_write_json(out, {**_earlier_results(out), **new})
     print(f"wrote {args.out}")
     return 0
+
+
+def _earlier_results(path: Path) -> dict:
+    """The file's earlier results (kept for the paths not run now); {} if there is none."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as err:
+        print(f"note: {path} is unreadable ({err}); writing a new file", file=sys.stderr)
+        return {}
 
 
 if __name__ == "__main__":

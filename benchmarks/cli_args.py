@@ -17,7 +17,12 @@ from pathlib import Path
 from benchmarks import budgets as _budgets
 from benchmarks import scale
 from benchmarks.cells import env_tag, make_env
-from benchmarks.suite_def import SUITE_NAMES, suite_default_out, suite_plants_methods
+from benchmarks.suite_def import (
+    STUDY_NAMES,
+    SUITE_NAMES,
+    suite_default_out,
+    suite_plants_methods,
+)
 from ni4c_learn.cli import parse_kwargs
 
 __all__ = ["build_parser", "parse_args", "default_jobs", "DEFAULT_EVAL_SEED"]
@@ -102,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", choices=SUITE_NAMES, default=None,
                    help="run a named suite instead of --env/--method: 'paper' is the paper's "
                    "head-to-head on six plants plus its studies (benchmarks.suite)")
+    p.add_argument("--study", default=None, metavar="NAMES",
+                   help="with --suite: run only these studies (comma-separated: "
+                   f"{','.join(STUDY_NAMES)}) and the cells they read, not the rest of the "
+                   "head-to-head (its tables are still written from the cells on disk)")
     p.add_argument("--env", action=_EnvAction, dest="envs", metavar="ID", default=None,
                    help="Gymnasium id (repeatable), e.g. NLinkPendulum-v0")
     p.add_argument("--env-kwargs", action=_EnvKwargsAction, nargs="+", metavar="KEY=VALUE",
@@ -138,6 +147,8 @@ def _resolve_suite(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
     """``--suite`` fills ``--env``/``--method`` from the suite; without it both are required.
     A suite given together with --env, --env-kwargs, --method or --sweep is a usage error."""
     if args.suite is None:
+        if args.study is not None:
+            parser.error("--study needs --suite (the studies belong to a suite)")
         if not args.envs:
             parser.error("the following arguments are required: --env (or --suite)")
         if not args.method:
@@ -151,6 +162,13 @@ def _resolve_suite(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
     envs, methods = suite_plants_methods(args.suite)
     args.envs = [{"id": i, "kwargs": dict(k)} for i, k in envs]
     args.method = [",".join(methods)]
+    if args.study is not None:
+        names = list(dict.fromkeys(n.strip() for n in args.study.split(",") if n.strip()))
+        unknown = [n for n in names if n not in STUDY_NAMES]
+        if unknown or not names:
+            parser.error(f"--study expects comma-separated names from {list(STUDY_NAMES)}, "
+                         f"got {args.study!r}")
+        args.study = names
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:

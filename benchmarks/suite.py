@@ -14,6 +14,10 @@ One suite run (under the bench's lock on ``--out``):
    it read), written last. A study whose ``config.json`` holds the same resolved key and whose
    files are all present is skipped; a study that fails is reported and the others go on.
 
+``--study NAMES`` runs only those studies and the cells they read (a head-to-head cell a study
+reads is run; the others are not); the head-to-head tables are still written from what is on
+disk, and ``studies/index.json`` keeps the other studies' entries.
+
 The studies run on the first of ``--seeds``; their settings per budget level are in
 `benchmarks.suite_def`.
 """
@@ -70,11 +74,13 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(to_jsonable(obj), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _plan(ctx: StudyContext) -> tuple[list[Any], dict[str, list[Task]], list[Task]]:
-    """Every study, its (canonical) cells, and the study cells not among the head-to-head."""
+def _plan(ctx: StudyContext, names: list[str] | None = None
+          ) -> tuple[list[Any], dict[str, list[Task]], list[Task]]:
+    """The studies (all, or those ``names``), their (canonical) cells, and the study cells not
+    among the head-to-head."""
     from benchmarks.studies import all_studies
 
-    studies = all_studies()
+    studies = [st for st in all_studies() if names is None or st.name in names]
     cells: dict[str, list[Task]] = {}
     extra: dict[str, Task] = {}
     head_keys = {t.cell_key for t in ctx.head}
@@ -114,10 +120,17 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
 
     head = make_tasks(args, out)
     ctx = StudyContext(args, out, head)
-    studies, cells, extra = _plan(ctx)
-    dirs = _run_locked(args, out, backend, extra_tasks=extra)
+    chosen = getattr(args, "study", None)
+    studies, cells, extra = _plan(ctx, chosen)
+    # with --study only the head-to-head cells those studies read are run
+    run_only = None if chosen is None else {t.cell_key for ts in cells.values() for t in ts}
+    dirs = _run_locked(args, out, backend, extra_tasks=extra, run_only=run_only)
     vers = versions()
+    index = Path(out) / "studies" / "index.json"
     summary: dict[str, Any] = {}
+    if chosen is not None:  # the other studies' entries stay as an earlier run left them
+        summary = {k: v for k, v in (store.read_record(index) or {}).get("studies", {}).items()
+                   if k not in chosen}
     for st in studies:
         sdir = study_dir(out, st.name)
         key_payload = _study_key(st, ctx, cells[st.name])
@@ -151,8 +164,9 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
         }, sort_keys=False)
         summary[st.name] = f"done in {seconds:.1f} s"
         dirs[f"studies/{st.name}"] = sdir
-    atomic_write_json(Path(out) / "studies" / "index.json",
-                      {"studies": summary, "versions": vers}, sort_keys=False)
+    atomic_write_json(index, {"studies": summary, "versions": vers}, sort_keys=False)
     for name, state in summary.items():
+        if chosen is not None and name not in chosen:
+            continue
         print(f"study {name}: {state}", file=sys.stderr)
     return dirs

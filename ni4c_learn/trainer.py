@@ -310,8 +310,10 @@ class NI4C:
                 if self.model.f0 is not None and self.model.pi.seeded:
                     from ni4c_learn.surrogate import keep_better_policy
 
+                    t0 = time.perf_counter()
                     final = keep_better_policy(self, 2 * tc.starts_for(len(data)),
                                                tc.select_horizon)
+                    final["seconds"] = time.perf_counter() - t0
                     self.design_choice = {**(self.design_choice or {}), "final": final}
                 if on_stage_end is not None:
                     on_stage_end("stage2", self)
@@ -360,10 +362,12 @@ class NI4C:
         from ni4c_learn.surrogate import choose_gain
 
         starts = tc.starts_for(len(data))
+        t0 = time.perf_counter()
         r, q, record = choose_gain(self, starts, tc.select_horizon, tc.search_for(len(data)))
         self.design_choice = {"r": r, "q": q, **record, "starts": starts,
                               "horizon": float(tc.select_horizon),
-                              "region_choice": float(self.design.r)}
+                              "region_choice": float(self.design.r),
+                              "seconds": time.perf_counter() - t0}
         if r == self.design.r and q is None:
             return
         identified = {k: v for k, v in self.model.state_dict().items()

@@ -119,6 +119,39 @@ def test_tiny_suite_end_to_end_resume_and_report(tmp_path, capsys, small_suite):
     assert "Random weights" in text and "| holds |" in text
 
 
+def test_study_option_runs_only_those_studies_and_the_cells_they_read(tmp_path, capsys,
+                                                                      small_suite):
+    out = tmp_path / "suite"
+    assert bench.main(_argv(out) + ["--study", "random_weights"]) == 0
+    assert bench.main(_argv(out) + ["--study", "tracking"]) == 0
+    err = capsys.readouterr().err
+    studies = sorted(p.name for p in (out / "studies").iterdir() if p.is_dir())
+    assert studies == ["random_weights", "tracking"]
+    for name in studies:
+        for f in STUDY_FILES:
+            assert (out / "studies" / name / f).is_file(), f"{name}/{f} missing\n{err}"
+    # the tracking study read the tracking plant's head-to-head cells, so they ran; the
+    # 2-link's head-to-head cells were not run, but its table is written (all missing)
+    track, two_link = (out / env_tag(*p) for p in (SMALL_PLANTS[1], SMALL_PLANTS[0]))
+    assert sorted(p.name for p in (track / "cells").glob("*.json")) == sorted(
+        f"{m}_seed0.json" for m in SMALL_METHODS)
+    assert not list((two_link / "cells").glob("*.json"))
+    assert (two_link / "table.md").is_file()
+    # the index keeps the study run before
+    index = json.loads((out / "studies" / "index.json").read_text())["studies"]
+    assert set(index) == {"random_weights", "tracking"}
+
+
+@pytest.mark.parametrize("argv", [["--suite", "paper", "--study", "alpha,nope"],
+                                  ["--env", "NLinkPendulum-v0", "--method", "lqr",
+                                   "--study", "alpha"]])
+def test_bad_study_option_is_a_usage_error(tmp_path, argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench.main([*argv, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--study" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra", [["--env", "NLinkPendulum-v0"], ["--method", "lqr"],
                                    ["--sweep", "alpha=0.1,0.2"]])
 def test_suite_conflicts_are_usage_errors(tmp_path, extra, capsys):
