@@ -46,7 +46,7 @@ def learned_plant(model, system: ControlSystem) -> ControlSystem:
     model.eval()
 
     def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
+        with torch.inference_mode():
             xt = torch.as_tensor(x, dtype=torch.float32)
             ut = torch.as_tensor(u, dtype=torch.float32)
             return (model.f0(xt) + model.g(xt, ut)).double().numpy()
@@ -120,19 +120,22 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     plant = learned_plant(agent.model, system)
     search = int(search)
     screen = min(int(n), max(20, int(n) // 8)) if search else int(n)
-    grid = [(r, None) for r in sorted({float(design.r), *CANDIDATE_R})]
-    scored = _score_designs(agent, plant, _admissible(agent, grid), screen, horizon)
-    n_grid = len(scored)
+    grid = _admissible(agent, [(r, None) for r in sorted({float(design.r), *CANDIDATE_R})])
     rng = np.random.default_rng(agent.seed + 17)
     own = float(design.r)
     rank = lambda c: (c[2], c[1] is None and c[0] == own, c[1] is None)  # noqa: E731
-    ne, rounds = len(system.error_indices), []
+    ne = len(system.error_indices)
     first = min(search, max(ROUND, search // 3))
-    for k, start in enumerate([0, *range(first, search, ROUND)] if search else []):
-        elites = sorted(scored, key=rank, reverse=True)[:ELITES] if k else None
-        drawn = _draw(agent, rng, first if k == 0 else min(ROUND, search - start), ne, elites)
+    # the grid and the first round depend on no score: one rollout for both (a rollout's cost
+    # is mostly per step, not per row)
+    drawn = _draw(agent, rng, first, ne, None) if search else []
+    scored = _score_designs(agent, plant, grid + drawn, screen, horizon)
+    rounds = [0] * len(drawn)
+    for k, start in enumerate(range(first, search, ROUND), start=1):
+        elites = sorted(scored, key=rank, reverse=True)[:ELITES]
+        drawn = _draw(agent, rng, min(ROUND, search - start), ne, elites)
         scored += _score_designs(agent, plant, drawn, screen, horizon)
-        rounds += [k] * (len(scored) - n_grid - len(rounds))
+        rounds += [k] * len(drawn)
     finalists = scored
     if screen < n:
         best = sorted(scored, key=rank, reverse=True)[:FINALISTS]

@@ -429,8 +429,9 @@ class NI4C:
         (`ni4c_learn.nets.BoundedPolicy.logits`).
         """
         arr, xt, single = self._as_tensor(x)
-        self.model.eval()
-        with torch.no_grad():
+        if self.model.training:  # eval() walks every submodule: not once per rollout step
+            self.model.eval()
+        with torch.inference_mode():
             u = self.model.pi(xt, gain=gain, learned=learned).double().numpy()
         u = self.system.clip_action(u)
         if self.model.pi.phase_index is None:  # else x_eq's input is the feed-forward's
