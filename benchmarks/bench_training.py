@@ -183,20 +183,14 @@ def run_stacked(args) -> dict:
 
 
 def _parse_env(spec: str) -> tuple[str, dict]:
-    """``"Id:k=v:k=v"`` -> (id, kwargs); values are ints, floats or strings."""
+    """``"Id:k=v:k=v"`` -> (id, kwargs); values as ``ni4c-train --env-kwargs`` reads them."""
+    from ni4c_learn.cli import parse_kwargs
+
     env_id, *pairs = spec.split(":")
-    kwargs = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"expected Id:key=value[:key=value...], got {spec!r}")
-        for cast in (int, float, str):
-            try:
-                kwargs[key] = cast(value)
-                break
-            except ValueError:
-                continue
-    return env_id, kwargs
+    try:
+        return env_id, parse_kwargs(pairs, "--default-envs")
+    except ValueError as err:
+        raise ValueError(f"expected Id:key=value[:key=value...], got {spec!r}") from err
 
 
 def run_default(args) -> dict:
@@ -271,6 +265,7 @@ def main(argv=None) -> int:
               "autograd-stacked": run_stacked, "default": run_default}[args.child]
         print(json.dumps(fn(args)))
         return 0
+    from benchmarks import store
     from ni4c_learn.io import atomic_write_json
 
     steps = 2 * args.epochs * (args.n_train // 32)
@@ -311,20 +306,9 @@ def main(argv=None) -> int:
     if legacy:  # the shared config and machine describe the three training paths
         new["config"], new["machine"] = results["config"], results["machine"]
     out = Path(args.out)
-    atomic_write_json(out, {**_earlier_results(out), **new})
+    atomic_write_json(out, {**(store.read_record(out) or {}), **new})
     print(f"wrote {args.out}")
     return 0
-
-
-def _earlier_results(path: Path) -> dict:
-    """The file's earlier results (kept for the paths not run now); {} if there is none."""
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return {}
-    except (OSError, ValueError) as err:
-        print(f"note: {path} is unreadable ({err}); writing a new file", file=sys.stderr)
-        return {}
 
 
 if __name__ == "__main__":
