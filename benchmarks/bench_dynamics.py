@@ -142,14 +142,14 @@ def bench_linalg_baseline(
 
 def derivation_seconds(ns: tuple[int, ...] = (1, 2, 3, 4)) -> dict[str, float]:
     """Wall time of Kane's derivation plus code generation per n, from a cleared cache."""
-    from ni4c_envs import _kane
+    from ni4c_envs import _codegen, _kane
 
     out = {}
     for n in ns:
         _kane.derive.cache_clear()
-        _kane.compile_dynamics.cache_clear()
+        _codegen.compile_dynamics.cache_clear()
         t0 = time.perf_counter()
-        _kane.compile_dynamics(n)
+        _codegen.compile_dynamics(n)
         out[f"n={n}"] = time.perf_counter() - t0
     return out
 

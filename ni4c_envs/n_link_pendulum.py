@@ -2,17 +2,20 @@
 
 The equations of motion are derived once per ``n`` with Kane's method
 (:mod:`sympy.physics.mechanics`, symbolic masses, lengths, gravity and damping) and turned into
-closed-form batched numpy code (see :mod:`ni4c_envs._kane`).
+closed-form batched numpy code (:mod:`ni4c_envs._kane`, :mod:`ni4c_envs._codegen`)
+that `PendulumDynamics` evaluates for one parameter set.
 """
 
 from __future__ import annotations
 
+import math
+import threading
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from ni4c_envs._kane import PendulumDynamics
+from ni4c_envs import _codegen
 from ni4c_envs.env import PlantEnv, PlantVectorEnv
 from ni4c_envs.system import ControlSystem
 
@@ -23,6 +26,7 @@ __all__ = [
     "NLinkPendulumVectorEnv",
     "OMEGA_MAX",
     "MAX_LINKS",
+    "PendulumDynamics",
 ]
 
 OMEGA_MAX = 10.0  # |omega_i| <= 10 rad/s defines X
@@ -88,6 +92,91 @@ def _finite(value: Any, name: str, *, positive: bool = False, nonneg: bool = Fal
         kind = "> 0" if positive else ">= 0" if nonneg else "finite"
         raise ValueError(f"{name} must be finite and {kind}, got {value!r}")
     return v
+
+
+class PendulumDynamics:
+    """Batched vector field of the n-link pendulum for one parameter set.
+
+    State ``x = [theta_1..theta_n, omega_1..omega_n]`` with ``theta = q - pi`` (0 = upright),
+    ``omega = qdot``; input ``u = tau`` (generalized forces). Calls with a single state use
+    plain float arithmetic; batches run the generated straight-line kernel in a workspace
+    that is kept between calls of the same batch size (one per thread).
+
+    Parameters
+    ----------
+    n : int
+    masses, lengths : sequence of float
+    g, damping : float
+    """
+
+    def __init__(
+        self,
+        n: int,
+        masses: Sequence[float],
+        lengths: Sequence[float],
+        g: float,
+        damping: float,
+    ) -> None:
+        self.n = int(n)
+        self.code = _codegen.compile_dynamics(self.n)
+        self.k = tuple(
+            float(v) for v in self.code.constants(*masses, *lengths, float(g), float(damping))
+        )
+        self._local = threading.local()
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_local")
+        state.pop("code")
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.code = _codegen.compile_dynamics(self.n)
+        self._local = threading.local()
+
+    def mass_matrix_and_forcing(
+        self, theta: Sequence[float], omega: Sequence[float], u: Sequence[float]
+    ) -> tuple[list, list]:
+        """``(M_upper, F)`` at one state (floats), from the generated closed form."""
+        s = [math.sin(t) for t in theta]
+        c = [math.cos(t) for t in theta]
+        return self.code.func(s, c, list(omega), list(u), self.k)
+
+    def _workspace(self) -> np.ndarray:
+        ws = getattr(self._local, "ws", None)
+        if ws is None:
+            ws = np.empty((self.code.n_work, self.chunk))
+            self._local.ws = ws
+        return ws
+
+    @property
+    def chunk(self) -> int:
+        """Rows per kernel call: the workspace (n_work x chunk floats) stays in L2 cache."""
+        target = 100_000 // self.code.n_work
+        return int(min(16384, max(1024, 2 ** int(math.log2(max(target, 1))))))
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``dx/dt`` for a (B, 2n) float64 state batch and a (B, n) input batch."""
+        n = self.n
+        B = x.shape[0]
+        out = np.empty((B, 2 * n))
+        if B == 1:  # scalar fast path: plain float arithmetic
+            xs = x[0].tolist()
+            M_upper, F = self.mass_matrix_and_forcing(xs[:n], xs[n:], u[0].tolist())
+            out[0, :n] = xs[n:]
+            out[0, n:] = _codegen.solve_spd(M_upper, F, n)
+            return out
+        ws = self._workspace()
+        chunk = ws.shape[1]
+        kernel, k = self.code.kernel, self.k
+        if B <= chunk:
+            kernel(x, u, out, ws[:, :B], k)
+            return out
+        for i in range(0, B, chunk):  # blocks that keep the workspace in cache
+            j = min(i + chunk, B)
+            kernel(x[i:j], u[i:j], out[i:j], ws[:, : j - i], k)
+        return out
 
 
 def make_n_link_pendulum_system(

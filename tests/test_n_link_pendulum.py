@@ -392,12 +392,14 @@ def test_layouts_broadcast_input_and_threads():
 
 @pytest.mark.parametrize("n", [MAX_LINKS + 1, 1000])
 def test_n_above_the_limit_raises_before_deriving(n, monkeypatch):
+    import ni4c_envs._codegen as codegen
     import ni4c_envs._kane as kane
 
     def no_derivation(*args, **kwargs):
         raise AssertionError("the symbolic derivation must not start for n > MAX_LINKS")
 
-    monkeypatch.setattr(kane, "compile_dynamics", no_derivation)
+    monkeypatch.setattr(codegen, "compile_dynamics", no_derivation)
+    monkeypatch.setattr(codegen, "derive", no_derivation)
     monkeypatch.setattr(kane, "derive", no_derivation)
     match = rf"n must be an integer <= {MAX_LINKS} \(MAX_LINKS\), got {n}"
     with pytest.raises(ValueError, match=match):

@@ -210,13 +210,13 @@ def test_render_shows_links_and_ghost():
 
 
 def test_tracking_n_above_the_pendulum_limit_raises(monkeypatch):
-    import ni4c_envs._kane as kane
+    import ni4c_envs._codegen as codegen
     from ni4c_envs.n_link_pendulum import MAX_LINKS
 
     def no_derivation(*args, **kwargs):
         raise AssertionError("the symbolic derivation must not start for n > MAX_LINKS")
 
-    monkeypatch.setattr(kane, "compile_dynamics", no_derivation)
+    monkeypatch.setattr(codegen, "compile_dynamics", no_derivation)
     for make in (
         lambda: gym.make("NLinkPendulumTrack-v0", n=MAX_LINKS + 1),
         lambda: gym.make_vec(
