@@ -26,7 +26,8 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     solution, α half its decay rate along the LQR loop) and ``policy="lqr"`` (π's linear part is
     the LQR gain, so the true closed loop is Hurwitz whenever the black-box linearisation is
     right; a gated MLP learns the rest where the data are), with the design (its input
-    weight and, among up to 192 more designs tried, its state-cost weights) chosen by simulated
+    weight and, among 192 more designs tried (more where a design has over 4 error
+    coordinates), its state-cost weights) chosen by simulated
     ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps).
@@ -184,7 +185,11 @@ class TrainConfig:
     designs with the system's Q reweighted per error coordinate and their own r: a third drawn
     log-uniformly (weights 1e-2..1e2, r 1e-4..1e2), then rounds of 16 around the 8 best designs
     so far (a cross-entropy search, `ni4c_learn.surrogate.choose_gain`); 0: the r grid only;
-    None: one per 50 training samples, at most 192 (192 at the paper's 10K)."""
+    None: one per 50 training samples, at most 192 (192 at the paper's 10K), times
+    ``(d/5)²`` where a design has ``d = ne + 1 > 5`` parameters (r and one weight per error
+    coordinate): a cross-entropy search needs ~d² evaluations to settle in d parameters, so a
+    6-coordinate plant (the 3-link) gets 376 at 10K (with 192 its chosen design was 0.04 worse
+    on the true plant, averaged over 5 draws of the search on each of 3 saved models)."""
 
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""
@@ -192,11 +197,13 @@ class TrainConfig:
             return int(self.select_starts)
         return int(min(300, max(20, n_data // 30)))
 
-    def search_for(self, n_data: int) -> int:
-        """``design_search``, or its default for ``n_data`` training samples (see above)."""
+    def search_for(self, n_data: int, n_error: int = 4) -> int:
+        """``design_search``, or its default for ``n_data`` training samples and a design over
+        ``n_error`` error coordinates (see above)."""
         if self.design_search is not None:
             return int(self.design_search)
-        return int(min(192, n_data // 50))
+        per_dimension = max(1.0, ((int(n_error) + 1) / 5.0) ** 2)
+        return int(round(min(192, n_data // 50) * per_dimension))
 
     def __post_init__(self) -> None:
         _one_of("data", self.data, ("derivatives", "transitions"))

@@ -280,3 +280,33 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     assert back.model_config.gain_q == mc.gain_q
     x = np.random.default_rng(2).uniform(-2, 2, size=(16, 2))
     np.testing.assert_allclose(back.policy(x), agent.policy(x), atol=1e-6)
+
+
+def test_design_search_budget_grows_with_the_square_of_the_designs_parameters():
+    from ni4c_learn.config import TrainConfig
+
+    tc = TrainConfig(design_search=None)
+    # d = ne + 1 parameters (r, one weight per error coordinate): (d/5)² times the base of one
+    # per 50 samples (at most 192) once d > 5; fewer coordinates keep the base
+    assert [tc.search_for(10_000, ne) for ne in (1, 2, 4)] == [192, 192, 192]
+    assert tc.search_for(10_000, 6) == round(192 * (7 / 5) ** 2) == 376
+    assert tc.search_for(2_000) == 40 and tc.search_for(2_000, 6) == round(40 * 1.96)
+    assert TrainConfig(design_search=7).search_for(10_000, 6) == 7  # given: taken as it is
+
+
+def test_a_fit_on_a_six_coordinate_plant_searches_the_larger_budget():
+    torch.set_num_threads(1)
+    a = np.kron(np.eye(3), A_TRUE)  # three unstable 2-state blocks, one input each
+    b = np.kron(np.eye(3), B_TRUE)
+    env = ControlEnv(ControlSystem(
+        name="linear6", state_dim=6, action_dim=3, dt=0.01,
+        f=lambda x, u: x @ a.T + u @ b.T, u_low=[-3.0] * 3, u_high=[3.0] * 3,
+        state_bounds=[[-4] * 6, [4] * 6], train_region=[[-2] * 6, [2] * 6],
+        Q=np.diag([1.0, 0.1] * 3),
+    ))
+    agent = NI4C(env, seed=0, select_starts=20, select_horizon=1.0)
+    agent.fit(n_train=600, n_val=100, epochs=2, quiet=True)
+    search = agent.design_choice["search"]
+    assert len(search) == agent.train_config.search_for(600, 6) == 24
+    assert agent.train_config.search_for(600, 4) == 12 < len(search)
+    assert all(len(c["q"]) == 6 for c in search)
