@@ -18,9 +18,10 @@ def test_reruns_the_fits_own_search_and_scores_every_budget_and_draw(tmp_path):
     agent.save(tmp_path / "cells" / "ni4c_seed0_model" / "model")
     own = len(agent.design_choice["search"])
     out = tmp_path / "budget.json"
-    record = search_budget.main(["--env", "NLinkPendulum-v0:n=1", "--cells", str(tmp_path / "cells"),
-                                 "--seeds", "0", "--budgets", f"{own},{2 * own}", "--draws", "2",
-                                 "--n-eval", "40", "--out", str(out)])
+    cells = str(tmp_path / "cells")
+    record = search_budget.main(["--env", "NLinkPendulum-v0:n=1", "--cells", cells, "--seeds", "0",
+                                 "--budgets", f"{own},{2 * own}", "--draws", "2", "--n-eval", "40",
+                                 "--out", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(record))
     rows = record["rows"]
     assert [(r["budget"], r["draw"]) for r in rows] == [(own, 0), (own, 1), (2 * own, 0),
