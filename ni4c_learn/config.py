@@ -90,7 +90,8 @@ class ModelConfig:
     stage 1; with ``policy="lqr"`` only, else "region" applies): adds a drift net f̂₀ to the
     model, trained in stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`.
     With "model" the fit also ends by comparing the trained π with its seed (the saturated LQR
-    law) on that model and keeps the better one (`ni4c_learn.surrogate.keep_better_policy`)."""
+    law) on that model and keeps the trained one only if it scores strictly higher
+    (`ni4c_learn.surrogate.keep_better_policy`)."""
     feedforward: bool = True
     """With ``policy="lqr"`` on a plant with a reference phase (one exogenous angle, a tracking
     task): a phase feed-forward table from the black box (`ni4c_learn.design.feedforward_table`)

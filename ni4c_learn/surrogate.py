@@ -214,16 +214,18 @@ def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
 def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float | str]:
     """After stage 2: the trained π against its seed (π with its learned part set to zero: the
     saturated LQR law) on the learned model, the same ``n`` starts for both (`variants_roa`);
-    where the seed's simulated ROA is larger, the learned part is zeroed (the model's evidence is
-    that stage 2 made the loop worse). Returns both scores and which was kept."""
+    unless the trained π's simulated ROA is strictly larger, the learned part is zeroed: the
+    model's evidence must favour it. (A tie kept the learned part before; on the 3-link, seed 0,
+    a tie at 0.905 kept a learned part that the true plant scored 0.81 against the seed's 0.90,
+    failing 15% of the training box.) Returns both scores and which was kept."""
     pi = agent.model.pi
     gain = pi.gain.detach().clone().expand(2, -1, -1)
     trained, seeded = (float(f) for f in variants_roa(
         agent, learned_plant(agent.model, agent.system), gain, torch.tensor([1.0, 0.0]), n,
         horizon, agent.seed + 13))
-    if trained < seeded:
+    if trained <= seeded:
         with torch.no_grad():
             pi.m.out.weight.zero_()
             pi.m.out.bias.zero_()
-    return {"trained": trained, "seed": seeded, "kept": "trained" if trained >= seeded else "seed",
+    return {"trained": trained, "seed": seeded, "kept": "trained" if trained > seeded else "seed",
             "starts": int(n)}

@@ -165,10 +165,28 @@ def test_fit_ends_with_the_better_of_the_trained_policy_and_its_seed(linear_agen
     assert (final["kept"] == "seed") == zeroed
     kept_score = final["seed"] if zeroed else final["trained"]
     assert kept_score == max(final["trained"], final["seed"])
+    # the learned part stays only where the model scores it strictly higher: a tie is the seed
+    assert zeroed == (final["trained"] <= final["seed"])
     plant = learned_plant(agent.model, env.unwrapped.system)
     again = model_roa(plant, agent.policy, final["starts"], agent.train_config.select_horizon,
                       agent.seed + 13)
     assert again == kept_score  # the policy kept is the one that scored
+
+
+def test_a_learned_part_the_model_cannot_tell_from_the_seed_is_dropped(linear_agent):
+    from ni4c_learn.surrogate import keep_better_policy
+
+    env, agent = linear_agent
+    pi = agent.model.pi
+    saved = {k: v.clone() for k, v in pi.m.out.state_dict().items()}
+    try:
+        with torch.no_grad():  # a learned part too small to move any rollout: a tie
+            pi.m.out.weight.fill_(1e-12)
+        final = keep_better_policy(agent, 100, agent.train_config.select_horizon)
+        assert final["trained"] == final["seed"] and final["kept"] == "seed"
+        assert bool(torch.all(pi.m.out.weight == 0))
+    finally:
+        pi.m.out.load_state_dict(saved)
 
 
 def test_models_saved_before_the_learned_model_still_load_as_they_were_made():
