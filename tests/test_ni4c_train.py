@@ -58,7 +58,9 @@ def test_same_seed_same_weights_and_save_load_round_trip(di_agent, tmp_path):
     ):
         assert torch.equal(a, b), k
     different = NI4C(env, seed=1).fit(n_train=200, n_val=50, epochs=1, progress=False)
-    assert not torch.equal(different.model.pi.m.out.weight, other.model.pi.m.out.weight)
+    # the identified input effect depends on the seed (the policy's learned part may be zeroed
+    # by the final comparison with its seed, under either seed)
+    assert not torch.equal(different.model.g.h.out.weight, other.model.g.h.out.weight)
 
     di_agent.save(tmp_path / "m")
     loaded = NI4C.load(tmp_path / "m", env)
@@ -286,7 +288,10 @@ def test_algorithm2_data_follow_the_roa_outside_the_training_box():
 
 def test_mc_dropout_samples_and_failure_probability():
     env = tracking_integrator()
-    agent = NI4C(env, seed=0, dropout=0.2).fit(n_train=300, n_val=100, epochs=3, progress=False)
+    # the paper's policy network (the default's learned part may be zeroed, leaving nothing
+    # for dropout to vary)
+    agent = NI4C(env, seed=0, preset="paper", dropout=0.2).fit(n_train=300, n_val=100, epochs=3,
+                                                                progress=False)
     x = np.random.default_rng(0).uniform(-1, 1, (7, 2))
     s = agent.policy_samples(x, n_mc=20)
     assert s.shape == (20, 7, 1)
