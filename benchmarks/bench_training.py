@@ -299,14 +299,17 @@ def main(argv=None) -> int:
         results[q]["cpu_ratio_to_fastest"] = results[q]["cpu_seconds"] / fastest
     results["machine"]["load_avg_end"] = os.getloadavg()
     new = {q: results[q] for q in paths}
+    out = Path(args.out)
+    earlier = store.read_record(out) or {}
     if "default" in new:
-        new["default"] = {"config": {"n_train": args.n_train, "n_val": args.n_val,
-                                     "preset": "default", "threads": 1},
-                          "machine": results["machine"], "fits": new["default"]}
+        config = {"n_train": args.n_train, "n_val": args.n_val, "preset": "default", "threads": 1}
+        fits = new["default"]
+        if earlier.get("default", {}).get("config") == config:  # plants not rerun are kept
+            fits = {**earlier["default"].get("fits", {}), **fits}
+        new["default"] = {"config": config, "machine": results["machine"], "fits": fits}
     if legacy:  # the shared config and machine describe the three training paths
         new["config"], new["machine"] = results["config"], results["machine"]
-    out = Path(args.out)
-    atomic_write_json(out, {**(store.read_record(out) or {}), **new})
+    atomic_write_json(out, {**earlier, **new})
     print(f"wrote {args.out}")
     return 0
 

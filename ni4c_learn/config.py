@@ -189,8 +189,9 @@ class TrainConfig:
     None: one per 50 training samples, at most 192 (192 at the paper's 10K), times
     ``(d/5)²`` where a design has ``d = ne + 1 > 5`` parameters (r and one weight per error
     coordinate): a cross-entropy search needs ~d² evaluations to settle in d parameters, so a
-    6-coordinate plant (the 3-link) gets 376 at 10K (with 192 its chosen design was 0.04 worse
-    on the true plant, averaged over 5 draws of the search on each of 3 saved models)."""
+    6-coordinate plant (the 3-link) gets 376 at 10K (`benchmarks/search_budget.py`, 3 draws on
+    each of its 3 saved fits: the chosen design's true ROA 0.847 ± 0.038 with 192 designs,
+    0.883 ± 0.022 with 376)."""
 
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""

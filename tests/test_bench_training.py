@@ -18,7 +18,9 @@ def test_parse_env_reads_ids_and_typed_kwargs():
 
 def test_default_path_splits_the_fit_into_phases_and_keeps_earlier_results(tmp_path):
     out = tmp_path / "training.json"
-    earlier = {"config": {"epochs": 300}, "autograd": {"cpu_seconds": 1.0}}
+    same = {"n_train": 150, "n_val": 60, "preset": "default", "threads": 1}
+    earlier = {"config": {"epochs": 300}, "autograd": {"cpu_seconds": 1.0},
+               "default": {"config": same, "fits": {"Other-v0": {"seconds": 1.0}}}}
     out.write_text(json.dumps(earlier))
     assert bench_training.main(["--paths", "default", "--default-envs", "NLinkPendulum-v0:n=1",
                                 "--n-train", "150", "--n-val", "60", "--out", str(out)]) == 0
@@ -26,6 +28,8 @@ def test_default_path_splits_the_fit_into_phases_and_keeps_earlier_results(tmp_p
     # the training paths not run now, and their shared config, are kept as they were
     assert results["autograd"] == earlier["autograd"] and results["config"] == earlier["config"]
     assert results["default"]["config"]["n_train"] == 150
+    # a plant fitted earlier with the same config and not rerun now is kept beside the new one
+    assert set(results["default"]["fits"]) == {"Other-v0", "NLinkPendulum-v0:n=1"}
     fit = results["default"]["fits"]["NLinkPendulum-v0:n=1"]
     phases = fit["phases"]
     assert set(phases) == {"data_and_stage1", "design_choice", "stage2", "final_comparison"}
