@@ -215,17 +215,18 @@ def keep_better_policy(agent: NI4C, n: int, horizon: float) -> dict[str, float |
     """After stage 2: the trained π against its seed (π with its learned part set to zero: the
     saturated LQR law) on the learned model, the same ``n`` starts for both (`variants_roa`);
     unless the trained π's simulated ROA is strictly larger, the learned part is zeroed: the
-    model's evidence must favour it. (A tie kept the learned part before; on the 3-link, seed 0,
-    a tie at 0.905 kept a learned part that the true plant scored 0.81 against the seed's 0.90,
-    failing 15% of the training box.) Returns both scores and which was kept."""
+    model's evidence must favour it, since a learned part the model cannot tell from the seed
+    can still be much worse on the plant (3-link, seed 0: 0.81 against the seed's 0.90).
+    Returns both scores and which was kept."""
     pi = agent.model.pi
     gain = pi.gain.detach().clone().expand(2, -1, -1)
     trained, seeded = (float(f) for f in variants_roa(
         agent, learned_plant(agent.model, agent.system), gain, torch.tensor([1.0, 0.0]), n,
         horizon, agent.seed + 13))
-    if trained <= seeded:
+    keep_trained = trained > seeded
+    if not keep_trained:
         with torch.no_grad():
             pi.m.out.weight.zero_()
             pi.m.out.bias.zero_()
-    return {"trained": trained, "seed": seeded, "kept": "trained" if trained > seeded else "seed",
+    return {"trained": trained, "seed": seeded, "kept": "trained" if keep_trained else "seed",
             "starts": int(n)}
