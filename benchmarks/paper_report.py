@@ -33,6 +33,8 @@ DEFAULT_RESULTS = ("benchmarks/results/paper", "benchmarks/results/paper_budget"
 MARKERS = {"results": ("<!-- paper-results -->", "<!-- /paper-results -->"),
            "reproduce": ("<!-- paper-reproduce -->", "<!-- /paper-reproduce -->")}
 COMPARABLE = 0.02  # "comparable" ROA: within 2 percentage points
+BEYOND = 0.5  # "the ROA extends beyond the training region": most starts outside it converge
+CART_POLE = ("CartPole-NI4C-v0", {})
 
 
 def _f(v: Any, d: int = 3) -> str:
@@ -76,7 +78,7 @@ def _method_stats(res: dict[str, Any], method: str) -> dict[str, Any] | None:
         return None
     cis = [c["roa"]["ci95"] for c in res.get("cells", [])
            if c.get("method") == method and c.get("status") == "ok" and c.get("roa")]
-    out = {k: summ.get(k) or {} for k in ("roa_fraction", "roa_inside_train",
+    out = {k: summ.get(k) or {} for k in ("roa_fraction", "roa_loose", "roa_inside_train",
                                           "roa_outside_train", "plant_samples", "fit_seconds")}
     out["ci"] = [min(c[0] for c in cis), max(c[1] for c in cis)] if cis else None
     out["seeds"] = f"{len(summ['seeds_ok'])}/{len(summ.get('seeds') or [])}"
@@ -91,9 +93,9 @@ def _ms(stat: dict[str, Any], d: int = 3) -> str:
 
 def results_section(folders: Sequence[Path], root: Path) -> str:
     """The Results table (every plant × method) and the key figures, as Markdown."""
-    lines = ["| plant | method | seeds ok | ROA (mean ± std) | 95% interval | inside train | "
-             "outside train | plant samples | fit time [s] | source |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| plant | method | seeds ok | ROA (mean ± std) | 95% interval | ROA, loose V̄ | "
+             "inside train | outside train | plant samples | fit time [s] | source |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     figs = []
     for env_id, kw in PAPER_PLANTS:
         tag = env_tag(env_id, kw)
@@ -101,22 +103,24 @@ def results_section(folders: Sequence[Path], root: Path) -> str:
         for m in PAPER_METHODS:
             st = _method_stats(res, m) if res else None
             if st is None:
-                lines.append(f"| {_label(env_id, kw)} | {m} | – | not run | | | | | | |")
+                lines.append(f"| {_label(env_id, kw)} | {m} | – | not run | | | | | | | |")
                 continue
             ci = st["ci"]
             src = where.relative_to(root) if where.is_relative_to(root) else where
             lines.append(
                 f"| {_label(env_id, kw)} | {m} | {st['seeds']} | {_ms(st['roa_fraction'])} | "
                 + (f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "–")
-                + f" | {_ms(st['roa_inside_train'])} | {_ms(st['roa_outside_train'])} | "
+                + f" | {_ms(st['roa_loose'])} | {_ms(st['roa_inside_train'])} | "
+                f"{_ms(st['roa_outside_train'])} | "
                 f"{_ms(st['plant_samples'], 0)} | {_ms(st['fit_seconds'], 1)} | `{src}` |")
         if where is not None and (where / "roa_maps.png").exists():
             figs.append(f"[{_label(env_id, kw)}]({(where / 'roa_maps.png').relative_to(root)})"
                         if (where / "roa_maps.png").is_relative_to(root) else "")
     notes = ["", "ROA: fraction of the plant's shared evaluation starts the closed loop brings to "
              "x_eq (the README's rule); mean ± std over seeds; 95% interval: the union of the "
-             "per-seed Wilson intervals; plant samples: each method's own count (`plant_samples`)."
-             " *not run*: no committed table holds that cell yet."]
+             "per-seed Wilson intervals; loose: the same trajectories judged by V̄ ≤ 5e-2 "
+             "instead of the paper's 1e-3; plant samples: each method's own count "
+             "(`plant_samples`). *not run*: no committed table holds that cell yet."]
     if figs:
         notes.append("ROA maps: " + " · ".join(f for f in figs if f) + ".")
     studies = []
@@ -128,7 +132,31 @@ def results_section(folders: Sequence[Path], root: Path) -> str:
             break
     notes.append("Study figures: " + (" · ".join(studies) if studies else
                                       "not run yet (`ni4c-bench --suite paper`)") + ".")
+    notes.append(suite_time_note(folders[0]))
     return "\n".join(lines + notes)
+
+
+def suite_time_note(folder: Path) -> str:
+    """The committed record's time: every cell's own seconds and every study's, summed."""
+    per_method: dict[str, float] = {}
+    for rec_path in folder.glob("*/cells/*.json"):
+        rec = _load(rec_path) or {}
+        if rec.get("status") == "ok" and rec.get("cell_seconds"):
+            per_method[rec["method"]] = per_method.get(rec["method"], 0.0) + rec["cell_seconds"]
+    study_recs = [_load(r) or {} for r in folder.glob("studies/*/*/cells/*.json")]
+    study_cells = sum(r.get("cell_seconds") or 0.0 for r in study_recs if r.get("status") == "ok")
+    index = ((_load(folder / "studies" / "index.json") or {}).get("studies") or {})
+    study_runs = sum(float(v.split()[2]) for v in index.values()
+                     if isinstance(v, str) and v.startswith("done in "))
+    total = sum(per_method.values()) + study_cells + study_runs
+    if not total:
+        return "Time of the record: no finished cells yet."
+    by = ", ".join(f"{m} {t / 3600:.1f} h" for m, t in sorted(per_method.items()))
+    return (f"Time of the record (each cell's and study's own wall time, summed): head-to-head "
+            f"{by}; study cells {study_cells / 3600:.1f} h; the studies' own runs "
+            f"{study_runs / 3600:.1f} h; total {total / 3600:.1f} h, so about "
+            f"{total / 7200:.1f} h with `--jobs 2` on 2 cores (each cell timed while sharing "
+            "the 2 cores with another).")
 
 
 def _roa(folders: Sequence[Path], env_id: str, kw: dict, method: str) -> float | None:
@@ -146,6 +174,73 @@ def _verdict(ok: bool | None) -> str:
     return "not run" if ok is None else ("holds" if ok else "does not hold")
 
 
+def _stat(folders: Sequence[Path], env_id: str, kw: dict, method: str, key: str) -> float | None:
+    _, res = _plant_results(folders, env_tag(env_id, kw))
+    summ = ((res or {}).get("summary") or {}).get(method) or {}
+    return (summ.get(key) or {}).get("mean") if summ.get("seeds_ok") else None
+
+
+def _beyond_training_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]:
+    """Per method, on how many plants most starts outside the training box converge."""
+    def count(method: str) -> tuple[str, bool | None]:
+        vals = [_stat(folders, e, k, method, "roa_outside_train") for e, k in PAPER_PLANTS]
+        vals = [v for v in vals if v is not None]
+        if not vals:
+            return "–", None
+        held = sum(v >= BEYOND for v in vals)
+        return f"{held}/{len(vals)} plants (min {min(vals):.3f})", held == len(vals)
+
+    paper, ok = count("ni4c-paper")
+    ours, _ = count("ni4c")
+    return (f"ROA beyond the training region: at least {BEYOND:.0%} of the starts outside the "
+            "training box converge, on every plant", paper, ours, _verdict(ok))
+
+
+def _cart_drift_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]:
+    """The cart-pole's pole-only ROA (cart exempt) against its full-state ROA."""
+    env_id, kw = CART_POLE
+    def pair(method: str) -> tuple[float | None, float | None]:
+        return (_stat(folders, env_id, kw, method, "roa_pole_only"),
+                _stat(folders, env_id, kw, method, "roa_fraction"))
+
+    pole, full = pair("ni4c-paper")
+    ours_pole, ours_full = pair("ni4c")
+    ok = None if pole is None or full is None else (pole >= BEYOND and pole - full >= COMPARABLE)
+    return ("Cart-pole: the pole is held upright (pole-only ROA, cart exempt, at least "
+            f"{BEYOND:.0%}) while the cart drifts (full-state ROA lower)",
+            f"pole-only {_f(pole)}, full {_f(full)}",
+            f"pole-only {_f(ours_pole)}, full {_f(ours_full)}", _verdict(ok))
+
+
+def _sample_efficiency_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]:
+    """NI4C's best ROA in the sample-efficiency study against PPO's, with the samples each used."""
+    rows = [r for r in (_rows(folders, "sample_efficiency") or [])
+            if r.get("status") == "ok" and r.get("roa") is not None]
+    plants = list(dict.fromkeys(r["plant"] for r in rows))
+
+    def best(plant: str, method: str) -> dict[str, Any] | None:
+        rs = [r for r in rows if r["plant"] == plant and r["method"] == method]
+        return max(rs, key=lambda r: r["roa"]) if rs else None
+
+    def show(method: str) -> tuple[str, bool | None]:
+        parts, oks = [], []
+        for plant in plants:
+            mine, ppo = best(plant, method), best(plant, "ppo")
+            if mine is None or ppo is None:
+                continue
+            parts.append(f"{plant}: {mine['roa']:.3f} ({_f(mine.get('plant_samples'))} samples)"
+                         f" vs PPO {ppo['roa']:.3f} ({_f(ppo.get('plant_samples'))})")
+            oks.append(mine["roa"] >= ppo["roa"] - COMPARABLE
+                       and (mine.get("plant_samples") or 0) < (ppo.get("plant_samples") or 0))
+        return ("; ".join(parts) or "–"), (all(oks) if oks else None)
+
+    paper, ok = show("ni4c-paper")
+    ours, _ = show("ni4c")
+    return ("Sample efficiency: NI4C's best ROA comparable to (within "
+            f"{COMPARABLE:.2f}) or above PPO's best, with fewer plant samples (2-link, cart-pole)",
+            paper, ours, _verdict(ok))
+
+
 def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
     """``(claim, paper's method (ni4c-paper), ours (ni4c), verdict)`` rows."""
     out = []
@@ -157,6 +252,9 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
         best = f"; best baseline {max(base):.3f}" if base else ""
         out.append((f"{_label(env_id, kw)}: ROA larger than or comparable (within "
                     f"{COMPARABLE:.2f}) to the baselines'", _f(p), _f(o) + best, _verdict(ok)))
+    out.append(_beyond_training_claim(folders))
+    out.append(_cart_drift_claim(folders))
+    out.append(_sample_efficiency_claim(folders))
     rw = _rows(folders, "random_weights")
     if rw:
         th = [r for r in rw if r["field"].startswith("Theorem")]

@@ -1,0 +1,94 @@
+"""The README report's claims and time note, from hand-made tables with known verdicts."""
+
+from __future__ import annotations
+
+import json
+
+from benchmarks import paper_report
+from benchmarks.cells import env_tag
+from benchmarks.suite_def import PAPER_PLANTS
+
+
+def _stat(v):
+    return {"mean": v, "std": 0.0, "n": 1}
+
+
+def _write_plant(folder, env_id, kw, methods):
+    summary = {m: {"seeds": [0], "seeds_ok": [0], **{k: _stat(v) for k, v in vals.items()}}
+               for m, vals in methods.items()}
+    path = folder / env_tag(env_id, kw) / "results.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"summary": summary, "cells": []}))
+
+
+def _claims(folder):
+    return {c[0].split(":")[0]: c for c in paper_report._claims([folder])}
+
+
+def test_beyond_training_and_cart_drift_claims_follow_the_numbers(tmp_path):
+    for env_id, kw in PAPER_PLANTS:
+        cart = env_id.startswith("CartPole")
+        _write_plant(tmp_path, env_id, kw, {
+            # the paper's method: the pole held (0.8) while the cart drifts (0.3 full state)
+            "ni4c-paper": {"roa_fraction": 0.3 if cart else 0.7, "roa_outside_train": 0.6,
+                           "roa_pole_only": 0.8},
+            # ours: everything converges except outside the box on the cart-pole
+            "ni4c": {"roa_fraction": 0.9, "roa_outside_train": 0.2 if cart else 0.9,
+                     "roa_pole_only": 0.9}})
+    claims = _claims(tmp_path)
+    beyond = claims["ROA beyond the training region"]
+    assert beyond[1].startswith("6/6 plants") and beyond[3] == "holds"
+    assert beyond[2] == "5/6 plants (min 0.200)"
+    drift = claims["Cart-pole"]
+    assert drift[1] == "pole-only 0.800, full 0.300" and drift[3] == "holds"
+    # the cart converging with the pole (pole-only = full state) does not show a drifting cart
+    (tmp_path / env_tag("CartPole-NI4C-v0", {}) / "results.json").unlink()
+    (tmp_path / env_tag("CartPole-NI4C-v0", {})).rmdir()
+    _write_plant(tmp_path, "CartPole-NI4C-v0", {}, {
+        "ni4c-paper": {"roa_fraction": 0.8, "roa_outside_train": 0.1, "roa_pole_only": 0.8}})
+    claims = _claims(tmp_path)
+    assert claims["Cart-pole"][3] == "does not hold"
+    assert claims["ROA beyond the training region"][1] == "5/6 plants (min 0.100)"
+
+
+def test_sample_efficiency_claim_needs_both_the_roa_and_fewer_samples(tmp_path):
+    folder = tmp_path / "studies" / "sample_efficiency"
+    folder.mkdir(parents=True)
+
+    def write(rows):
+        folder.joinpath("table.json").write_text(json.dumps({"rows": rows}))
+
+    def row(plant, method, roa, samples):
+        return {"plant": plant, "method": method, "roa": roa, "plant_samples": samples,
+                "status": "ok"}
+
+    rows = [row("A", "ni4c-paper", 0.5, 1_500), row("A", "ni4c-paper", 0.9, 45_000),
+            row("A", "ppo", 0.91, 600_000), row("B", "ni4c-paper", 0.7, 45_000),
+            row("B", "ppo", 0.6, 50_000)]
+    write(rows)
+    se = _claims(tmp_path)["Sample efficiency"]
+    assert se[3] == "holds"
+    assert "A: 0.900 (45000 samples) vs PPO 0.910 (600000)" in se[1]
+    assert se[2] == "–"  # no rows of the default learner
+    write(rows + [row("B", "ppo", 0.8, 100_000)])  # PPO's best on B now beyond reach
+    assert _claims(tmp_path)["Sample efficiency"][3] == "does not hold"
+
+
+def test_time_note_sums_the_cells_and_studies(tmp_path):
+    cells = tmp_path / "plant" / "cells"
+    cells.mkdir(parents=True)
+    for name, method, secs in [("a", "ni4c", 1800.0), ("b", "ni4c", 1800.0), ("c", "ppo", 7200.0)]:
+        (cells / f"{name}.json").write_text(json.dumps(
+            {"status": "ok", "method": method, "cell_seconds": secs}))
+    (cells / "d.json").write_text(json.dumps({"status": "error", "method": "ppo",
+                                              "cell_seconds": 1e6}))
+    study = tmp_path / "studies" / "alpha" / "plant" / "cells"
+    study.mkdir(parents=True)
+    (study / "x.json").write_text(json.dumps({"status": "ok", "cell_seconds": 3600.0}))
+    (study / "y.json").write_text(json.dumps({"status": "error", "cell_seconds": 1e6}))
+    (tmp_path / "studies" / "index.json").write_text(json.dumps(
+        {"studies": {"mc_dropout": "done in 3600.0 s", "tracking": "error: boom"}}))
+    note = paper_report.suite_time_note(tmp_path)
+    assert "ni4c 1.0 h, ppo 2.0 h" in note
+    assert "study cells 1.0 h; the studies' own runs 1.0 h; total 5.0 h" in note
+    assert "about 2.5 h with `--jobs 2`" in note
