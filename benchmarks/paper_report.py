@@ -132,8 +132,28 @@ def results_section(folders: Sequence[Path], root: Path) -> str:
             break
     notes.append("Study figures: " + (" · ".join(studies) if studies else
                                       "not run yet (`ni4c-bench --suite paper`)") + ".")
+    notes += [f"\n![{label}]({path})" for label, path in _key_figures(folders, root)]
     notes.append(suite_time_note(folders[0]))
     return "\n".join(lines + notes)
+
+
+KEY_FIGURES = (("NLinkPendulum-v0", {"n": 2}, "roa_maps.png"), (*CART_POLE, "roa_maps.png"))
+KEY_STUDIES = ("sample_efficiency", "algorithm2", "mc_dropout")
+
+
+def _key_figures(folders: Sequence[Path], root: Path) -> list[tuple[str, str]]:
+    """The figures shown inline: the ROA maps of the 2-link and the cart-pole (where the
+    methods differ most) and the headline studies, those that exist."""
+    out = []
+    for env_id, kw, name in KEY_FIGURES:
+        where, _ = _plant_results(folders, env_tag(env_id, kw))
+        if where is not None and (where / name).is_file() and where.is_relative_to(root):
+            out.append((f"ROA maps, {_label(env_id, kw)}", str((where / name).relative_to(root))))
+    for study in KEY_STUDIES:
+        where, _ = _study(folders, study)
+        if where is not None and (where / "figure.png").is_file() and where.is_relative_to(root):
+            out.append((f"study: {study}", str((where / "figure.png").relative_to(root))))
+    return out
 
 
 def suite_time_note(folder: Path) -> str:

@@ -92,3 +92,18 @@ def test_time_note_sums_the_cells_and_studies(tmp_path):
     assert "ni4c 1.0 h, ppo 2.0 h" in note
     assert "study cells 1.0 h; the studies' own runs 1.0 h; total 5.0 h" in note
     assert "about 2.5 h with `--jobs 2`" in note
+
+
+def test_key_figures_are_inline_where_they_exist(tmp_path):
+    root = tmp_path
+    folder = root / "results"
+    _write_plant(folder, "CartPole-NI4C-v0", {}, {"ni4c": {"roa_fraction": 0.5}})
+    (folder / env_tag("CartPole-NI4C-v0", {}) / "roa_maps.png").write_bytes(b"png")
+    study = folder / "studies" / "algorithm2"
+    study.mkdir(parents=True)
+    (study / "table.json").write_text(json.dumps({"rows": []}))
+    (study / "figure.png").write_bytes(b"png")
+    text = paper_report.results_section([folder], root)
+    assert "![ROA maps, CartPole-NI4C-v0](results/CartPole-NI4C-v0/roa_maps.png)" in text
+    assert "![study: algorithm2](results/studies/algorithm2/figure.png)" in text
+    assert "ROA maps, NLinkPendulum-v0" not in text  # no table, no figure: nothing inline
