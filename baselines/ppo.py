@@ -34,10 +34,8 @@ entry holds cloudpickled objects that run code when loaded) are refused unless
 from __future__ import annotations
 
 import inspect
-import json
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -48,6 +46,17 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from baselines.callbacks import ROACheckpoint, RolloutCurves
 from baselines.ppo_files import FORMAT_VERSION, read_ppo, write_ppo  # noqa: F401  (re-exported)
+from baselines.ppo_settings import (  # noqa: F401  (re-exported)
+    PAPER_EPISODE_STEPS,
+    PAPER_EPISODES,
+    PAPER_TIMESTEPS,
+    PPO_BASE,
+    PPO_COMMON,
+    PPO_DEFAULTS,
+    SEARCH_FILE,
+    ppo_search_records,
+    ppo_settings,
+)
 from ni4c_envs.system import ControlSystem, as_batch
 
 __all__ = [
@@ -59,44 +68,7 @@ __all__ = [
     "ppo_search_records",
 ]
 
-PAPER_EPISODES = 3000
-PAPER_EPISODE_STEPS = 200
-PAPER_TIMESTEPS = PAPER_EPISODES * PAPER_EPISODE_STEPS
 SELECT_SEED_OFFSET = 10_007
-SEARCH_FILE = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "ppo_search.json"
-
-# Fixed by the paper for every system.
-PPO_COMMON: dict[str, Any] = {
-    "n_steps": 1000,
-    "net_arch": {"pi": [64, 64, 64], "vf": [64, 64, 64]},
-    "activation_fn": "relu",
-}
-
-# Per-system hyper-parameters (SB3 PPO keyword arguments), chosen by the one-seed search of
-# ``python -m benchmarks.ppo_search`` whose records are benchmarks/results/ppo_search.json
-# (`ppo_search_records`). In short: on the 2-link only gamma 0.995 / gae 0.98 ever passed the
-# strict energy test, and only with the checkpoint choice by ROA; CartPole passes with gamma 0.99 /
-# gae 0.95 (the 2-link values drive the cart out of X); the vehicle is best with a narrower initial
-# policy (log_std_init -0.5); on the track nothing passes below the paper budget and gamma 0.99 /
-# gae 0.95 gets closest on the loose test.
-_BASE: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "batch_size": 100,
-    "n_epochs": 10,
-    "gamma": 0.995,
-    "gae_lambda": 0.98,
-    "clip_range": 0.2,
-    "ent_coef": 0.0,
-    "vf_coef": 0.5,
-    "max_grad_norm": 0.5,
-    "log_std_init": 0.0,
-}
-PPO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "NLinkPendulum-v0": dict(_BASE),
-    "NLinkPendulumTrack-v0": {**_BASE, "gamma": 0.99, "gae_lambda": 0.95},
-    "CartPole-NI4C-v0": {**_BASE, "gamma": 0.99, "gae_lambda": 0.95},
-    "VehiclePath-v0": {**_BASE, "log_std_init": -0.5},
-}
 
 _POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
 # SB3 PPO keywords this class sets itself (or that cannot be stored as JSON).
@@ -123,48 +95,7 @@ def _hyperparameter_names() -> set[str]:
     from stable_baselines3 import PPO as SB3PPO
 
     sb3 = set(inspect.signature(SB3PPO.__init__).parameters) - _SB3_RESERVED
-    return sb3 | set(PPO_COMMON) | set(_BASE) | _POLICY_KEYS | {"lr_schedule"}
-
-
-def ppo_settings(env_id: str | None, **overrides: Any) -> dict[str, Any]:
-    """The hyper-parameters PPO uses on ``env_id``: common + per-env defaults + ``overrides``."""
-    out = dict(PPO_COMMON)
-    out.update(PPO_DEFAULTS.get(env_id or "", _BASE))
-    out.update(overrides)
-    return out
-
-
-def ppo_search_records(
-    env_id: str | None = None, path: str | os.PathLike | None = None
-) -> list[dict[str, Any]]:
-    """The records of the PPO hyper-parameter search (one per run), read from its JSON file.
-
-    Parameters
-    ----------
-    env_id : str, optional
-        Only the records of this env id.
-    path : path-like, optional
-        The search file (default ``benchmarks/results/ppo_search.json`` of this checkout).
-
-    Returns
-    -------
-    list of dict
-        As written by ``python -m benchmarks.ppo_search`` (``config``, ``overrides``,
-        ``timesteps``, ``roa``, ...).
-
-    Raises
-    ------
-    ValueError
-        The file is missing or is not a JSON list of records.
-    """
-    p = Path(SEARCH_FILE if path is None else path)
-    try:
-        records = json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"cannot read the PPO search records {p}: {exc}") from exc
-    if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
-        raise ValueError(f"{p}: expected a JSON list of search records")
-    return [r for r in records if env_id is None or r.get("env_id") == env_id]
+    return sb3 | set(PPO_COMMON) | set(PPO_BASE) | _POLICY_KEYS | {"lr_schedule"}
 
 
 def __getattr__(name: str) -> Any:
