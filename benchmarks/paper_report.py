@@ -337,6 +337,17 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
     return out
 
 
+def _spread_note(folders: Sequence[Path]) -> str:
+    """The paper's method's range of per-seed ROA on the 2-link, where the record has it."""
+    _, res = _plant_results(folders, env_tag("NLinkPendulum-v0", {"n": 2}))
+    roas = [c["roa"]["fraction"] for c in (res or {}).get("cells", [])
+            if c.get("method") == "ni4c-paper" and c.get("status") == "ok" and c.get("roa")]
+    if len(roas) < 2:
+        return ""
+    return (f" (the paper's method's per-seed ROA on the 2-link ranges from {min(roas):.3f} "
+            f"to {max(roas):.3f})")
+
+
 def reproduce_section(folders: Sequence[Path]) -> str:
     """The 'Does it reproduce?' table as Markdown."""
     lines = ["| paper claim | paper's method (`ni4c-paper`) | ours (`ni4c`) | verdict |",
@@ -344,7 +355,11 @@ def reproduce_section(folders: Sequence[Path]) -> str:
     lines += [f"| {c} | {p} | {o} | {v} |" for c, p, o, v in _claims(folders)]
     lines += ["", "The paper states these claims from figures, without numbers; the numbers here "
               "are this project's runs of the paper's method (`ni4c-paper`) and of its default "
-              "learner (`ni4c`). *not run*: the study's table is not committed yet."]
+              "learner (`ni4c`). The head-to-head rows are means over the committed seeds; the "
+              "studies' rows (sample efficiency, random weights, α, depth, Algorithm 2, MC "
+              "dropout) come from one seed (the suite's first), so their verdicts are "
+              "single-seed readings"
+              + _spread_note(folders) + ". *not run*: the study's table is not committed yet."]
     return "\n".join(lines)
 
 
