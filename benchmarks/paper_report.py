@@ -299,7 +299,9 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
         ok = None if veh is None or None in pend else min(pend) > veh
         out.append(("α changes the pendulums' responses much more than the vehicle's "
                     "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)",
-                    " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–", _verdict(ok)))
+                    " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–",
+                    _verdict(ok) if ok is not None else
+                    "no verdict: a response did not settle at two or more α"))
     else:
         out.append(("α changes the pendulums' responses more than the vehicle's", "–", "–",
                     _verdict(None)))

@@ -107,3 +107,24 @@ def test_key_figures_are_inline_where_they_exist(tmp_path):
     assert "![ROA maps, CartPole-NI4C-v0](results/CartPole-NI4C-v0/roa_maps.png)" in text
     assert "![study: algorithm2](results/studies/algorithm2/figure.png)" in text
     assert "ROA maps, NLinkPendulum-v0" not in text  # no table, no figure: nothing inline
+
+
+def test_alpha_claim_compares_settling_spreads_and_says_when_it_cannot(tmp_path):
+    folder = tmp_path / "studies" / "alpha"
+    folder.mkdir(parents=True)
+
+    def write(cart_settling):
+        rows = [{"plant": plant, "alpha": a, "settling_s": t}
+                for plant, times in (("NLinkPendulum-v0 (n=2)", (1.0, 3.0)),
+                                     ("CartPole-NI4C-v0", cart_settling),
+                                     ("VehiclePath-v0", (2.0, 2.2)))
+                for a, t in zip((0.5, 2.0), times, strict=True)]
+        folder.joinpath("table.json").write_text(json.dumps({"rows": rows}))
+
+    write((1.5, 4.0))
+    claim = _claims(tmp_path)["α changes the pendulums' responses much more than the vehicle's "
+                              "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)"]
+    assert claim[1] == "2.00 / 2.50 vs 0.20" and claim[3] == "holds"
+    write((None, 4.0))  # the cart-pole's response never settled at one α
+    claim = next(c for c in paper_report._claims([tmp_path]) if c[0].startswith("α"))
+    assert claim[3] == "no verdict: a response did not settle at two or more α"
