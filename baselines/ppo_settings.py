@@ -3,7 +3,8 @@ the search records behind them (`baselines.ppo.PPO` uses them; re-exported there
 
 The per-plant values (`PPO_DEFAULTS`) are the outcome of ``python -m benchmarks.ppo_search``,
 whose records `ppo_search_records` reads from ``benchmarks/results/ppo_search.json``: the file
-is the evidence, never copied into the code.
+is the evidence, never copied into the code. The default file is this module's
+`SEARCH_FILE` (`baselines.ppo` re-exports the name; point this module's at another file).
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ PPO_DEFAULTS: dict[str, dict[str, Any]] = {
     "CartPole-NI4C-v0": {**PPO_BASE, "gamma": 0.99, "gae_lambda": 0.95},
     "VehiclePath-v0": {**PPO_BASE, "log_std_init": -0.5},
 }
+
 
 def ppo_settings(env_id: str | None, **overrides: Any) -> dict[str, Any]:
     """The hyper-parameters PPO uses on ``env_id``: common + per-env defaults + ``overrides``."""

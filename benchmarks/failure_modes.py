@@ -36,10 +36,14 @@ def excursions(system, policy: Callable, x0: np.ndarray, n_steps: int) -> dict[s
     from ni4c_learn.rollout import FAIL_REASONS, rollout
 
     res = rollout(system, policy, x0, n_steps, record=True)
-    d = res.states - system.x_eq
+    # the recorded states stop before the state that left X: add it (x_final) to each row
+    last = res.x_final.copy()
+    last[~np.isfinite(last).all(axis=1)] = np.nan
+    d = np.concatenate([res.states, last[None]], axis=0) - system.x_eq
     for i in system.angle_indices:
         d[..., i] = np.remainder(d[..., i] + np.pi, 2.0 * np.pi) - np.pi
-    peak = np.nanmax(np.abs(d), axis=0)  # (N, nx), NaN-free: the start itself is recorded
+    seen = np.isfinite(d).all(axis=2).any(axis=0)  # rows with at least one finite state
+    peak = np.nanmax(np.abs(d[:, seen]), axis=0)  # (rows seen, nx)
     near = AT_BOUND * (system.u_high - system.u_low)  # a smooth saturation never reaches it
     at_bound = (res.actions <= system.u_low + near) | (res.actions >= system.u_high - near)
     live = np.isfinite(res.actions)
@@ -48,12 +52,12 @@ def excursions(system, policy: Callable, x0: np.ndarray, n_steps: int) -> dict[s
         "converged": float(res.success.mean()),
         "reasons": {(FAIL_REASONS[k] or "success"): int(c) for k, c in enumerate(np.bincount(
             res.reason, minlength=len(FAIL_REASONS))) if c},
-        "peak_median": np.median(peak, axis=0).tolist(),
-        "peak_max": peak.max(axis=0).tolist(),
+        "peak_median": np.median(peak, axis=0).tolist() if len(peak) else None,
+        "peak_max": peak.max(axis=0).tolist() if len(peak) else None,
         "at_input_bound": float(at_bound[live].mean()) if live.any() else None,
         "median_seconds_to_fail": (float(np.median(failed)) * system.dt if failed.size else None),
     }
-    if system.angle_indices:
+    if system.angle_indices and len(peak):
         swung = peak[:, list(system.angle_indices)] > SWUNG_THROUGH
         out["swung_through"] = swung.mean(axis=0).tolist()
     return out

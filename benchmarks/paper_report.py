@@ -208,12 +208,15 @@ def _beyond_training_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]
         if not vals:
             return "–", None
         held = sum(v >= BEYOND for v in vals)
-        return f"{held}/{len(vals)} plants (min {min(vals):.3f})", held == len(vals)
+        ok = None if len(vals) < len(PAPER_PLANTS) and held == len(vals) else held == len(vals)
+        return f"{held}/{len(vals)} plants (min {min(vals):.3f})", ok
 
     paper, ok = count("ni4c-paper")
     ours, _ = count("ni4c")
+    verdict = (_verdict(ok) if ok is not None or paper == "–"
+               else "no verdict: not every plant is in the record")
     return (f"ROA beyond the training region: at least {BEYOND:.0%} of the starts outside the "
-            "training box converge, on every plant", paper, ours, _verdict(ok))
+            "training box converge, on every plant", paper, ours, verdict)
 
 
 def _cart_drift_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]:
@@ -238,21 +241,26 @@ def _sample_efficiency_claim(folders: Sequence[Path]) -> tuple[str, str, str, st
             if r.get("status") == "ok" and r.get("roa") is not None]
     plants = list(dict.fromkeys(r["plant"] for r in rows))
 
-    def best(plant: str, method: str) -> dict[str, Any] | None:
-        rs = [r for r in rows if r["plant"] == plant and r["method"] == method]
-        return max(rs, key=lambda r: r["roa"]) if rs else None
+    def of(plant: str, method: str) -> list[dict[str, Any]]:
+        return [r for r in rows if r["plant"] == plant and r["method"] == method]
 
     def show(method: str) -> tuple[str, bool | None]:
         parts, oks = [], []
         for plant in plants:
-            mine, ppo = best(plant, method), best(plant, "ppo")
-            if mine is None or ppo is None:
+            mine, ppo_rows = of(plant, method), of(plant, "ppo")
+            if not mine or not ppo_rows:
                 continue
-            parts.append(f"{plant}: {mine['roa']:.3f} ({_f(mine.get('plant_samples'))} samples)"
+            ppo = max(ppo_rows, key=lambda r: r["roa"])
+            # the cheapest of the method's points that is comparable to PPO's best, else its best
+            close = [r for r in mine if r["roa"] >= ppo["roa"] - COMPARABLE]
+            pick = (min(close, key=lambda r: r.get("plant_samples") or math.inf) if close
+                    else max(mine, key=lambda r: r["roa"]))
+            parts.append(f"{plant}: {pick['roa']:.3f} ({_f(pick.get('plant_samples'))} samples)"
                          f" vs PPO {ppo['roa']:.3f} ({_f(ppo.get('plant_samples'))})")
-            oks.append(mine["roa"] >= ppo["roa"] - COMPARABLE
-                       and (mine.get("plant_samples") or 0) < (ppo.get("plant_samples") or 0))
-        return ("; ".join(parts) or "–"), (all(oks) if oks else None)
+            n_mine, n_ppo = pick.get("plant_samples"), ppo.get("plant_samples")
+            oks.append(None if n_mine is None or n_ppo is None else bool(close) and n_mine < n_ppo)
+        ok = None if not oks or None in oks else all(oks)
+        return ("; ".join(parts) or "–"), ok
 
     paper, ok = show("ni4c-paper")
     ours, _ = show("ni4c")
@@ -290,9 +298,9 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
     al = _rows(folders, "alpha")
     if al:
         def spread(plant: str) -> float | None:
+            """Settling-time spread over α; None unless every α's response settled."""
             ts = [r.get("settling_s") for r in al if r["plant"] == plant]
-            ts = [t for t in ts if t is not None]
-            return (max(ts) - min(ts)) if len(ts) >= 2 else None
+            return None if len(ts) < 2 or None in ts else max(ts) - min(ts)
 
         pend = [spread("NLinkPendulum-v0 (n=2)"), spread("CartPole-NI4C-v0")]
         veh = spread("VehiclePath-v0")
@@ -301,7 +309,7 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
                     "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)",
                     " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–",
                     _verdict(ok) if ok is not None else
-                    "no verdict: a response did not settle at two or more α"))
+                    "no verdict: a response did not settle (or is missing) at some α"))
     else:
         out.append(("α changes the pendulums' responses more than the vehicle's", "–", "–",
                     _verdict(None)))

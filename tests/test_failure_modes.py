@@ -49,3 +49,12 @@ def test_leaving_x_is_a_failure_with_its_time():
     # ω = 9 + t leaves |ω| <= 10 after 1 s (the step whose state would exceed it)
     assert push["median_seconds_to_fail"] == pytest.approx(1.0, abs=0.02)
     assert push["at_input_bound"] == 1.0
+
+
+def test_the_state_that_left_x_counts_and_a_bad_row_spoils_no_peak():
+    system = _rotor()
+    out = excursions(system, lambda x: np.ones((len(x), 1)),
+                     np.array([[0.0, 9.0], [0.0, 0.0], [0.0, np.nan]]), 500)
+    # row 0 leaves through |ω| > 10: its peak is that state's, beyond the bound
+    assert out["peak_max"][1] > 10.0
+    assert np.all(np.isfinite(out["peak_median"]))

@@ -49,6 +49,12 @@ def test_beyond_training_and_cart_drift_claims_follow_the_numbers(tmp_path):
     claims = _claims(tmp_path)
     assert claims["Cart-pole"][3] == "does not hold"
     assert claims["ROA beyond the training region"][1] == "5/6 plants (min 0.100)"
+    # with plants missing, every plant that has data holding is no verdict on "every plant"
+    for env_id, kw in PAPER_PLANTS[1:]:
+        (tmp_path / env_tag(env_id, kw) / "results.json").unlink()
+    assert _claims(tmp_path)["ROA beyond the training region"][1:] == (
+        "1/1 plants (min 0.600)", "1/1 plants (min 0.900)",
+        "no verdict: not every plant is in the record")
 
 
 def test_sample_efficiency_claim_needs_both_the_roa_and_fewer_samples(tmp_path):
@@ -72,6 +78,13 @@ def test_sample_efficiency_claim_needs_both_the_roa_and_fewer_samples(tmp_path):
     assert se[2] == "–"  # no rows of the default learner
     write(rows + [row("B", "ppo", 0.8, 100_000)])  # PPO's best on B now beyond reach
     assert _claims(tmp_path)["Sample efficiency"][3] == "does not hold"
+    # the cheapest comparable point decides: 0.9 at 1,500 samples holds against PPO's 0.91
+    write([row("A", "ni4c-paper", 0.9, 1_500), row("A", "ni4c-paper", 0.91, 45_000),
+           row("A", "ppo", 0.91, 30_000)])
+    se = _claims(tmp_path)["Sample efficiency"]
+    assert se[3] == "holds" and se[1] == "A: 0.900 (1500 samples) vs PPO 0.910 (30000)"
+    write([row("A", "ni4c-paper", 0.9, None), row("A", "ppo", 0.91, 30_000)])
+    assert _claims(tmp_path)["Sample efficiency"][3] == "not run"  # no count: no verdict
 
 
 def test_time_note_sums_the_cells_and_studies(tmp_path):
@@ -115,16 +128,16 @@ def test_alpha_claim_compares_settling_spreads_and_says_when_it_cannot(tmp_path)
 
     def write(cart_settling):
         rows = [{"plant": plant, "alpha": a, "settling_s": t}
-                for plant, times in (("NLinkPendulum-v0 (n=2)", (1.0, 3.0)),
+                for plant, times in (("NLinkPendulum-v0 (n=2)", (1.0, 2.0, 3.0)),
                                      ("CartPole-NI4C-v0", cart_settling),
-                                     ("VehiclePath-v0", (2.0, 2.2)))
-                for a, t in zip((0.5, 2.0), times, strict=True)]
+                                     ("VehiclePath-v0", (2.0, 2.1, 2.2)))
+                for a, t in zip((0.5, 1.0, 2.0), times, strict=True)]
         folder.joinpath("table.json").write_text(json.dumps({"rows": rows}))
 
-    write((1.5, 4.0))
+    write((1.5, 2.0, 4.0))
     claim = _claims(tmp_path)["α changes the pendulums' responses much more than the vehicle's "
                               "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)"]
     assert claim[1] == "2.00 / 2.50 vs 0.20" and claim[3] == "holds"
-    write((None, 4.0))  # the cart-pole's response never settled at one α
+    write((1.5, None, 4.0))  # the cart-pole's response never settled at one α of three
     claim = next(c for c in paper_report._claims([tmp_path]) if c[0].startswith("α"))
-    assert claim[3] == "no verdict: a response did not settle at two or more α"
+    assert claim[3] == "no verdict: a response did not settle (or is missing) at some α"
