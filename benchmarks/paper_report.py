@@ -264,8 +264,9 @@ def _sample_efficiency_claim(folders: Sequence[Path]) -> tuple[str, str, str, st
 
     paper, ok = show("ni4c-paper")
     ours, _ = show("ni4c")
-    return ("Sample efficiency: NI4C's best ROA comparable to (within "
-            f"{COMPARABLE:.2f}) or above PPO's best, with fewer plant samples (2-link, cart-pole)",
+    return ("Sample efficiency: NI4C reaches PPO's best ROA (within "
+            f"{COMPARABLE:.2f}) with fewer plant samples (2-link, cart-pole; NI4C's cheapest such "
+            "point, else its best)",
             paper, ours, _verdict(ok))
 
 
