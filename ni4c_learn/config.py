@@ -193,6 +193,16 @@ class TrainConfig:
     each of its 3 saved fits: the chosen design's true ROA 0.847 ± 0.038 with 192 designs,
     0.883 ± 0.022 with 376)."""
 
+    boundary_steps: int = 0
+    """Optimiser steps of the boundary stage after stage 2 (`ni4c_learn.boundary`: π's learned
+    part trained on the learned model to keep states inside X over ``boundary_horizon``, then
+    kept only if the model scores it strictly above the seed); 0: off. Needs a seeded π and a
+    drift net (``policy="lqr"``, ``gain_choice="model"``)."""
+    boundary_horizon: float = 0.15
+    """Seconds of the learned model each boundary-stage start is simulated for."""
+    boundary_weight: float = 0.01
+    """Weight of the pull towards the seed law in the boundary stage's loss."""
+
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""
         if self.select_starts is not None:
@@ -228,6 +238,11 @@ class TrainConfig:
             raise ValueError(f"select_starts must be >= 1, got {self.select_starts}")
         if self.design_search is not None and int(self.design_search) < 0:
             raise ValueError(f"design_search must be >= 0, got {self.design_search}")
+        if int(self.boundary_steps) < 0:
+            raise ValueError(f"boundary_steps must be >= 0, got {self.boundary_steps}")
+        if not (self.boundary_horizon > 0 and self.boundary_weight >= 0):
+            raise ValueError("boundary_horizon must be > 0 and boundary_weight >= 0, got "
+                             f"{self.boundary_horizon} and {self.boundary_weight}")
         if not self.select_horizon > 0:
             raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:

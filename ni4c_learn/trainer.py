@@ -308,13 +308,9 @@ class NI4C:
                 finally:
                     self.model.g.requires_grad_(True)
                 if self.model.f0 is not None and self.model.pi.seeded:
-                    from ni4c_learn.surrogate import keep_better_policy
+                    from ni4c_learn.boundary import finish_policy
 
-                    t0 = time.perf_counter()
-                    final = keep_better_policy(self, 2 * tc.starts_for(len(data)),
-                                               tc.select_horizon)
-                    final["seconds"] = time.perf_counter() - t0
-                    self.design_choice = {**(self.design_choice or {}), "final": final}
+                    finish_policy(self, tc, len(data), log)
                 if on_stage_end is not None:
                     on_stage_end("stage2", self)
             self.last_fit = {"train": dataclasses.asdict(tc), "n_train": len(data),

@@ -86,6 +86,13 @@ class TrainingLog:
             self.writer.add_scalar("lr", lr, self.lr_steps)
         self.lr_steps += 1
 
+    def point(self, name: str, value: float) -> None:
+        """One more point of curve ``name`` (a stage logged per optimiser step)."""
+        curve = self.curves.setdefault(name, [])
+        curve.append(value)
+        if self.writer is not None:
+            self.writer.add_scalar(name, value, len(curve) - 1)
+
 
 def run_stage(
     stage: Stage,

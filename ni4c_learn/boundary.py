@@ -1,0 +1,129 @@
+"""The boundary stage: π's learned part trained on the learned model to keep states inside X.
+
+Where a plant's ROA box reaches the edge of X (the 2-link's box *is* X: |ω| ≤ 10), many of a
+saturated LQR law's failures leave X within a few steps of the start: the linear law does not
+brake hard enough where a velocity is already near its bound. The data never show that edge
+(they cover the training box), but the learned model ``f̂₀ + ĝ`` extrapolates to it, and over a
+short horizon its prediction is good enough to act on.
+
+`train_boundary` widens the reach of π's learned part (`ni4c_learn.nets.BoundedPolicy`) from
+the data's box to the ROA box and trains only that part, by backpropagation through
+``horizon`` seconds of the model (the project's RK4 at the plant's dt) from uniform starts of
+the ROA box, on
+
+    loss = mean over starts and steps of  Σ_i relu(|x_i − c_i| / h_i − MARGIN)²
+                                        + weight · ‖(π(x) − π_seed(x)) / (u_high − u_low)‖²
+
+(c, h: centre and half-width of X's bounded, non-angle coordinates): a soft barrier just inside
+X's bounds, and a pull towards the seed law (the saturated LQR design) everywhere else, so the
+stabilising behaviour is kept. The learned part still vanishes to third order at x_eq, so the
+closed loop's Jacobian there stays the LQR loop's. The fit then compares the result with the
+seed on the learned model (`ni4c_learn.surrogate.keep_better_policy`) and keeps it only if the
+model's ROA is strictly larger. No plant samples are spent.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from ni4c_envs.system import rk4_step
+
+if TYPE_CHECKING:
+    from ni4c_learn.config import TrainConfig
+    from ni4c_learn.trainer import NI4C
+
+__all__ = ["finish_policy", "train_boundary", "MARGIN", "BATCH", "LR"]
+
+MARGIN = 0.9  # the barrier starts at 90% of each bounded coordinate's half-width
+BATCH = 512  # starts per optimiser step
+LR = 1e-3  # Adam's learning rate
+
+
+def train_boundary(agent: NI4C, steps: int, horizon: float, weight: float,
+                   log: Any = None) -> dict[str, Any]:
+    """Run the boundary stage on ``agent`` (fitted, seeded policy, model with a drift net).
+
+    Returns ``{"steps", "horizon", "weight", "barrier_first", "barrier_last", "seconds"}``
+    (the barrier term's mean over the first and the last 10% of the steps)."""
+    m, system = agent.model, agent.system
+    if m.f0 is None or not m.pi.seeded:
+        raise ValueError("the boundary stage needs policy='lqr' and gain_choice='model'")
+    steps, n_steps = int(steps), max(1, int(round(float(horizon) / system.dt)))
+    X = np.asarray(system.region("X"), dtype=np.float64)
+    bounded = [i for i in range(system.state_dim)
+               if i not in set(system.angle_indices) and np.all(np.isfinite(X[:, i]))]
+    if not bounded or steps < 1:
+        return {"steps": 0, "horizon": float(horizon), "weight": float(weight),
+                "barrier_first": None, "barrier_last": None, "seconds": 0.0}
+    centre = torch.as_tensor(0.5 * (X[0] + X[1])[bounded], dtype=torch.float32)
+    half = torch.as_tensor(0.5 * (X[1] - X[0])[bounded], dtype=torch.float32)
+    span = torch.as_tensor(system.u_high - system.u_low, dtype=torch.float32)
+    box = torch.as_tensor(system.region("roa"), dtype=torch.float32)
+    pi = m.pi
+    with torch.no_grad():  # the learned part now acts over the whole ROA box
+        corners = m.emap.normalise(box) - m.emap.normalise(m.emap.x_eq)
+        pi.reach.copy_(torch.maximum(pi.reach, corners.abs().amax(0)))
+    trainable = list(pi.m.parameters())
+    frozen = [p for p in m.parameters() if all(p is not q for q in trainable)]
+    was = [p.requires_grad for p in frozen]
+    for p in frozen:
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(trainable, lr=LR)
+    gen = torch.Generator().manual_seed(agent.seed + 17)
+    seed_scale = torch.zeros(BATCH, 1)
+
+    def field(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return m.f0(x) + m.g(x, u)
+
+    barrier_log = []
+    t0 = time.perf_counter()
+    m.train(False)
+    try:
+        for _step in range(steps):
+            x = box[0] + (box[1] - box[0]) * torch.rand(BATCH, system.state_dim, generator=gen)
+            barrier = deviation = 0.0
+            for _ in range(n_steps):
+                u = pi(x)
+                with torch.no_grad():
+                    u_seed = pi(x, learned=seed_scale)
+                deviation = deviation + (((u - u_seed) / span) ** 2).sum(-1)
+                x = rk4_step(field, x, u, system.dt)
+                over = torch.relu((x[:, bounded] - centre).abs() / half - MARGIN)
+                barrier = barrier + (over * over).sum(-1)
+            loss = (barrier + float(weight) * deviation).mean() / n_steps
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            barrier_log.append(float(barrier.detach().mean()) / n_steps)
+            if log is not None:
+                log.point("boundary/loss", loss.item())
+    finally:
+        for p, r in zip(frozen, was, strict=True):
+            p.requires_grad_(r)
+    tenth = max(1, steps // 10)
+    return {"steps": steps, "horizon": float(horizon), "weight": float(weight),
+            "barrier_first": float(np.mean(barrier_log[:tenth])),
+            "barrier_last": float(np.mean(barrier_log[-tenth:])),
+            "seconds": time.perf_counter() - t0}
+
+
+def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) -> None:
+    """After stage 2: keep π's learned part only where the learned model favours it
+    (`ni4c_learn.surrogate.keep_better_policy`, recorded as ``design_choice["final"]``), then,
+    with ``tc.boundary_steps``, the boundary stage and the same comparison once more
+    (``design_choice["boundary_stage"]`` and ``["boundary"]``)."""
+    from ni4c_learn.surrogate import keep_better_policy
+
+    choice = dict(agent.design_choice or {})
+    for name in ("final", "boundary") if tc.boundary_steps else ("final",):
+        t0 = time.perf_counter()
+        if name == "boundary":
+            choice["boundary_stage"] = train_boundary(
+                agent, tc.boundary_steps, tc.boundary_horizon, tc.boundary_weight, log)
+        choice[name] = keep_better_policy(agent, 2 * tc.starts_for(n_data), tc.select_horizon)
+        choice[name]["seconds"] = time.perf_counter() - t0
+    agent.design_choice = choice

@@ -1,0 +1,81 @@
+"""The boundary stage (`ni4c_learn.boundary`): options, what it trains, what it leaves alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn import NI4C
+from ni4c_learn.boundary import train_boundary
+
+A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded basin
+B_TRUE = np.array([[0.0], [1.0]])
+
+
+def _env() -> ControlEnv:
+    # the ROA box is X itself, so starts near |v| = 4 leave X unless braked at once
+    return ControlEnv(ControlSystem(
+        name="linear", state_dim=2, action_dim=1, dt=0.01,
+        f=lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
+        u_low=[-3.0], u_high=[3.0], state_bounds=[[-4, -4], [4, 4]],
+        train_region=[[-2, -2], [2, 2]], roa_region=[[-4, -4], [4, 4]], Q=np.diag([1.0, 0.1]),
+    ))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    torch.set_num_threads(1)
+    agent = NI4C(_env(), seed=0, select_starts=60, select_horizon=3.0)
+    agent.fit(n_train=1500, n_val=300, epochs=8, quiet=True)
+    return agent
+
+
+def test_boundary_options_are_checked():
+    with pytest.raises(ValueError, match="boundary_steps"):
+        NI4C(_env(), boundary_steps=-1)
+    with pytest.raises(ValueError, match="boundary_horizon"):
+        NI4C(_env(), boundary_horizon=0.0)
+    paper = NI4C(_env(), preset="paper")
+    with pytest.raises(ValueError, match="policy='lqr'"):
+        train_boundary(paper, 5, 0.1, 0.01)
+
+
+def test_the_stage_trains_only_the_learned_part_and_leaves_pi_at_x_eq_alone(fitted):
+    agent = fitted
+    system = agent.system
+    reach_before = agent.model.pi.reach.clone()
+    eps = 1e-4 * np.array([[1.0, -1.0]])
+    near_before = agent.policy(system.x_eq + eps)
+    before = [p.detach().clone() for p in agent.model.pi.m.parameters()]
+    g_before = [p.detach().clone() for p in agent.model.g.parameters()]
+    out = train_boundary(agent, steps=30, horizon=0.2, weight=0.0)
+    assert out["steps"] == 30 and out["barrier_first"] > 0.0
+    # π's learned part moved (its output layer left zero); the model's nets did not
+    assert not torch.equal(agent.model.pi.m.out.weight, before[-2])
+    assert all(torch.equal(p, q) for p, q in zip(agent.model.g.parameters(), g_before,
+                                                  strict=True))
+    # the learned part now reaches the ROA box (normalised: 2 training half-widths)
+    assert torch.all(agent.model.pi.reach >= reach_before)
+    assert torch.allclose(agent.model.pi.reach, torch.full((2,), 2.0))
+    # π(x_eq) = u_eq exactly, and next to x_eq π is still the seed's linear law
+    assert np.array_equal(agent.policy(system.x_eq), system.u_eq)
+    np.testing.assert_allclose(agent.policy(system.x_eq + eps), near_before, atol=1e-6)
+    # only π's learned part was trained: every other net has gradients enabled again
+    assert all(p.requires_grad for p in agent.model.g.parameters())
+
+
+def test_a_fit_with_the_stage_records_it_and_keeps_the_policy_the_model_favours():
+    torch.set_num_threads(1)
+    agent = NI4C(_env(), seed=1, select_starts=60, select_horizon=3.0, boundary_steps=20,
+                 boundary_horizon=0.2)
+    agent.fit(n_train=1500, n_val=300, epochs=8, quiet=True)
+    choice = agent.design_choice
+    assert choice["boundary_stage"]["steps"] == 20
+    assert len(agent.learning_curves["boundary/loss"]) == 20
+    final = choice["boundary"]
+    assert final["kept"] == ("trained" if final["trained"] > final["seed"] else "seed")
+    zero = bool(torch.all(agent.model.pi.m.out.weight == 0))
+    assert zero == (final["kept"] == "seed")
+    assert NI4C(_env()).train_config.boundary_steps == 0  # off unless asked for
