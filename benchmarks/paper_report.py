@@ -180,9 +180,7 @@ def suite_time_note(folder: Path) -> str:
 
 
 def _roa(folders: Sequence[Path], env_id: str, kw: dict, method: str) -> float | None:
-    _, res = _plant_results(folders, env_tag(env_id, kw))
-    st = _method_stats(res, method) if res else None
-    return None if st is None else st["roa_fraction"].get("mean")
+    return _stat(folders, env_id, kw, method, "roa_fraction")
 
 
 def _rows(folders: Sequence[Path], name: str) -> list[dict[str, Any]] | None:
@@ -202,19 +200,20 @@ def _stat(folders: Sequence[Path], env_id: str, kw: dict, method: str, key: str)
 
 def _beyond_training_claim(folders: Sequence[Path]) -> tuple[str, str, str, str]:
     """Per method, on how many plants most starts outside the training box converge."""
-    def count(method: str) -> tuple[str, bool | None]:
+    def count(method: str) -> tuple[str, int, int]:
         vals = [_stat(folders, e, k, method, "roa_outside_train") for e, k in PAPER_PLANTS]
         vals = [v for v in vals if v is not None]
-        if not vals:
-            return "–", None
         held = sum(v >= BEYOND for v in vals)
-        ok = None if len(vals) < len(PAPER_PLANTS) and held == len(vals) else held == len(vals)
-        return f"{held}/{len(vals)} plants (min {min(vals):.3f})", ok
+        text = f"{held}/{len(vals)} plants (min {min(vals):.3f})" if vals else "–"
+        return text, held, len(vals)
 
-    paper, ok = count("ni4c-paper")
-    ours, _ = count("ni4c")
-    verdict = (_verdict(ok) if ok is not None or paper == "–"
-               else "no verdict: not every plant is in the record")
+    paper, held, n = count("ni4c-paper")
+    ours = count("ni4c")[0]
+    if n == 0 or held < n:  # nothing to judge, or a plant already fails the claim
+        verdict = _verdict(None if n == 0 else False)
+    else:
+        verdict = (_verdict(True) if n == len(PAPER_PLANTS)
+                   else "no verdict: not every plant is in the record")
     return (f"ROA beyond the training region: at least {BEYOND:.0%} of the starts outside the "
             "training box converge, on every plant", paper, ours, verdict)
 

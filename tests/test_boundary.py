@@ -5,23 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_surrogate import _linear_env
 
-from ni4c_envs import ControlEnv, ControlSystem
 from ni4c_learn import NI4C
 from ni4c_learn.boundary import train_boundary
 
-A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded basin
-B_TRUE = np.array([[0.0], [1.0]])
 
-
-def _env() -> ControlEnv:
+def _env():
     # the ROA box is X itself, so starts near |v| = 4 leave X unless braked at once
-    return ControlEnv(ControlSystem(
-        name="linear", state_dim=2, action_dim=1, dt=0.01,
-        f=lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
-        u_low=[-3.0], u_high=[3.0], state_bounds=[[-4, -4], [4, 4]],
-        train_region=[[-2, -2], [2, 2]], roa_region=[[-4, -4], [4, 4]], Q=np.diag([1.0, 0.1]),
-    ))
+    return _linear_env(roa_region=[[-4, -4], [4, 4]])
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,14 @@ A_TRUE = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable, |u| <= 3: a bounded ba
 B_TRUE = np.array([[0.0], [1.0]])
 
 
-def _linear_env() -> ControlEnv:
+def _linear_env(**system_options) -> ControlEnv:
+    """The unstable linear plant of these tests (``system_options``: more ControlSystem fields;
+    `tests/test_boundary.py` uses it too)."""
     return ControlEnv(ControlSystem(
         name="linear", state_dim=2, action_dim=1, dt=0.01,
         f=lambda x, u: x @ A_TRUE.T + u @ B_TRUE.T,
         u_low=[-3.0], u_high=[3.0], state_bounds=[[-4, -4], [4, 4]],
-        train_region=[[-2, -2], [2, 2]], Q=np.diag([1.0, 0.1]),
+        train_region=[[-2, -2], [2, 2]], Q=np.diag([1.0, 0.1]), **system_options,
     ))
 
 
