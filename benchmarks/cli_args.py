@@ -18,6 +18,7 @@ from benchmarks import budgets as _budgets
 from benchmarks import scale
 from benchmarks.cells import env_tag, make_env
 from benchmarks.suite_def import (
+    PAPER_SEEDS,
     STUDY_NAMES,
     SUITE_NAMES,
     suite_default_out,
@@ -190,7 +191,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     elif args.quick and args.budget == "paper":
         parser.error("--quick conflicts with --budget paper")
     if args.seeds is None:
-        args.seeds = [0] if args.budget != "paper" else [0, 1, 2]
+        args.seeds = [0] if args.budget != "paper" else list(PAPER_SEEDS)
     args.seeds = list(dict.fromkeys(args.seeds))
     if args.jobs is None:
         args.jobs = default_jobs()

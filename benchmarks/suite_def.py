@@ -19,8 +19,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-__all__ = ["SUITE_NAMES", "PAPER_PLANTS", "PAPER_METHODS", "STUDY_NAMES", "suite_plants_methods",
-           "suite_default_out", "study_settings"]
+__all__ = ["SUITE_NAMES", "PAPER_PLANTS", "PAPER_METHODS", "PAPER_SEEDS", "STUDY_NAMES",
+           "suite_plants_methods", "suite_default_out", "study_settings"]
 
 SUITE_NAMES = ("paper",)
 
@@ -33,6 +33,7 @@ PAPER_PLANTS: list[tuple[str, dict[str, Any]]] = [
     ("NLinkPendulumTrack-v0", {}),
 ]
 PAPER_METHODS = ["ni4c-paper", "ni4c", "lqr", "ppo"]
+PAPER_SEEDS = (0, 1, 2)  # the default --seeds at the paper budget
 
 STUDY_NAMES = ("sample_efficiency", "random_weights", "alpha", "depth", "algorithm2",
                "mc_dropout", "tracking")
