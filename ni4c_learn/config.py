@@ -181,6 +181,11 @@ class TrainConfig:
     at the paper's 10K: a model fitted to little data is not worth many rollouts)."""
     select_horizon: float = 10.0
     """Seconds simulated per start in those comparisons."""
+    select_race: int = 0
+    """A final race of the design choice: the 3 best finalists are scored again on
+    ``select_race`` times as many new starts, and the design with the largest fraction over
+    all its starts wins (`ni4c_learn.surrogate.choose_gain`); 0: the finalists' first score
+    decides."""
     design_search: int | None = 0
     """Designs tried on the learned model besides the r grid (``gain_choice="model"``): LQR
     designs with the system's Q reweighted per error coordinate and their own r: a third drawn
@@ -236,6 +241,8 @@ class TrainConfig:
             )
         if self.select_starts is not None and int(self.select_starts) < 1:
             raise ValueError(f"select_starts must be >= 1, got {self.select_starts}")
+        if int(self.select_race) < 0:
+            raise ValueError(f"select_race must be >= 0, got {self.select_race}")
         if self.design_search is not None and int(self.design_search) < 0:
             raise ValueError(f"design_search must be >= 0, got {self.design_search}")
         if int(self.boundary_steps) < 0:

@@ -26,13 +26,15 @@ if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
 __all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
-           "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND", "ELITES", "STEP"]
+           "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND", "ELITES", "STEP",
+           "RACE"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 FINALISTS = 5  # designs of a search scored again on all starts
 ROUND = 16  # designs drawn per later round of the search (the first: a third of them, ≥ ROUND)
 ELITES = 8  # best designs so far that a later round is drawn around
 STEP = 0.15  # least spread of a later round, decades
+RACE = 3  # finalists raced on more starts (``race``)
 # a row whose V̄ and V fall to a tenth of the ROA threshold is judged converged on the model
 # (`rollout`'s ``settle``): the same verdicts on every plant measured, in ~1/2 of the steps
 SETTLE = 0.1
@@ -91,8 +93,8 @@ def _steps(plant: ControlSystem, horizon: float) -> int:
     return max(1, int(round(float(horizon) / plant.dt)))
 
 
-def choose_gain(agent: NI4C, n: int, horizon: float,
-                search: int = 0) -> tuple[float, list | None, dict[str, Any]]:
+def choose_gain(agent: NI4C, n: int, horizon: float, search: int = 0,
+                race: int = 0) -> tuple[float, list | None, dict[str, Any]]:
     """The LQR design whose seeded policy has the largest simulated ROA on the learned model.
 
     Candidates: the system's Q with every input weight of `CANDIDATE_R` and the design's own r,
@@ -104,7 +106,10 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     candidate is screened on ``n // 8`` starts (at least 20) and the `FINALISTS` best are
     scored again on all ``n``. A design whose linear loop is unstable with the input held over
     dt (`ni4c_learn.design.held_input_radius` ≥ 1) is never a candidate (a drawn one is
-    replaced); ties keep the design's own r, then the r grid.
+    replaced); ties keep the design's own r, then the r grid. With ``race`` the `RACE` best
+    finalists are scored once more on ``race · n`` new starts and the design with the largest
+    fraction over all its ``(1 + race) · n`` starts wins: top designs differ by less than one
+    start in a hundred, about the sampling error of ``n`` starts.
 
     Returns
     -------
@@ -114,7 +119,8 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     record : dict
         ``"model_roa"`` (``{"%g" % r: fraction}`` over the r grid) and ``"search"`` (``[{"r",
         "q", "model_roa", "round"}]``), both on ``"screen_starts"`` starts, and ``"finalists"``
-        on ``n`` (kept in ``agent.design_choice``).
+        on ``n`` (kept in ``agent.design_choice``); with ``race``, ``"race"`` (the raced
+        designs' ``model_roa`` over all their starts) and ``"race_starts"``.
     """
     design, system = agent.design, agent.system
     plant = learned_plant(agent.model, system)
@@ -140,11 +146,20 @@ def choose_gain(agent: NI4C, n: int, horizon: float,
     if screen < n:
         best = sorted(scored, key=rank, reverse=True)[:FINALISTS]
         finalists = _score_designs(agent, plant, [(*c[:2], c[3]) for c in best], n, horizon)
-    r, q = max(finalists, key=rank)[:2] if finalists else (own, None)
+    raced = []
+    if race > 0 and len(finalists) > 1:
+        best = sorted(finalists, key=rank, reverse=True)[:RACE]
+        more = _score_designs(agent, plant, [(*c[:2], c[3]) for c in best], int(race) * int(n),
+                              horizon, seed_offset=12)
+        raced = [(*c[:2], (c[2] + int(race) * m[2]) / (1 + int(race)), c[3])
+                 for c, m in zip(best, more, strict=True)]
+    r, q = max(raced or finalists, key=rank)[:2] if finalists else (own, None)
     searched = [c for c in scored if c[1] is not None]
     record = {"model_roa": {f"{c[0]:g}": c[2] for c in scored if c[1] is None},
               "search": [{**_entry(c), "round": k} for c, k in zip(searched, rounds, strict=True)],
               "screen_starts": screen, "finalists": [_entry(c) for c in finalists]}
+    if raced:
+        record.update(race=[_entry(c) for c in raced], race_starts=(1 + int(race)) * int(n))
     return r, q, record
 
 
@@ -199,15 +214,15 @@ def _draw(agent: NI4C, rng: np.random.Generator, k: int, ne: int,
     return kept
 
 
-def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int,
-                   horizon: float) -> list[tuple[float, list | None, float, np.ndarray]]:
+def _score_designs(agent: NI4C, plant: ControlSystem, designs: list, n: int, horizon: float,
+                   seed_offset: int = 11) -> list[tuple[float, list | None, float, np.ndarray]]:
     """``(r, q, model ROA, K)`` of admissible designs ``(r, q, K)``, all in one batched
-    rollout."""
+    rollout on the starts of seed ``agent.seed + seed_offset``."""
     if not designs:
         return []
     stacked = torch.as_tensor(np.stack([K for _, _, K in designs]), dtype=torch.float32)
     fractions = variants_roa(agent, plant, stacked, torch.zeros(len(designs)), n, horizon,
-                             agent.seed + 11)
+                             agent.seed + seed_offset)
     return [(r, q, float(f), K) for (r, q, K), f in zip(designs, fractions, strict=True)]
 
 

@@ -360,7 +360,7 @@ class NI4C:
         starts = tc.starts_for(len(data))
         t0 = time.perf_counter()
         search = tc.search_for(len(data), len(self.system.error_indices))
-        r, q, record = choose_gain(self, starts, tc.select_horizon, search)
+        r, q, record = choose_gain(self, starts, tc.select_horizon, search, tc.select_race)
         self.design_choice = {"r": r, "q": q, **record, "starts": starts,
                               "horizon": float(tc.select_horizon),
                               "region_choice": float(self.design.r),

@@ -12,6 +12,7 @@ from ni4c_learn.design import held_input_radius, phase_lookup, redesign
 from ni4c_learn.rollout import rollout
 from ni4c_learn.surrogate import (
     FINALISTS,
+    RACE,
     ROUND,
     STEP,
     choose_gain,
@@ -300,6 +301,30 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     assert back.model_config.gain_q == mc.gain_q
     x = np.random.default_rng(2).uniform(-2, 2, size=(16, 2))
     np.testing.assert_allclose(back.policy(x), agent.policy(x), atol=1e-6)
+
+
+def test_a_final_race_scores_the_best_finalists_on_more_starts_and_picks_by_all(linear_agent):
+    from ni4c_learn.design import design_weight
+
+    env, agent = linear_agent
+    system = env.unwrapped.system
+    r0, q0, plain = choose_gain(agent, 40, 3.0, search=20)
+    r, q, raced = choose_gain(agent, 40, 3.0, search=20, race=2)
+    assert raced["finalists"] == plain["finalists"] and "race" not in plain
+    # the RACE best finalists, each scored on 2 × 40 new starts, pooled with its first 40
+    top = sorted(plain["finalists"], key=lambda c: c["model_roa"], reverse=True)[:RACE]
+    assert raced["race_starts"] == 120 and len(raced["race"]) == RACE
+    plant = learned_plant(agent.model, system)
+    for c in raced["race"]:
+        first = next(f["model_roa"] for f in top if (f["r"], f["q"]) == (c["r"], c["q"]))
+        K = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
+        more = variants_roa(agent, plant, torch.as_tensor(K[None], dtype=torch.float32),
+                            torch.zeros(1), 80, 3.0, agent.seed + 12)[0]
+        assert c["model_roa"] == pytest.approx((first + 2 * more) / 3)
+    best = max(raced["race"], key=lambda c: c["model_roa"])["model_roa"]
+    assert any((c["r"], c["q"]) == (r, q) and c["model_roa"] == best for c in raced["race"])
+    with pytest.raises(ValueError, match="select_race"):
+        NI4C(env, select_race=-1)
 
 
 def test_design_search_budget_grows_with_the_square_of_the_designs_parameters():
