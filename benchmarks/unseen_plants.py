@@ -8,6 +8,7 @@ default preset at the paper's data budget (10K + 5K samples), and the `LQR` base
 Plant samples are counted as in the bench. Writes ``benchmarks/results/unseen_plants.json``.
 
     python -m benchmarks.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle] [--n-eval 10000]
+                                       [--options boundary_steps=400 ...]
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main(argv=None) -> int:
 
     from baselines.lqr import LQR
     from ni4c_learn import NI4C
+    from ni4c_learn.cli import parse_kwargs
     from ni4c_learn.io import atomic_write_json
     from ni4c_learn.roa import estimate_roa
 
@@ -65,7 +67,16 @@ def main(argv=None) -> int:
     p.add_argument("--plants", default=",".join(PLANTS), help=f"comma-separated, of {list(PLANTS)}")
     p.add_argument("--n-eval", type=int, default=10_000)
     p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="NI4C options for every fit (e.g. boundary_steps=400); default none")
     args = p.parse_args(argv)
+    try:
+        options = parse_kwargs(args.options, "--options")
+        unknown_options = sorted(set(options) - NI4C.option_names())
+    except ValueError as exc:
+        p.error(str(exc))
+    if unknown_options:
+        p.error(f"unknown NI4C options {unknown_options}; see NI4C.option_names()")
     torch.set_num_threads(1)
     rows = []
     names = args.plants.split(",")
@@ -77,7 +88,7 @@ def main(argv=None) -> int:
             for method in ("ni4c", "lqr"):
                 env = make()
                 t0 = time.perf_counter()
-                m = (NI4C(env, seed=seed).fit(n_train=10_000, n_val=5_000, quiet=True)
+                m = (NI4C(env, seed=seed, **options).fit(n_train=10_000, n_val=5_000, quiet=True)
                      if method == "ni4c" else LQR(env, seed=seed).fit(quiet=True))
                 fit = time.perf_counter() - t0
                 res = estimate_roa(env, m.policy, n=args.n_eval, seed=12345)
@@ -89,7 +100,8 @@ def main(argv=None) -> int:
                     row["alpha_chosen"] = m.model_config.alpha
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    atomic_write_json(Path(args.out), {"seeds": args.seeds, "n_eval": args.n_eval, "rows": rows})
+    atomic_write_json(Path(args.out), {"seeds": args.seeds, "n_eval": args.n_eval,
+                                       "options": options, "rows": rows})
     return 0
 
 
