@@ -114,16 +114,17 @@ def train_boundary(agent: NI4C, steps: int, horizon: float, weight: float,
 def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) -> None:
     """After stage 2: keep π's learned part only where the learned model favours it
     (`ni4c_learn.surrogate.keep_better_policy`, recorded as ``design_choice["final"]``), then,
-    with ``tc.boundary_steps``, the boundary stage and the same comparison once more
-    (``design_choice["boundary_stage"]`` and ``["boundary"]``)."""
+    with boundary steps (``tc.boundary_for(n_data)``), the boundary stage and the same
+    comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``)."""
     from ni4c_learn.surrogate import keep_better_policy
 
     choice = dict(agent.design_choice or {})
-    for name in ("final", "boundary") if tc.boundary_steps else ("final",):
+    steps = tc.boundary_for(n_data)
+    for name in ("final", "boundary") if steps else ("final",):
         t0 = time.perf_counter()
         if name == "boundary":
             choice["boundary_stage"] = train_boundary(
-                agent, tc.boundary_steps, tc.boundary_horizon, tc.boundary_weight, log)
+                agent, steps, tc.boundary_horizon, tc.boundary_weight, log)
         choice[name] = keep_better_policy(agent, 2 * tc.starts_for(n_data), tc.select_horizon)
         choice[name]["seconds"] = time.perf_counter() - t0
     agent.design_choice = choice

@@ -198,11 +198,12 @@ class TrainConfig:
     each of its 3 saved fits: the chosen design's true ROA 0.847 ± 0.038 with 192 designs,
     0.883 ± 0.022 with 376)."""
 
-    boundary_steps: int = 0
+    boundary_steps: int | None = 0
     """Optimiser steps of the boundary stage after stage 2 (`ni4c_learn.boundary`: π's learned
     part trained on the learned model to keep states inside X over ``boundary_horizon``, then
-    kept only if the model scores it strictly above the seed); 0: off. Needs a seeded π and a
-    drift net (``policy="lqr"``, ``gain_choice="model"``)."""
+    kept only if the model scores it strictly above the seed); 0: off; None: one per 25
+    training samples, at most 400 (400 at the paper's 10K: a small fit spends little on it).
+    Needs a seeded π and a drift net (``policy="lqr"``, ``gain_choice="model"``)."""
     boundary_horizon: float = 0.15
     """Seconds of the learned model each boundary-stage start is simulated for."""
     boundary_weight: float = 0.01
@@ -213,6 +214,12 @@ class TrainConfig:
         if self.select_starts is not None:
             return int(self.select_starts)
         return int(min(300, max(20, n_data // 30)))
+
+    def boundary_for(self, n_data: int) -> int:
+        """``boundary_steps``, or its default for ``n_data`` training samples (see above)."""
+        if self.boundary_steps is not None:
+            return int(self.boundary_steps)
+        return int(min(400, int(n_data) // 25))
 
     def search_for(self, n_data: int, n_error: int = 4) -> int:
         """``design_search``, or its default for ``n_data`` training samples and a design over
@@ -245,7 +252,7 @@ class TrainConfig:
             raise ValueError(f"select_race must be >= 0, got {self.select_race}")
         if self.design_search is not None and int(self.design_search) < 0:
             raise ValueError(f"design_search must be >= 0, got {self.design_search}")
-        if int(self.boundary_steps) < 0:
+        if self.boundary_steps is not None and int(self.boundary_steps) < 0:
             raise ValueError(f"boundary_steps must be >= 0, got {self.boundary_steps}")
         if not (self.boundary_horizon > 0 and self.boundary_weight >= 0):
             raise ValueError("boundary_horizon must be > 0 and boundary_weight >= 0, got "

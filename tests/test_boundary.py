@@ -60,9 +60,10 @@ def test_the_stage_trains_only_the_learned_part_and_leaves_pi_at_x_eq_alone(fitt
 
 def test_a_fit_with_the_stage_records_it_and_keeps_the_policy_the_model_favours():
     torch.set_num_threads(1)
-    agent = NI4C(_env(), seed=1, select_starts=60, select_horizon=3.0, boundary_steps=20,
+    # boundary_steps=None: one step per 25 training samples
+    agent = NI4C(_env(), seed=1, select_starts=60, select_horizon=3.0, boundary_steps=None,
                  boundary_horizon=0.2)
-    agent.fit(n_train=1500, n_val=300, epochs=8, quiet=True)
+    agent.fit(n_train=500, n_val=300, epochs=8, quiet=True)
     choice = agent.design_choice
     assert choice["boundary_stage"]["steps"] == 20
     assert len(agent.learning_curves["boundary/loss"]) == 20
@@ -71,3 +72,9 @@ def test_a_fit_with_the_stage_records_it_and_keeps_the_policy_the_model_favours(
     zero = bool(torch.all(agent.model.pi.m.out.weight == 0))
     assert zero == (final["kept"] == "seed")
     assert NI4C(_env()).train_config.boundary_steps == 0  # off unless asked for
+
+
+def test_the_budget_scaled_step_count_grows_with_the_data_up_to_400():
+    tc = NI4C(_env(), boundary_steps=None).train_config
+    assert [tc.boundary_for(n) for n in (10, 500, 10_000, 30_000)] == [0, 20, 400, 400]
+    assert NI4C(_env(), boundary_steps=7).train_config.boundary_for(10_000) == 7
