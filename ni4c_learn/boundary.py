@@ -115,16 +115,29 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     """After stage 2: keep π's learned part only where the learned model favours it
     (`ni4c_learn.surrogate.keep_better_policy`, recorded as ``design_choice["final"]``), then,
     with boundary steps (``tc.boundary_for(n_data)``), the boundary stage and the same
-    comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``)."""
+    comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``). The
+    stage's π replaces the one before it only if the model scores it strictly above both the
+    seed and that π (both comparisons run on the same starts); else π is restored
+    (``choice["boundary"]["kept"] == "before"``)."""
     from ni4c_learn.surrogate import keep_better_policy
 
     choice = dict(agent.design_choice or {})
     steps = tc.boundary_for(n_data)
-    for name in ("final", "boundary") if steps else ("final",):
+    pi = agent.model.pi
+    t0 = time.perf_counter()
+    choice["final"] = keep_better_policy(agent, 2 * tc.starts_for(n_data), tc.select_horizon)
+    choice["final"]["seconds"] = time.perf_counter() - t0
+    if steps:
         t0 = time.perf_counter()
-        if name == "boundary":
-            choice["boundary_stage"] = train_boundary(
-                agent, steps, tc.boundary_horizon, tc.boundary_weight, log)
-        choice[name] = keep_better_policy(agent, 2 * tc.starts_for(n_data), tc.select_horizon)
-        choice[name]["seconds"] = time.perf_counter() - t0
+        before = {k: v.detach().clone() for k, v in pi.state_dict().items()}
+        before_score = max(choice["final"]["trained"], choice["final"]["seed"])
+        choice["boundary_stage"] = train_boundary(
+            agent, steps, tc.boundary_horizon, tc.boundary_weight, log)
+        choice["boundary"] = keep_better_policy(agent, 2 * tc.starts_for(n_data),
+                                                tc.select_horizon)
+        if choice["boundary"]["kept"] == "trained" and not (
+                choice["boundary"]["trained"] > before_score):
+            pi.load_state_dict(before)  # the stage's π is no better than the one before it
+            choice["boundary"]["kept"] = "before"
+        choice["boundary"]["seconds"] = time.perf_counter() - t0
     agent.design_choice = choice

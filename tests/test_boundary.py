@@ -78,3 +78,35 @@ def test_the_budget_scaled_step_count_grows_with_the_data_up_to_400():
     tc = NI4C(_env(), boundary_steps=None).train_config
     assert [tc.boundary_for(n) for n in (10, 500, 10_000, 30_000)] == [0, 20, 400, 400]
     assert NI4C(_env(), boundary_steps=7).train_config.boundary_for(10_000) == 7
+
+
+@pytest.mark.parametrize("stage_score, kept", [(0.75, "before"), (0.85, "trained")])
+def test_the_stage_replaces_the_policy_only_if_the_model_scores_it_above_the_one_before(
+        fitted, monkeypatch, stage_score, kept):
+    from ni4c_learn import boundary, surrogate
+
+    pi = fitted.model.pi
+    saved = {k: v.clone() for k, v in pi.state_dict().items()}
+    saved_choice = fitted.design_choice
+    scores = iter([(0.80, 0.70), (stage_score, 0.70)])  # (trained, seed): final, then boundary
+
+    def scripted(agent, n, horizon):
+        trained, seed = next(scores)
+        return {"trained": trained, "seed": seed, "kept": "trained", "starts": int(n)}
+
+    def stage(agent, steps, horizon, weight, log=None):
+        with torch.no_grad():
+            agent.model.pi.m.out.bias.add_(1.0)
+        return {"steps": steps}
+
+    monkeypatch.setattr(surrogate, "keep_better_policy", scripted)
+    monkeypatch.setattr(boundary, "train_boundary", stage)
+    try:
+        boundary.finish_policy(fitted, fitted.train_config.__class__(boundary_steps=5), 1500)
+        assert fitted.design_choice["boundary"]["kept"] == kept
+        after = pi.state_dict()
+        same = all(torch.equal(after[k], saved[k]) for k in saved)
+        assert same == (kept == "before")  # 0.75 is above the seed but not the π before it
+    finally:
+        pi.load_state_dict(saved)
+        fitted.design_choice = saved_choice
