@@ -28,6 +28,7 @@ Usage::
     python -m benchmarks.bench_training [--epochs 300] [--n-train 10000] [--n-val 5000]
                                         [--stack 3] [--paths hand-written,autograd,...]
                                         [--default-envs NLinkPendulum-v0:n=2,CartPole-NI4C-v0]
+                                        [--default-options boundary_steps=400 ...]
 """
 
 from __future__ import annotations
@@ -203,9 +204,11 @@ def _fit_default(spec: str, args) -> dict:
 
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
+    from ni4c_learn.cli import parse_kwargs
 
     env_id, kwargs = _parse_env(spec)
-    agent = NI4C(gym.make(env_id, **kwargs), seed=0)
+    agent = NI4C(gym.make(env_id, **kwargs), seed=0,
+                 **parse_kwargs(args.default_options, "--default-options"))
     ends: dict[str, float] = {}
 
     def mark(stage: str, _agent) -> None:
@@ -217,10 +220,12 @@ def _fit_default(spec: str, args) -> dict:
     choice = agent.design_choice or {}
     search = float(choice.get("seconds", 0.0))
     final = float((choice.get("final") or {}).get("seconds", 0.0))
+    boundary = float((choice.get("boundary") or {}).get("seconds", 0.0))
     stage1 = ends["stage1"] - t0
     return {**timed, "plant_samples": agent.plant_samples, "phases": {
         "data_and_stage1": stage1 - search, "design_choice": search,
-        "stage2": ends["stage2"] - t0 - stage1 - final, "final_comparison": final}}
+        "stage2": ends["stage2"] - t0 - stage1 - final - boundary, "final_comparison": final,
+        **({"boundary_stage": boundary} if boundary else {})}}
 
 
 def _child(path: str, args: argparse.Namespace) -> dict:
@@ -235,7 +240,8 @@ def _child(path: str, args: argparse.Namespace) -> dict:
         argv = [sys.executable, "-m", "benchmarks.bench_training", "--child", path,
                 "--epochs", str(args.epochs), "--n-train", str(args.n_train),
                 "--n-val", str(args.n_val), "--stack", str(args.stack),
-                "--default-envs", args.default_envs]
+                "--default-envs", args.default_envs, "--default-options",
+                *args.default_options]
         cwd = tmp if path == "hand-written" else str(REPO)
         if path == "hand-written":  # import `benchmarks` from the repo, the rest from tmp
             os.symlink(REPO / "benchmarks", Path(tmp) / "benchmarks")
@@ -254,6 +260,8 @@ def main(argv=None) -> int:
     p.add_argument("--paths", default=",".join(ALL_PATHS))
     p.add_argument("--default-envs", default=DEFAULT_ENVS,
                    help="plants of the default path: Id[:key=value...], comma-separated")
+    p.add_argument("--default-options", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="NI4C options of the default path's fits (e.g. boundary_steps=400)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -302,7 +310,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     earlier = store.read_record(out) or {}
     if "default" in new:
-        config = {"n_train": args.n_train, "n_val": args.n_val, "preset": "default", "threads": 1}
+        config = {"n_train": args.n_train, "n_val": args.n_val, "preset": "default", "threads": 1,
+                  **({"options": args.default_options} if args.default_options else {})}
         fits = new["default"]
         if earlier.get("default", {}).get("config") == config:  # plants not rerun are kept
             fits = {**earlier["default"].get("fits", {}), **fits}

@@ -40,6 +40,21 @@ def test_default_path_splits_the_fit_into_phases_and_keeps_earlier_results(tmp_p
     assert fit["plant_samples"] > 2 * (150 + 60)
 
 
+def test_default_path_options_are_recorded_and_the_boundary_stage_is_its_own_phase(tmp_path):
+    out = tmp_path / "training.json"
+    plain = {"n_train": 150, "n_val": 60, "preset": "default", "threads": 1}
+    out.write_text(json.dumps({"default": {"config": plain, "fits": {"Other-v0": {}}}}))
+    assert bench_training.main(["--paths", "default", "--default-envs", "NLinkPendulum-v0:n=1",
+                                "--n-train", "150", "--n-val", "60", "--default-options",
+                                "boundary_steps=5", "--out", str(out)]) == 0
+    default = json.loads(out.read_text())["default"]
+    assert default["config"] == {**plain, "options": ["boundary_steps=5"]}
+    assert set(default["fits"]) == {"NLinkPendulum-v0:n=1"}  # another config: not merged
+    fit = default["fits"]["NLinkPendulum-v0:n=1"]
+    assert fit["phases"]["boundary_stage"] > 0
+    assert 0.9 * fit["seconds"] <= sum(fit["phases"].values()) <= fit["seconds"] + 1e-6
+
+
 def test_unknown_path_is_a_usage_error(capsys):
     with pytest.raises(SystemExit):
         bench_training.main(["--paths", "autograd,gpu"])
