@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.cells import env_tag
-from benchmarks.suite_def import PAPER_METHODS, PAPER_PLANTS, PAPER_SEEDS
+from benchmarks.suite_def import PAPER_METHODS, PAPER_PLANTS
 from ni4c_learn.io import atomic_write_text
 
 __all__ = ["results_section", "reproduce_section", "update_readme", "main", "MARKERS"]
@@ -81,8 +81,9 @@ def _method_stats(res: dict[str, Any], method: str) -> dict[str, Any] | None:
     out = {k: summ.get(k) or {} for k in ("roa_fraction", "roa_loose", "roa_inside_train",
                                           "roa_outside_train", "plant_samples", "fit_seconds")}
     out["ci"] = [min(c[0] for c in cis), max(c[1] for c in cis)] if cis else None
-    # against the suite's seeds, not only the cells on disk (a missing seed shows as missing)
-    asked = set(summ.get("seeds") or []) | set(PAPER_SEEDS)
+    # against the seeds the table's run asked for, not only the cells on disk (a seed that is
+    # missing shows as missing)
+    asked = set(summ.get("seeds") or []) | set((res.get("config") or {}).get("seeds") or [])
     out["seeds"] = f"{len(summ['seeds_ok'])}/{len(asked)}"
     return out
 

@@ -143,14 +143,15 @@ def test_alpha_claim_compares_settling_spreads_and_says_when_it_cannot(tmp_path)
     assert claim[3] == "no verdict: a response did not settle (or is missing) at some α"
 
 
-def test_seeds_column_counts_the_suite_seeds_not_only_the_cells_on_disk(tmp_path):
+def test_seeds_column_counts_the_seeds_asked_for_not_only_the_cells_on_disk(tmp_path):
     env_id, kw = PAPER_PLANTS[0]
     path = tmp_path / env_tag(env_id, kw) / "results.json"
     path.parent.mkdir(parents=True)
     roa = {"mean": 0.9, "std": 0.0, "n": 2}
     path.write_text(json.dumps({"summary": {
         "ppo": {"seeds": [0, 1], "seeds_ok": [0, 1], "roa_fraction": roa},
-        "lqr": {"seeds": [0, 1, 2], "seeds_ok": [0, 2], "roa_fraction": roa}}, "cells": []}))
+        "lqr": {"seeds": [0, 1, 2], "seeds_ok": [0, 2], "roa_fraction": roa}}, "cells": [],
+        "config": {"seeds": [0, 1, 2]}}))
     rows = {line.split("|")[2].strip(): line.split("|")[3].strip()
             for line in paper_report.results_section([tmp_path], tmp_path).splitlines()
             if line.startswith(f"| {paper_report._label(env_id, kw)} |")}
