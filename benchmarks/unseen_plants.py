@@ -70,19 +70,17 @@ def main(argv=None) -> int:
     p.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
                    help="NI4C options for every fit (e.g. boundary_steps=400); default none")
     args = p.parse_args(argv)
-    try:
-        options = parse_kwargs(args.options, "--options")
-        unknown_options = sorted(set(options) - NI4C.option_names())
-    except ValueError as exc:
-        p.error(str(exc))
-    if unknown_options:
-        p.error(f"unknown NI4C options {unknown_options}; see NI4C.option_names()")
-    torch.set_num_threads(1)
-    rows = []
     names = args.plants.split(",")
     unknown = sorted(set(names) - set(PLANTS))
     if unknown:
         p.error(f"unknown plants {unknown}; expected some of {list(PLANTS)}")
+    try:  # NI4C checks its options (names and values) when it is made: before any fit
+        options = parse_kwargs(args.options, "--options")
+        NI4C(PLANTS[names[0]](), **options)
+    except ValueError as exc:
+        p.error(str(exc))
+    torch.set_num_threads(1)
+    rows = []
     for name, make in ((n, PLANTS[n]) for n in names):
         for seed in (int(s) for s in args.seeds.split(",")):
             for method in ("ni4c", "lqr"):
