@@ -117,8 +117,8 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     with boundary steps (``tc.boundary_for(n_data)``), the boundary stage and the same
     comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``). The
     stage's π replaces the one before it only if the model scores it strictly above both the
-    seed and that π (both comparisons run on the same starts); else π is restored
-    (``choice["boundary"]["kept"] == "before"``)."""
+    seed and that π (both comparisons run on the same starts); else a stage-2 π that beat the
+    seed is restored (``choice["boundary"]["kept"] == "before"``)."""
     from ni4c_learn.surrogate import keep_better_policy
 
     choice = dict(agent.design_choice or {})
@@ -135,9 +135,11 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
             agent, steps, tc.boundary_horizon, tc.boundary_weight, log)
         choice["boundary"] = keep_better_policy(agent, 2 * tc.starts_for(n_data),
                                                 tc.select_horizon)
-        if choice["boundary"]["kept"] == "trained" and not (
-                choice["boundary"]["trained"] > before_score):
-            pi.load_state_dict(before)  # the stage's π is no better than the one before it
+        stage_wins = (choice["boundary"]["kept"] == "trained"
+                      and choice["boundary"]["trained"] > before_score)
+        if not stage_wins and choice["final"]["kept"] == "trained":
+            pi.load_state_dict(before)  # the stage-2 π beat the seed and the stage's π
             choice["boundary"]["kept"] = "before"
+        # else the π before was the seed law, and the comparison left π at the better of the two
         choice["boundary"]["seconds"] = time.perf_counter() - t0
     agent.design_choice = choice

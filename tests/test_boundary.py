@@ -80,7 +80,8 @@ def test_the_budget_scaled_step_count_grows_with_the_data_up_to_400():
     assert NI4C(_env(), boundary_steps=7).train_config.boundary_for(10_000) == 7
 
 
-@pytest.mark.parametrize("stage_score, kept", [(0.75, "before"), (0.85, "trained")])
+@pytest.mark.parametrize("stage_score, kept", [(0.75, "before"), (0.85, "trained"),
+                                               (0.60, "before")])
 def test_the_stage_replaces_the_policy_only_if_the_model_scores_it_above_the_one_before(
         fitted, monkeypatch, stage_score, kept):
     from ni4c_learn import boundary, surrogate
@@ -92,7 +93,12 @@ def test_the_stage_replaces_the_policy_only_if_the_model_scores_it_above_the_one
 
     def scripted(agent, n, horizon):
         trained, seed = next(scores)
-        return {"trained": trained, "seed": seed, "kept": "trained", "starts": int(n)}
+        if trained <= seed:  # as the real comparison does: the learned part zeroed
+            with torch.no_grad():
+                agent.model.pi.m.out.weight.zero_()
+                agent.model.pi.m.out.bias.zero_()
+        return {"trained": trained, "seed": seed,
+                "kept": "trained" if trained > seed else "seed", "starts": int(n)}
 
     def stage(agent, steps, horizon, weight, log=None):
         with torch.no_grad():
@@ -106,7 +112,9 @@ def test_the_stage_replaces_the_policy_only_if_the_model_scores_it_above_the_one
         assert fitted.design_choice["boundary"]["kept"] == kept
         after = pi.state_dict()
         same = all(torch.equal(after[k], saved[k]) for k in saved)
-        assert same == (kept == "before")  # 0.75 is above the seed but not the π before it
+        # 0.75 is above the seed but not the π before it; at 0.60 the comparison falls back to
+        # the seed, which the stage-2 π (0.80) beat: the stage-2 π comes back either way
+        assert same == (kept == "before")
     finally:
         pi.load_state_dict(saved)
         fitted.design_choice = saved_choice
