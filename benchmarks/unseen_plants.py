@@ -1,11 +1,13 @@
 """NI4C's defaults on plants it was never developed on, brought in through `ControlEnv`.
 
-Two made-up plants, each a `ControlSystem` with no α (NI4C must choose one): the README's
-pendulum (|u| ≤ 5 against 9.81·sin θ) and a damped Duffing oscillator with a cubic softening
-spring (|u| ≤ 2; unstable at the origin without control). For each: `NI4C(env, seed)` with its
-default preset at the paper's data budget (10K + 5K samples), and the `LQR` baseline, over
-``--seeds`` (default 0, 1, 2), judged by `estimate_roa` on the same 10,000 starts (seed 12345).
-Plant samples are counted as in the bench. Writes ``benchmarks/results/unseen_plants.json``.
+Three made-up plants, each a `ControlSystem` with no α (NI4C must choose one): the README's
+pendulum (|u| ≤ 5 against 9.81·sin θ), a damped Duffing oscillator with a cubic softening
+spring (|u| ≤ 2; unstable at the origin without control) and a ball on a tilting beam with
+quadratic drag (4 states, |u| ≤ 4 on the beam; ``--plants ball-beam``). For each:
+`NI4C(env, seed)` with its default preset at the paper's data budget (10K + 5K samples), and the
+`LQR` baseline, over ``--seeds`` (default 0, 1, 2), judged by `estimate_roa` on the same 10,000
+starts (seed 12345). Plant samples are counted as in the bench. Writes
+``benchmarks/results/unseen_plants.json``.
 
     python -m benchmarks.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle] [--n-eval 10000]
                                        [--options boundary_steps=400 ...]
@@ -50,7 +52,23 @@ def duffing():
         Q=np.diag([1.0, 0.5])))
 
 
-PLANTS = {"readme-pendulum": readme_pendulum, "duffing-saddle": duffing}
+def ball_beam():
+    from ni4c_envs import ControlEnv, ControlSystem
+
+    def f(x, u):  # ball position p and speed v on a beam at angle a, rate w; u: beam torque
+        p, v, a, w = x.T
+        return np.stack([v, 0.7 * (p * w**2 - 9.81 * np.sin(a)) - 0.2 * v * np.abs(v),
+                         w, u[:, 0] - 0.5 * w], axis=1)
+
+    return ControlEnv(ControlSystem(
+        name="ball-beam", state_dim=4, action_dim=1, dt=0.01, f=f, u_low=[-4.0], u_high=[4.0],
+        state_bounds=[[-2, -3, -0.8, -4], [2, 3, 0.8, 4]],
+        train_region=[[-0.5, -0.5, -0.2, -0.5], [0.5, 0.5, 0.2, 0.5]],
+        roa_region=[[-1.5, -1.5, -0.5, -2], [1.5, 1.5, 0.5, 2]],
+        Q=np.diag([1.0, 0.1, 0.5, 0.05])))
+
+
+PLANTS = {"readme-pendulum": readme_pendulum, "duffing-saddle": duffing, "ball-beam": ball_beam}
 
 
 def main(argv=None) -> int:
