@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import platform
 import subprocess
 import sys
@@ -79,9 +80,9 @@ from benchmarks.cli_args import DEFAULT_EVAL_SEED, build_parser, default_jobs, p
 from benchmarks.tables import write_env_report
 from ni4c_learn.io import atomic_write_json
 
-__all__ = ["main", "run_bench", "run_cell", "parse_args", "build_parser", "env_tag", "paper_slice",
-           "make_tasks", "simulate", "Task", "CellOutput", "DEFAULT_EVAL_SEED", "default_jobs",
-           "make_env"]
+__all__ = ["cli", "main", "run_bench", "run_cell", "parse_args", "build_parser", "env_tag",
+           "paper_slice", "make_tasks", "simulate", "Task", "CellOutput", "DEFAULT_EVAL_SEED",
+           "default_jobs", "make_env"]
 
 INTERRUPTED = "interrupted — rerun the same command to resume"
 
@@ -319,5 +320,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def cli() -> None:
+    """The ``ni4c-bench`` console script: exit with `main`'s status.
+
+    An interrupted run leaves through ``os._exit(130)`` once its lock and workers are released
+    and its output is flushed: CPython marks a `KeyboardInterrupt` as unhandled when it passed
+    through an ``exec`` of a string (scipy's imports run some) even if `main` caught it, and would
+    then end the process by SIGINT instead of the documented 130.
+    """
+    status = main()
+    if status == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    cli()
