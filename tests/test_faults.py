@@ -161,6 +161,23 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert {k: after[k] for k in done} == done  # finished cells were not run again
 
 
+def test_interrupt_inside_an_exec_string_still_exits_130(tmp_path):
+    """A Ctrl-C that strikes inside an ``exec`` of a string (as in scipy's imports, which the
+    first LQR cell runs) makes CPython end ``sys.exit(main())`` by SIGINT even though `main`
+    caught it; the console script still exits with 130."""
+    (tmp_path / "interrupted_bench.py").write_text(
+        "import sys\n"
+        "from benchmarks import bench\n"
+        "bench.run_bench = lambda args: exec('raise KeyboardInterrupt')  # a test double\n"
+        "sys.argv[1:] = ['--env', 'NLinkPendulum-v0', '--method', 'lqr', '--out', sys.argv[1]]\n"
+        "bench.cli()\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
+    proc = subprocess.run([sys.executable, "-m", "interrupted_bench", str(tmp_path / "out")],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 130, proc.stderr
+    assert "interrupted — rerun the same command to resume" in proc.stderr
+
+
 def test_second_bench_on_one_out_is_refused(tmp_path, capsys):
     first = _start(_argv(tmp_path, "0,1,2,3,4,5,6,7,8,9"))
     try:
