@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 __all__ = ["finish_policy", "train_boundary", "MARGIN", "BATCH", "LR"]
 
 MARGIN = 0.9  # the barrier starts at 90% of each bounded coordinate's half-width
-BATCH = 512  # starts per optimiser step
+BATCH = 256  # starts per optimiser step (512 took 1.5x as long, no larger ROA)
 LR = 1e-3  # Adam's learning rate
 
 

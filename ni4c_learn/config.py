@@ -30,7 +30,8 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     coordinates), its state-cost weights) chosen by simulated
     ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
-    optimiser steps).
+    optimiser steps), then the boundary stage (``boundary_steps=None``: π's learned part
+    trained on the model to brake before X's bounds, kept only where the model favours it).
 """
 
 from __future__ import annotations
@@ -201,9 +202,11 @@ class TrainConfig:
     boundary_steps: int | None = 0
     """Optimiser steps of the boundary stage after stage 2 (`ni4c_learn.boundary`: π's learned
     part trained on the learned model to keep states inside X over ``boundary_horizon``, then
-    kept only if the model scores it strictly above the seed); 0: off; None: one per 25
-    training samples, at most 400 (400 at the paper's 10K: a small fit spends little on it).
-    Needs a seeded π and a drift net (``policy="lqr"``, ``gain_choice="model"``)."""
+    kept only if the model scores it strictly above the seed); 0: off (the field's default, so
+    the "paper" and "near-eq" presets stay as they were); None (the "seeded" preset, NI4C's
+    default): one per 25 training samples, at most 400 (400 at the paper's 10K: a small fit
+    spends little on it). Needs a seeded π and a drift net (``policy="lqr"``,
+    ``gain_choice="model"``)."""
     boundary_horizon: float = 0.15
     """Seconds of the learned model each boundary-stage start is simulated for."""
     boundary_weight: float = 0.01
@@ -279,6 +282,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": "lqr",
         "gain_choice": "model",
         "design_search": None,
+        "boundary_steps": None,
         "batch_size": 128,
         "epochs": 100,
     },
