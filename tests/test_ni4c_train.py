@@ -39,8 +39,10 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
         "stage1/val_loss",
         "stage2/train_loss",
         "stage2/val_loss",
+        "boundary/loss",  # the default's boundary stage: one step per 25 training samples
     }
-    assert all(len(c) == 8 for c in curves.values())
+    assert all(len(c) == 8 for k, c in curves.items() if k.startswith("stage"))
+    assert len(curves["boundary/loss"]) == 1000 // 25
     assert curves["stage1/val_loss"][-1] < curves["stage1/val_loss"][0]
     assert di_agent.fit_seconds > 0
 
