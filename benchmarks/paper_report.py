@@ -168,9 +168,10 @@ def suite_time_note(folder: Path) -> str:
             per_method[rec["method"]] = per_method.get(rec["method"], 0.0) + rec["cell_seconds"]
     study_recs = [_load(r) or {} for r in folder.glob("studies/*/*/cells/*.json")]
     study_cells = sum(r.get("cell_seconds") or 0.0 for r in study_recs if r.get("status") == "ok")
-    index = ((_load(folder / "studies" / "index.json") or {}).get("studies") or {})
-    study_runs = sum(float(v.split()[2]) for v in index.values()
-                     if isinstance(v, str) and v.startswith("done in "))
+    # each study's config.json is written by its last finished run and kept while later runs
+    # skip it (studies/index.json only says "skipped" then)
+    study_runs = sum(float((_load(c) or {}).get("study_seconds") or 0.0)
+                     for c in folder.glob("studies/*/config.json"))
     total = sum(per_method.values()) + study_cells + study_runs
     if not total:
         return "Time of the record: no finished cells yet."

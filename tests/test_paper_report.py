@@ -99,8 +99,12 @@ def test_time_note_sums_the_cells_and_studies(tmp_path):
     study.mkdir(parents=True)
     (study / "x.json").write_text(json.dumps({"status": "ok", "cell_seconds": 3600.0}))
     (study / "y.json").write_text(json.dumps({"status": "error", "cell_seconds": 1e6}))
+    # a study a later run skipped keeps its time in its config.json; the index only says so
     (tmp_path / "studies" / "index.json").write_text(json.dumps(
-        {"studies": {"mc_dropout": "done in 3600.0 s", "tracking": "error: boom"}}))
+        {"studies": {"mc_dropout": "skipped (finished)", "tracking": "error: boom"}}))
+    (tmp_path / "studies" / "mc_dropout").mkdir()
+    (tmp_path / "studies" / "mc_dropout" / "config.json").write_text(json.dumps(
+        {"study": "mc_dropout", "study_seconds": 3600.0}))
     note = paper_report.suite_time_note(tmp_path)
     assert "ni4c 1.0 h, ppo 2.0 h" in note
     assert "study cells 1.0 h; the studies' own runs 1.0 h; total 5.0 h" in note
