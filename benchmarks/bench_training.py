@@ -28,7 +28,7 @@ Usage::
     python -m benchmarks.bench_training [--epochs 300] [--n-train 10000] [--n-val 5000]
                                         [--stack 3] [--paths hand-written,autograd,...]
                                         [--default-envs NLinkPendulum-v0:n=2,CartPole-NI4C-v0]
-                                        [--default-options boundary_steps=400 ...]
+                                        [--default-options boundary_steps=0 ...]
 """
 
 from __future__ import annotations
@@ -261,7 +261,7 @@ def main(argv=None) -> int:
     p.add_argument("--default-envs", default=DEFAULT_ENVS,
                    help="plants of the default path: Id[:key=value...], comma-separated")
     p.add_argument("--default-options", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="NI4C options of the default path's fits (e.g. boundary_steps=400)")
+                   help="NI4C options of the default path's fits (e.g. boundary_steps=0)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)

@@ -10,7 +10,7 @@ starts (seed 12345). Plant samples are counted as in the bench. Writes
 ``benchmarks/results/unseen_plants.json``.
 
     python -m benchmarks.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle] [--n-eval 10000]
-                                       [--options boundary_steps=400 ...]
+                                       [--options boundary_steps=0 ...]
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-eval", type=int, default=10_000)
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="NI4C options for every fit (e.g. boundary_steps=400); default none")
+                   help="NI4C options for every fit (e.g. boundary_steps=0); default none")
     args = p.parse_args(argv)
     names = args.plants.split(",")
     unknown = sorted(set(names) - set(PLANTS))
