@@ -20,6 +20,7 @@ import argparse
 import ast
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -198,8 +199,14 @@ def main(argv: list[str] | None = None) -> int:
                 "gain_r": ag.model_config.gain_r, "gain_q": ag.model_config.gain_q,
                 "design_choice": ag.design_choice}))
 
-    agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
-              checkpoint_dir=dirs["checkpoints"], progress=args.progress, on_stage_end=mark)
+    try:
+        agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
+                  checkpoint_dir=dirs["checkpoints"], progress=args.progress, on_stage_end=mark)
+    except KeyboardInterrupt:
+        done = "the dataset and stage 1" if marker.exists() else "the dataset"
+        print(f"\nni4c-train: interrupted; {done} are kept in {out}: rerun the same command "
+              "with --resume to continue", file=sys.stderr)
+        return 130
     agent.save(dirs["model"])
     curves = agent.learning_curves
     print(json.dumps({k: c[-1] for k, c in curves.items() if c}, indent=None))
@@ -236,5 +243,18 @@ def _resume_stage1(agent, data, marker: Path) -> None:
         agent._lr_steps = len(agent.learning_curves.get("stage1/val_loss", []))
 
 
+def cli() -> None:
+    """The ``ni4c-train`` console script: exit with `main`'s status; an interrupted run leaves
+    through ``os._exit(130)`` after flushing (as ``ni4c-bench`` does: a `KeyboardInterrupt` that
+    passed through an ``exec`` of a string, as during scipy's imports, would otherwise end the
+    process by SIGINT although `main` caught it)."""
+    status = main()
+    if status == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    cli()

@@ -144,6 +144,10 @@ class TrainConfig:
     x_eq; 0 = the paper's uniform sampling)."""
     near_eq_scale: float = 0.3
     """Size of the near-x_eq box relative to the largest V-balanced box (see ``near_eq_shape``)."""
+    roa_fraction: float = 0.0
+    """Fraction of the data drawn uniform in the ROA box (``system.roa_region``) instead of the
+    sampling region, so the learned model is fitted where the controller is judged, not only
+    extrapolated there (0: the paper's box only)."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
@@ -238,6 +242,9 @@ class TrainConfig:
         _one_of("near_eq_shape", self.near_eq_shape, ("lyapunov", "scaled"))
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
+        if not 0.0 <= self.roa_fraction <= 1.0 - self.near_eq_fraction:
+            raise ValueError("roa_fraction must be in [0, 1 - near_eq_fraction], got "
+                             f"{self.roa_fraction} (near_eq_fraction {self.near_eq_fraction})")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
         for name in ("epochs", "batch_size"):

@@ -228,6 +228,40 @@ def test_cli_resume_equals_an_uninterrupted_run_and_keeps_counts_and_curves(tmp_
     assert f"samples used {ma['samples_used']}" in text
 
 
+def test_cli_ctrl_c_keeps_the_dataset_and_exits_130(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
+           "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    argv = _cli_argv(out, "--preset", "paper")
+    argv[argv.index("--epochs") + 1] = "300"  # minutes of stage 1: still running at the signal
+    proc = subprocess.Popen([sys.executable, "-m", "ni4c_learn.cli", *argv], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "config.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert (out / "config.json").exists(), "ni4c-train wrote no config.json"
+        time.sleep(1.0)  # inside stage 1
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    assert (out / "dataset" / "train.npz").exists() and (out / "dataset" / "val.npz").exists()
+    assert not (out / "model" / "model.pt").exists()
+
+
 def test_cli_resume_refuses_other_settings_and_usage_errors_make_no_folders(tmp_path, capsys):
     from ni4c_learn.cli import main
 
@@ -286,6 +320,25 @@ def test_algorithm2_data_follow_the_roa_outside_the_training_box():
     outside = ~((x >= sys_.train_region[0]) & (x <= sys_.train_region[1])).all(axis=1)
     assert outside.mean() > 0.2  # round 2 samples around ROA-box starts, beyond the train box
     assert sys_.in_bounds(x).all()  # but never outside X
+
+
+def test_roa_fraction_draws_that_share_of_the_data_from_the_roa_box():
+    env = double_integrator()
+    sys_ = env.unwrapped.system
+    train, roa = np.asarray(sys_.train_region), np.asarray(sys_.region("roa"))
+    agent = NI4C(env, seed=0, roa_fraction=0.5, near_eq_fraction=0.2)
+    data = agent.collect_data(4000, seed=3)
+    inside_train = ((data.x >= train[0]) & (data.x <= train[1])).all(axis=1)
+    inside_roa = ((data.x >= roa[0]) & (data.x <= roa[1])).all(axis=1)
+    assert inside_roa.all() and data.meta["roa_fraction"] == 0.5
+    # half the states are uniform in the ROA box, so a share of them falls outside the train box
+    roa_volume_share = np.prod((train[1] - train[0]) / (roa[1] - roa[0]))
+    expected_outside = 0.5 * (1.0 - roa_volume_share)
+    assert abs((~inside_train).mean() - expected_outside) < 0.03
+    base = NI4C(env, seed=0, near_eq_fraction=0.2).collect_data(4000, seed=3)
+    assert ((base.x >= train[0]) & (base.x <= train[1])).all()
+    with pytest.raises(ValueError, match="roa_fraction"):
+        NI4C(env, roa_fraction=0.9, near_eq_fraction=0.2)
 
 
 def test_mc_dropout_samples_and_failure_probability():
