@@ -264,9 +264,12 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
     """Write ``table.md``, ``table.csv``, ``summary.csv`` and ``results.json`` of one env from
     its cell records (`benchmarks.store.table_records`); return the Markdown table."""
     rows = [row(spec["id"], spec["kwargs"], r) for r in recs]
-    swept = list(cfg.get("sweep") or {})  # --sweep fields: one table.csv column each
+    # --sweep fields: one table.csv column each, named "option_<field>" where the field's own
+    # name is a result column (so a swept option never overwrites a measured value)
+    taken = set(CSV_FIELDS).union(*(r.keys() for r in rows))
+    swept = {k: f"option_{k}" if k in taken else k for k in cfg.get("sweep") or {}}
     for r, rec in zip(rows, recs, strict=True):
-        r.update({k: (rec.get("options") or {}).get(k) for k in swept})
+        r.update({col: (rec.get("options") or {}).get(k) for k, col in swept.items()})
     methods = list(dict.fromkeys(str(r.get("method")) for r in recs))
     summary = summarise(rows, methods)
     notes = []
@@ -285,7 +288,7 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
     table = format_table(spec, rows, summary, cfg, notes)
     atomic_write_text(env_dir / "table.md", table)
     atomic_write_text(env_dir / "table.csv",
-                      _csv_text(CSV_FIELDS[:3] + swept + CSV_FIELDS[3:], rows))
+                      _csv_text(CSV_FIELDS[:3] + list(swept.values()) + CSV_FIELDS[3:], rows))
     srows = []
     for m, s in summary.items():
         for key, _ in _METRICS:

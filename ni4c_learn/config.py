@@ -144,7 +144,7 @@ class TrainConfig:
     x_eq; 0 = the paper's uniform sampling)."""
     near_eq_scale: float = 0.3
     """Size of the near-x_eq box relative to the largest V-balanced box (see ``near_eq_shape``)."""
-    roa_fraction: float = 0.0
+    roa_box_fraction: float = 0.0
     """Fraction of the data drawn uniform in the ROA box (``system.roa_region``) instead of the
     sampling region, so the learned model is fitted where the controller is judged, not only
     extrapolated there (0: the paper's box only)."""
@@ -242,9 +242,9 @@ class TrainConfig:
         _one_of("near_eq_shape", self.near_eq_shape, ("lyapunov", "scaled"))
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
-        if not 0.0 <= self.roa_fraction <= 1.0 - self.near_eq_fraction:
-            raise ValueError("roa_fraction must be in [0, 1 - near_eq_fraction], got "
-                             f"{self.roa_fraction} (near_eq_fraction {self.near_eq_fraction})")
+        if not 0.0 <= self.roa_box_fraction <= 1.0 - self.near_eq_fraction:
+            raise ValueError("roa_box_fraction must be in [0, 1 - near_eq_fraction], got "
+                             f"{self.roa_box_fraction} (near_eq_fraction {self.near_eq_fraction})")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
         for name in ("epochs", "batch_size"):
@@ -290,6 +290,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "gain_choice": "model",
         "design_search": None,
         "boundary_steps": None,
+        "roa_box_fraction": 0.4,
         "batch_size": 128,
         "epochs": 100,
     },

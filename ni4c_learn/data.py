@@ -145,12 +145,12 @@ def sample_states(
     near_eq_scale: float = 0.1,
     near_eq_shape: str = "scaled",
     Q=None,
-    roa_fraction: float = 0.0,
+    roa_box_fraction: float = 0.0,
 ) -> np.ndarray:
     """``n`` states uniform in the region, a fraction of them from `near_eq_box` and a fraction
-    ``roa_fraction`` uniform in the ROA box (``system.roa_region``)."""
+    ``roa_box_fraction`` uniform in the ROA box (``system.roa_region``)."""
     n_near = int(round(near_eq_fraction * n))
-    n_roa = min(n - n_near, int(round(roa_fraction * n)))
+    n_roa = min(n - n_near, int(round(roa_box_fraction * n)))
     parts = [system.sample(rng, n - n_near - n_roa, region)]
     if n_near:
         box = near_eq_box(system, region, near_eq_scale, near_eq_shape, Q)
@@ -248,7 +248,7 @@ def collect(
     near_eq_scale: float = 0.1,
     near_eq_shape: str = "scaled",
     Q=None,
-    roa_fraction: float = 0.0,
+    roa_box_fraction: float = 0.0,
     obs_noise: float = 0.0,
     x: np.ndarray | None = None,
     u: np.ndarray | None = None,
@@ -270,7 +270,7 @@ def collect(
         Sampling box name of the system ("train", "roa", "X").
     near_eq_fraction, near_eq_scale : float
         Fraction of states drawn from the box shrunk around x_eq (see `sample_states`).
-    roa_fraction : float
+    roa_box_fraction : float
         Fraction of states drawn uniform in the ROA box (see `sample_states`).
     obs_noise : float
         Relative observation noise for ``source="transitions"``.
@@ -293,7 +293,7 @@ def collect(
     rng = np.random.default_rng(seed)
     if x is None:
         x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale, near_eq_shape, Q,
-                          roa_fraction)
+                          roa_box_fraction)
     if u is None:
         u = rng.uniform(system.u_low, system.u_high, size=(len(x), system.action_dim))
     x = np.asarray(x, dtype=np.float64)
@@ -305,7 +305,7 @@ def collect(
         "near_eq_fraction": near_eq_fraction,
         "near_eq_scale": near_eq_scale,
         "near_eq_shape": near_eq_shape,
-        "roa_fraction": roa_fraction,
+        "roa_box_fraction": roa_box_fraction,
     }
     if source == "derivatives":
         q0 = base.query_count

@@ -322,23 +322,23 @@ def test_algorithm2_data_follow_the_roa_outside_the_training_box():
     assert sys_.in_bounds(x).all()  # but never outside X
 
 
-def test_roa_fraction_draws_that_share_of_the_data_from_the_roa_box():
+def test_roa_box_fraction_draws_that_share_of_the_data_from_the_roa_box():
     env = double_integrator()
     sys_ = env.unwrapped.system
     train, roa = np.asarray(sys_.train_region), np.asarray(sys_.region("roa"))
-    agent = NI4C(env, seed=0, roa_fraction=0.5, near_eq_fraction=0.2)
+    agent = NI4C(env, seed=0, roa_box_fraction=0.5, near_eq_fraction=0.2)
     data = agent.collect_data(4000, seed=3)
     inside_train = ((data.x >= train[0]) & (data.x <= train[1])).all(axis=1)
     inside_roa = ((data.x >= roa[0]) & (data.x <= roa[1])).all(axis=1)
-    assert inside_roa.all() and data.meta["roa_fraction"] == 0.5
+    assert inside_roa.all() and data.meta["roa_box_fraction"] == 0.5
     # half the states are uniform in the ROA box, so a share of them falls outside the train box
     roa_volume_share = np.prod((train[1] - train[0]) / (roa[1] - roa[0]))
     expected_outside = 0.5 * (1.0 - roa_volume_share)
     assert abs((~inside_train).mean() - expected_outside) < 0.03
-    base = NI4C(env, seed=0, near_eq_fraction=0.2).collect_data(4000, seed=3)
+    base = NI4C(env, seed=0, near_eq_fraction=0.2, roa_box_fraction=0.0).collect_data(4000, seed=3)
     assert ((base.x >= train[0]) & (base.x <= train[1])).all()
-    with pytest.raises(ValueError, match="roa_fraction"):
-        NI4C(env, roa_fraction=0.9, near_eq_fraction=0.2)
+    with pytest.raises(ValueError, match="roa_box_fraction"):
+        NI4C(env, roa_box_fraction=0.9, near_eq_fraction=0.2)
 
 
 def test_mc_dropout_samples_and_failure_probability():

@@ -238,6 +238,24 @@ def test_sweep_makes_distinct_cells_with_the_values_in_the_table(tmp_path):
     assert all(lab in md for lab in labels)
 
 
+def test_a_swept_option_named_like_a_result_column_does_not_overwrite_it(tmp_path):
+    """An option called ``roa_fraction`` (a result column) gets the column
+    ``option_roa_fraction``; the measured ROA stays in ``roa_fraction``."""
+    from benchmarks.tables import write_env_report
+
+    assert _bench(tmp_path, "--method", "lqr", "--seeds", "0") == 0
+    env_dir = tmp_path / "VehiclePath-v0"
+    rec = {**_cell(tmp_path, "lqr_seed0"), "options": {"roa_fraction": 0.25}}
+    cfg = {**json.loads((env_dir / "config.json").read_text()),
+           "sweep": {"roa_fraction": [0.25]}}
+    spec = cfg["env"]
+    write_env_report(env_dir, spec, [rec], cfg)
+    (row,) = _csv(env_dir / "table.csv")
+    assert float(row["option_roa_fraction"]) == 0.25
+    assert float(row["roa_fraction"]) == pytest.approx(rec["roa"]["fraction"])
+    assert rec["roa"]["fraction"] != 0.25
+
+
 def test_ni4c_preset_search_on_tune_equals_the_local_search(tmp_path):
     """The preset search (and, through the same runner, the PPO search) on Ray Tune: one record
     per preset, appended by the driver, with the same held-out ROA as the sequential search."""
