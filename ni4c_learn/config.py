@@ -147,7 +147,8 @@ class TrainConfig:
     roa_box_fraction: float = 0.0
     """Fraction of the data drawn uniform in the ROA box (``system.roa_region``) instead of the
     sampling region, so the learned model is fitted where the controller is judged, not only
-    extrapolated there (0: the paper's box only)."""
+    extrapolated there (0: the paper's box only, the field's default; 0.4 in the "seeded"
+    preset, NI4C's default). Validation data are drawn alike."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
