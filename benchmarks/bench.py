@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import platform
 import subprocess
 import sys
@@ -321,19 +320,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def cli() -> None:
-    """The ``ni4c-bench`` console script: exit with `main`'s status.
+    """The ``ni4c-bench`` console script: exit with `main`'s status
+    (`ni4c_learn.cli.exit_with`: an interrupted run leaves with 130 once its lock and workers
+    are released and its output is flushed)."""
+    from ni4c_learn.cli import exit_with
 
-    An interrupted run leaves through ``os._exit(130)`` once its lock and workers are released
-    and its output is flushed: CPython marks a `KeyboardInterrupt` as unhandled when it passed
-    through an ``exec`` of a string (scipy's imports run some) even if `main` caught it, and would
-    then end the process by SIGINT instead of the documented 130.
-    """
-    status = main()
-    if status == 130:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
-    sys.exit(status)
+    exit_with(main())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -243,17 +243,21 @@ def _resume_stage1(agent, data, marker: Path) -> None:
         agent._lr_steps = len(agent.learning_curves.get("stage1/val_loss", []))
 
 
-def cli() -> None:
-    """The ``ni4c-train`` console script: exit with `main`'s status; an interrupted run leaves
-    through ``os._exit(130)`` after flushing (as ``ni4c-bench`` does: a `KeyboardInterrupt` that
-    passed through an ``exec`` of a string, as during scipy's imports, would otherwise end the
-    process by SIGINT although `main` caught it)."""
-    status = main()
+def exit_with(status: int) -> None:
+    """End a console script with ``status``. An interrupted run (130) leaves through
+    ``os._exit`` after flushing: CPython marks a `KeyboardInterrupt` as unhandled when it passed
+    through an ``exec`` of a string (scipy's imports run some) even if the script caught it, and
+    would then end the process by SIGINT instead of the documented 130."""
     if status == 130:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)
     sys.exit(status)
+
+
+def cli() -> None:
+    """The ``ni4c-train`` console script: exit with `main`'s status (`exit_with`)."""
+    exit_with(main())
 
 
 if __name__ == "__main__":  # pragma: no cover
