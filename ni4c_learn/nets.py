@@ -64,7 +64,7 @@ class MLP(nn.Module):
         already scaled by ``1 / (1 - p)``; used instead of random dropout (fixed MC samples).
         """
         for k, layer in enumerate(self.hidden):
-            x = torch.relu(layer(x))
+            x = layer(x).relu_()  # in place: the linear output is not needed again
             if masks is not None:
                 x = x * masks[k]
             elif self.dropout > 0.0 and self.training:
@@ -349,6 +349,9 @@ class BoundedPolicy(nn.Module):
 
         Seeded only: ``gain`` (B, nu, ne) replaces K row by row and ``learned`` (B, 1) scales
         the learned part row by row (0: the seed), so variants of π share one batch."""
+        if self.seeded and learned is not None and not bool(learned.any()):
+            # the seed law on every row (m's part would be scaled by zero): m is not evaluated
+            return -self._linear(e, gain) / self.reference(xn)[2]
         xn_ref = self._reference_inputs(xn)
         if masks is not None:
             z = self.m(xn, masks) - self.m(xn_ref, masks)
@@ -369,11 +372,14 @@ class BoundedPolicy(nn.Module):
             slope = self.reference(xn)[2]
             if learned is not None:
                 window = window * learned
-            linear = e @ self.gain.T if gain is None else torch.einsum("bij,bj->bi", gain, e)
-            z = z * (window * rho2 / (self.gate**2 + rho2)) - linear / slope
+            z = z * (window * rho2 / (self.gate**2 + rho2)) - self._linear(e, gain) / slope
         elif gain is not None or learned is not None:
             raise ValueError("gain and learned apply to a seeded policy only")
         return z
+
+    def _linear(self, e: torch.Tensor, gain: torch.Tensor | None) -> torch.Tensor:
+        """``K e`` with the policy's gain, or row by row with ``gain`` (B, nu, ne)."""
+        return e @ self.gain.T if gain is None else torch.einsum("bij,bj->bi", gain, e)
 
     def action(self, z: torch.Tensor, xn: torch.Tensor | None = None) -> torch.Tensor:
         """The bounded input for logits ``z`` (at the states ``xn``'s reference points when the

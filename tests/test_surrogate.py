@@ -123,6 +123,32 @@ def test_variants_share_one_rollout_and_score_as_each_alone(linear_agent):
         assert fractions[k] == one
     assert fractions[0] == model_roa(plant, agent.policy, 60, 2.0, 5)
     pi.m.out.load_state_dict(trained)
+
+
+def test_an_all_seed_batch_skips_the_learned_part_and_gives_the_same_actions(linear_agent):
+    """``learned`` all zero (the design choice's batches) returns the seed law without
+    evaluating π's net: bit for bit the seed rows of a batch that does evaluate it."""
+    env, agent = linear_agent
+    pi = agent.model.pi
+    kept = {k: v.clone() for k, v in pi.m.out.state_dict().items()}
+    x = np.random.default_rng(4).uniform(-0.5, 0.5, size=(40, 2))  # the law not saturated
+    gains = pi.gain.detach().clone().expand(40, -1, -1)
+    mixed = torch.tensor([1.0, 0.0]).repeat(20)[:, None]
+    try:
+        with torch.no_grad():
+            pi.m.out.weight.normal_(0.0, 0.5)
+            pi.m.out.bias.normal_(0.0, 0.5)
+        calls = []
+        hook = pi.m.register_forward_hook(lambda *_: calls.append(1))
+        seed_only = agent.policy(x, gain=gains, learned=torch.zeros(40, 1))
+        assert not calls  # the net was not evaluated
+        both = agent.policy(x, gain=gains, learned=mixed)
+        assert calls
+        hook.remove()
+    finally:
+        pi.m.out.load_state_dict(kept)
+    np.testing.assert_array_equal(seed_only[1::2], both[1::2])
+    assert np.abs(seed_only[0::2] - both[0::2]).max() > 1e-3  # the learned part matters there
     pi.seeded = False
     try:
         with pytest.raises(ValueError, match="seeded"):
