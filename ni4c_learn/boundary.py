@@ -118,7 +118,9 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``). The
     stage's π replaces the one before it only if the model scores it strictly above both the
     seed and that π (both comparisons run on the same starts); else a stage-2 π that beat the
-    seed is restored (``choice["boundary"]["kept"] == "before"``)."""
+    seed is restored (``choice["boundary"]["kept"] == "before"``). Last, with a safety filter
+    (``safety_filter`` > 0), `ni4c_learn.shield.choose_filter` keeps it only where the model
+    favours it (``design_choice["safety_filter"]``)."""
     from ni4c_learn.surrogate import keep_better_policy
 
     choice = dict(agent.design_choice or {})
@@ -142,4 +144,11 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
             choice["boundary"]["kept"] = "before"
         # else the π before was the seed law, and the comparison left π at the better of the two
         choice["boundary"]["seconds"] = time.perf_counter() - t0
+    if agent.model_config.safety_filter > 0:
+        from ni4c_learn.shield import choose_filter
+
+        t0 = time.perf_counter()
+        choice["safety_filter"] = choose_filter(agent, 2 * tc.starts_for(n_data),
+                                                tc.select_horizon)
+        choice["safety_filter"]["seconds"] = time.perf_counter() - t0
     agent.design_choice = choice

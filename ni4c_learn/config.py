@@ -31,7 +31,9 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps), then the boundary stage (``boundary_steps=None``: π's learned part
-    trained on the model to brake before X's bounds, kept only where the model favours it).
+    trained on the model to brake before X's bounds, kept only where the model favours it),
+    and a predictive safety filter on the model (``safety_filter=0.1``, `ni4c_learn.shield`,
+    kept likewise).
 """
 
 from __future__ import annotations
@@ -105,6 +107,15 @@ class ModelConfig:
     ``D Q D`` with ``D = diag(√gain_q)`` and the system's Q (None: Q itself). Set by the fit's
     design search (`TrainConfig.design_search`) and saved; needs ``gain_r``."""
 
+    safety_filter: float = 0.0
+    """Seconds of the learned model a predictive safety filter looks ahead
+    (`ni4c_learn.shield`): where the model predicts that π takes the state near X's bounds,
+    `NI4C.policy` applies the box input it predicts keeps the state furthest inside instead.
+    0: off (the field's default, so the "paper" and "near-eq" presets are unchanged); 0.1 in
+    the "seeded" preset, NI4C's default. Needs ``policy="lqr"`` and ``gain_choice="model"``
+    (the model's drift net); the fit turns it off (saved as 0) unless the learned model's ROA
+    is strictly larger with it."""
+
     def __post_init__(self) -> None:
         _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
         _one_of("lyapunov", self.lyapunov, ("system", "riccati", "neural"))
@@ -127,6 +138,12 @@ class ModelConfig:
             raise ValueError(f"eps must be > 0, got {self.eps}")
         if self.alpha is not None and not self.alpha > 0:
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
+        if not (math.isfinite(self.safety_filter) and self.safety_filter >= 0):
+            raise ValueError(f"safety_filter must be >= 0 seconds, got {self.safety_filter}")
+        if self.safety_filter > 0 and (self.policy, self.gain_choice) != ("lqr", "model"):
+            raise ValueError("safety_filter needs policy='lqr' and gain_choice='model' (the "
+                             f"learned model's drift net), got {self.policy!r}, "
+                             f"{self.gain_choice!r}")
 
 
 @dataclass
@@ -292,6 +309,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "design_search": None,
         "boundary_steps": None,
         "roa_box_fraction": 0.4,
+        "safety_filter": 0.1,
         "batch_size": 128,
         "epochs": 100,
     },

@@ -418,19 +418,27 @@ class NI4C:
         clamped = np.clip(arr, center - far, center + far)
         return arr, torch.as_tensor(clamped, dtype=torch.float32), single
 
-    def policy(self, x: Any, gain=None, learned=None) -> np.ndarray:
+    def policy(self, x: Any, gain=None, learned=None, safety: bool = True) -> np.ndarray:
         """``π(x)`` in physical units: (B, nx) -> (B, nu) (or (nx,) -> (nu,)), inside the bound.
 
         Exactly ``u_eq`` at ``x_eq`` (the feed-forward's input there on a tracking task); finite
         for every finite ``x`` (states beyond 1000 box half-widths are clamped there: the policy
         is bounded by construction). ``gain``/``learned``: per-row variants of a seeded π
-        (`ni4c_learn.nets.BoundedPolicy.logits`).
+        (`ni4c_learn.nets.BoundedPolicy.logits`), never filtered. With a safety filter
+        (``safety_filter`` > 0, `ni4c_learn.shield`) π's actions pass through it unless
+        ``safety=False``.
         """
         arr, xt, single = self._as_tensor(x)
         if self.model.training:  # eval() walks every submodule: not once per rollout step
             self.model.eval()
         with torch.inference_mode():
-            u = self.model.pi(xt, gain=gain, learned=learned).double().numpy()
+            u = self.model.pi(xt, gain=gain, learned=learned)
+            horizon = self.model_config.safety_filter
+            if safety and horizon > 0 and gain is None and learned is None:
+                from ni4c_learn.shield import filter_actions
+
+                u = filter_actions(self, xt, u, horizon)
+            u = u.double().numpy()
         u = self.system.clip_action(u)
         if self.model.pi.phase_index is None:  # else x_eq's input is the feed-forward's
             u[(arr == self.system.x_eq).all(axis=1)] = self.system.u_eq
