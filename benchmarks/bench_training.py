@@ -17,7 +17,7 @@ A fourth path, ``default``, times what a user runs: the shipped default learner
 (``NI4C(env)``, preset ``"seeded"``) fitting at the paper budget (10K / 5K samples it collects
 itself, its own epochs and batches) on each plant of ``--default-envs``, split into data +
 stage 1, the design choice on the learned model, stage 2, the final policy comparison, the
-boundary stage and the safety filter's choice (`ni4c_learn.shield`); the
+boundary stage, the swing stage (if on) and the safety filter's choice (`ni4c_learn.shield`); the
 issue's aim is ≤ 120 s per fit on one core. ``--epochs`` does not apply to it.
 
 Reports wall and process-CPU seconds per seed, µs per optimiser step and the best validation
@@ -222,13 +222,15 @@ def _fit_default(spec: str, args) -> dict:
     search = float(choice.get("seconds", 0.0))
     final = float((choice.get("final") or {}).get("seconds", 0.0))
     boundary = float((choice.get("boundary") or {}).get("seconds", 0.0))
+    swing = float((choice.get("swing") or {}).get("seconds", 0.0))
     shield = float((choice.get("safety_filter") or {}).get("seconds", 0.0))
     stage1 = ends["stage1"] - t0
     return {**timed, "plant_samples": agent.plant_samples, "phases": {
         "data_and_stage1": stage1 - search, "design_choice": search,
-        "stage2": ends["stage2"] - t0 - stage1 - final - boundary - shield,
+        "stage2": ends["stage2"] - t0 - stage1 - final - boundary - swing - shield,
         "final_comparison": final,
         **({"boundary_stage": boundary} if boundary else {}),
+        **({"swing_stage": swing} if swing else {}),
         **({"safety_filter_choice": shield} if shield else {})}}
 
 

@@ -115,40 +115,57 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     """After stage 2: keep π's learned part only where the learned model favours it
     (`ni4c_learn.surrogate.keep_better_policy`, recorded as ``design_choice["final"]``), then,
     with boundary steps (``tc.boundary_for(n_data)``), the boundary stage and the same
-    comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``). The
-    stage's π replaces the one before it only if the model scores it strictly above both the
-    seed and that π (both comparisons run on the same starts); else a stage-2 π that beat the
-    seed is restored (``choice["boundary"]["kept"] == "before"``). Last, with a safety filter
+    comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``), then, with
+    ``tc.swing_steps``, the swing stage (`ni4c_learn.swing`; ``["swing_stage"]``,
+    ``["swing"]``). A stage's π replaces the one before it only if the model scores it strictly
+    above both the seed and that π (the comparisons run on the same starts); else a π before
+    it that beat the seed is restored (``kept == "before"``). Last, with a safety filter
     (``safety_filter`` > 0), `ni4c_learn.shield.choose_filter` keeps it only where the model
     favours it (``design_choice["safety_filter"]``)."""
     from ni4c_learn.surrogate import keep_better_policy
 
     choice = dict(agent.design_choice or {})
-    steps = tc.boundary_for(n_data)
-    pi = agent.model.pi
+    n, horizon = 2 * tc.starts_for(n_data), tc.select_horizon
     t0 = time.perf_counter()
-    choice["final"] = keep_better_policy(agent, 2 * tc.starts_for(n_data), tc.select_horizon)
+    choice["final"] = keep_better_policy(agent, n, horizon)
     choice["final"]["seconds"] = time.perf_counter() - t0
-    if steps:
+    # the π now: its model score on the comparisons' starts, and whether it is the seed law
+    state = (max(choice["final"]["trained"], choice["final"]["seed"]),
+             choice["final"]["kept"] == "seed")
+    stages = []
+    if tc.boundary_for(n_data):
+        stages.append(("boundary", lambda: train_boundary(
+            agent, tc.boundary_for(n_data), tc.boundary_horizon, tc.boundary_weight, log)))
+    if tc.swing_steps:
+        from ni4c_learn.swing import train_swing
+
+        stages.append(("swing", lambda: train_swing(agent, tc.swing_steps, log)))
+    for name, run in stages:
         t0 = time.perf_counter()
-        before = {k: v.detach().clone() for k, v in pi.state_dict().items()}
-        before_score = max(choice["final"]["trained"], choice["final"]["seed"])
-        choice["boundary_stage"] = train_boundary(
-            agent, steps, tc.boundary_horizon, tc.boundary_weight, log)
-        choice["boundary"] = keep_better_policy(agent, 2 * tc.starts_for(n_data),
-                                                tc.select_horizon)
-        stage_wins = (choice["boundary"]["kept"] == "trained"
-                      and choice["boundary"]["trained"] > before_score)
-        if not stage_wins and choice["final"]["kept"] == "trained":
-            pi.load_state_dict(before)  # the stage-2 π beat the seed and the stage's π
-            choice["boundary"]["kept"] = "before"
-        # else the π before was the seed law, and the comparison left π at the better of the two
-        choice["boundary"]["seconds"] = time.perf_counter() - t0
+        before = {k: v.detach().clone() for k, v in agent.model.pi.state_dict().items()}
+        choice[f"{name}_stage"] = run()
+        choice[name] = keep_better_policy(agent, n, horizon)
+        state = _keep_stage(agent, choice[name], before, state)
+        choice[name]["seconds"] = time.perf_counter() - t0
     if agent.model_config.safety_filter > 0:
         from ni4c_learn.shield import choose_filter
 
         t0 = time.perf_counter()
-        choice["safety_filter"] = choose_filter(agent, 2 * tc.starts_for(n_data),
-                                                tc.select_horizon)
+        choice["safety_filter"] = choose_filter(agent, n, horizon)
         choice["safety_filter"]["seconds"] = time.perf_counter() - t0
     agent.design_choice = choice
+
+
+def _keep_stage(agent: NI4C, compared: dict[str, Any], before: dict[str, torch.Tensor],
+                state: tuple[float, bool]) -> tuple[float, bool]:
+    """After a stage and its comparison with the seed (``compared``, which left π at the
+    better of the two): restore the π before the stage unless the stage's π also beat it.
+    ``state``: the π before's ``(score, is the seed law)``; returns the π kept's."""
+    score, is_seed = state
+    if compared["kept"] == "trained" and compared["trained"] > score:
+        return compared["trained"], False
+    if not is_seed:  # the π before beat the seed and the stage's π
+        agent.model.pi.load_state_dict(before)
+        compared["kept"] = "before"
+        return score, False
+    return max(compared["trained"], compared["seed"]), True  # the seed law, as before

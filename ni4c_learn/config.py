@@ -166,6 +166,10 @@ class TrainConfig:
     sampling region, so the learned model is fitted where the controller is judged, not only
     extrapolated there (0: the paper's box only, the field's default; 0.4 in the "seeded"
     preset, NI4C's default). Validation data are drawn alike."""
+    x_box_fraction: float = 0.0
+    """Fraction of the data drawn uniform over X with every angle over a whole turn
+    (`ni4c_learn.data.full_state_box`), so the model also knows the states a swing through
+    the hanging position passes (0: off, the field's default)."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
@@ -233,6 +237,12 @@ class TrainConfig:
     """Seconds of the learned model each boundary-stage start is simulated for."""
     boundary_weight: float = 0.01
     """Weight of the pull towards the seed law in the boundary stage's loss."""
+    swing_steps: int = 0
+    """Optimiser steps of the swing stage after the boundary stage (`ni4c_learn.swing`: π's
+    learned part trained on the learned model over 3 s from ROA-box starts towards x_eq, the
+    best of its snapshots by the model's ROA, kept only if the model scores it strictly above
+    the π before it); 0: off (the field's default). Needs a seeded π and a drift net; meant
+    with ``x_box_fraction`` > 0, so the model knows the states the swings pass."""
 
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""
@@ -263,6 +273,12 @@ class TrainConfig:
         if not 0.0 <= self.roa_box_fraction <= 1.0 - self.near_eq_fraction:
             raise ValueError("roa_box_fraction must be in [0, 1 - near_eq_fraction], got "
                              f"{self.roa_box_fraction} (near_eq_fraction {self.near_eq_fraction})")
+        rest = 1.0 - self.near_eq_fraction - self.roa_box_fraction
+        if not 0.0 <= self.x_box_fraction <= rest + 1e-12:
+            raise ValueError("x_box_fraction must be in [0, 1 - near_eq_fraction - "
+                             f"roa_box_fraction] = [0, {rest:g}], got {self.x_box_fraction}")
+        if int(self.swing_steps) < 0:
+            raise ValueError(f"swing_steps must be >= 0, got {self.swing_steps}")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
         for name in ("epochs", "batch_size"):

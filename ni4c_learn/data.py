@@ -31,6 +31,7 @@ __all__ = [
     "Dataset",
     "collect",
     "sample_states",
+    "full_state_box",
     "near_eq_box",
     "check_finite_answers",
 ]
@@ -136,6 +137,18 @@ def near_eq_box(
     return out
 
 
+def full_state_box(system) -> np.ndarray:
+    """X as a (2, nx) box a learner can sample: angle coordinates over a whole turn around
+    x_eq, any other unbounded coordinate over the ROA box's range."""
+    box = np.array(system.region("X"), dtype=np.float64)
+    for i in system.angle_indices:
+        box[:, i] = system.x_eq[i] - np.pi, system.x_eq[i] + np.pi
+    roa = system.region("roa")
+    unbounded = ~np.isfinite(box)
+    box[unbounded] = roa[unbounded]
+    return box
+
+
 def sample_states(
     system,
     rng: np.random.Generator,
@@ -146,17 +159,23 @@ def sample_states(
     near_eq_shape: str = "scaled",
     Q=None,
     roa_box_fraction: float = 0.0,
+    x_box_fraction: float = 0.0,
 ) -> np.ndarray:
-    """``n`` states uniform in the region, a fraction of them from `near_eq_box` and a fraction
-    ``roa_box_fraction`` uniform in the ROA box (``system.roa_region``)."""
+    """``n`` states uniform in the region, a fraction of them from `near_eq_box`, a fraction
+    ``roa_box_fraction`` uniform in the ROA box (``system.roa_region``) and a fraction
+    ``x_box_fraction`` uniform in `full_state_box` (X, angles over a whole turn)."""
     n_near = int(round(near_eq_fraction * n))
     n_roa = min(n - n_near, int(round(roa_box_fraction * n)))
-    parts = [system.sample(rng, n - n_near - n_roa, region)]
+    n_x = min(n - n_near - n_roa, int(round(x_box_fraction * n)))
+    parts = [system.sample(rng, n - n_near - n_roa - n_x, region)]
     if n_near:
         box = near_eq_box(system, region, near_eq_scale, near_eq_shape, Q)
         parts.append(rng.uniform(box[0], box[1], size=(n_near, system.state_dim)))
     if n_roa:
         parts.append(system.sample(rng, n_roa, "roa"))
+    if n_x:
+        box = full_state_box(system)
+        parts.append(rng.uniform(box[0], box[1], size=(n_x, system.state_dim)))
     x = np.concatenate(parts)
     return x[rng.permutation(n)] if len(parts) > 1 else x
 
@@ -249,6 +268,7 @@ def collect(
     near_eq_shape: str = "scaled",
     Q=None,
     roa_box_fraction: float = 0.0,
+    x_box_fraction: float = 0.0,
     obs_noise: float = 0.0,
     x: np.ndarray | None = None,
     u: np.ndarray | None = None,
@@ -270,8 +290,9 @@ def collect(
         Sampling box name of the system ("train", "roa", "X").
     near_eq_fraction, near_eq_scale : float
         Fraction of states drawn from the box shrunk around x_eq (see `sample_states`).
-    roa_box_fraction : float
-        Fraction of states drawn uniform in the ROA box (see `sample_states`).
+    roa_box_fraction, x_box_fraction : float
+        Fractions of states drawn uniform in the ROA box and in X with whole turns of the
+        angles (see `sample_states`).
     obs_noise : float
         Relative observation noise for ``source="transitions"``.
     x, u : array, optional
@@ -293,7 +314,7 @@ def collect(
     rng = np.random.default_rng(seed)
     if x is None:
         x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale, near_eq_shape, Q,
-                          roa_box_fraction)
+                          roa_box_fraction, x_box_fraction)
     if u is None:
         u = rng.uniform(system.u_low, system.u_high, size=(len(x), system.action_dim))
     x = np.asarray(x, dtype=np.float64)
@@ -306,6 +327,7 @@ def collect(
         "near_eq_scale": near_eq_scale,
         "near_eq_shape": near_eq_shape,
         "roa_box_fraction": roa_box_fraction,
+        "x_box_fraction": x_box_fraction,
     }
     if source == "derivatives":
         q0 = base.query_count

@@ -137,6 +137,7 @@ class NI4C:
         kw.setdefault("near_eq_scale", tc.near_eq_scale)
         kw.setdefault("near_eq_shape", tc.near_eq_shape)
         kw.setdefault("roa_box_fraction", tc.roa_box_fraction)
+        kw.setdefault("x_box_fraction", tc.x_box_fraction)
         kw.setdefault("Q", self.model_config.Q)
         data = collect(self.env, n, seed=seed, source=tc.data, obs_noise=tc.obs_noise,
                        meta=to_jsonable(meta), **kw)
