@@ -32,6 +32,9 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps), then the boundary stage (``boundary_steps=None``: π's learned part
     trained on the model to brake before X's bounds, kept only where the model favours it),
+    then the swing stage (``swing_steps=120``: π's learned part trained on the model over 3 s
+    towards x_eq, on data that also cover X with whole turns of the angles,
+    ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3`` in the ROA box; kept likewise),
     and a predictive safety filter on the model (``safety_filter=0.1``, `ni4c_learn.shield`,
     kept likewise).
 """
@@ -164,12 +167,13 @@ class TrainConfig:
     roa_box_fraction: float = 0.0
     """Fraction of the data drawn uniform in the ROA box (``system.roa_region``) instead of the
     sampling region, so the learned model is fitted where the controller is judged, not only
-    extrapolated there (0: the paper's box only, the field's default; 0.4 in the "seeded"
+    extrapolated there (0: the paper's box only, the field's default; 0.3 in the "seeded"
     preset, NI4C's default). Validation data are drawn alike."""
     x_box_fraction: float = 0.0
     """Fraction of the data drawn uniform over X with every angle over a whole turn
     (`ni4c_learn.data.full_state_box`), so the model also knows the states a swing through
-    the hanging position passes (0: off, the field's default)."""
+    the hanging position passes (0: off, the field's default; 0.3 in the "seeded" preset).
+    Validation data are drawn alike."""
     near_eq_shape: str = "lyapunov"
     """"lyapunov": the V-balanced box (every error coordinate contributes equally to V at its
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
@@ -241,7 +245,8 @@ class TrainConfig:
     """Optimiser steps of the swing stage after the boundary stage (`ni4c_learn.swing`: π's
     learned part trained on the learned model over 3 s from ROA-box starts towards x_eq, the
     best of its snapshots by the model's ROA, kept only if the model scores it strictly above
-    the π before it); 0: off (the field's default). Needs a seeded π and a drift net; meant
+    the π before it); 0: off (the field's default; 120 in the "seeded" preset). Needs a seeded
+    π and a drift net; meant
     with ``x_box_fraction`` > 0, so the model knows the states the swings pass."""
 
     def starts_for(self, n_data: int) -> int:
@@ -324,7 +329,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "gain_choice": "model",
         "design_search": None,
         "boundary_steps": None,
-        "roa_box_fraction": 0.4,
+        "roa_box_fraction": 0.3,
+        "x_box_fraction": 0.3,
+        "swing_steps": 120,
         "safety_filter": 0.1,
         "batch_size": 128,
         "epochs": 100,

@@ -326,7 +326,7 @@ def test_roa_box_fraction_draws_that_share_of_the_data_from_the_roa_box():
     env = double_integrator()
     sys_ = env.unwrapped.system
     train, roa = np.asarray(sys_.train_region), np.asarray(sys_.region("roa"))
-    agent = NI4C(env, seed=0, roa_box_fraction=0.5, near_eq_fraction=0.2)
+    agent = NI4C(env, seed=0, roa_box_fraction=0.5, near_eq_fraction=0.2, x_box_fraction=0.0)
     data = agent.collect_data(4000, seed=3)
     inside_train = ((data.x >= train[0]) & (data.x <= train[1])).all(axis=1)
     inside_roa = ((data.x >= roa[0]) & (data.x <= roa[1])).all(axis=1)
@@ -335,7 +335,8 @@ def test_roa_box_fraction_draws_that_share_of_the_data_from_the_roa_box():
     roa_volume_share = np.prod((train[1] - train[0]) / (roa[1] - roa[0]))
     expected_outside = 0.5 * (1.0 - roa_volume_share)
     assert abs((~inside_train).mean() - expected_outside) < 0.03
-    base = NI4C(env, seed=0, near_eq_fraction=0.2, roa_box_fraction=0.0).collect_data(4000, seed=3)
+    base = NI4C(env, seed=0, near_eq_fraction=0.2, roa_box_fraction=0.0,
+                x_box_fraction=0.0).collect_data(4000, seed=3)
     assert ((base.x >= train[0]) & (base.x <= train[1])).all()
     with pytest.raises(ValueError, match="roa_box_fraction"):
         NI4C(env, roa_box_fraction=0.9, near_eq_fraction=0.2)
