@@ -116,7 +116,7 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     (`ni4c_learn.surrogate.keep_better_policy`, recorded as ``design_choice["final"]``), then,
     with boundary steps (``tc.boundary_for(n_data)``), the boundary stage and the same
     comparison once more (``design_choice["boundary_stage"]`` and ``["boundary"]``), then, with
-    ``tc.swing_steps``, the swing stage (`ni4c_learn.swing`; ``["swing_stage"]``,
+    ``tc.swing_for(n_data)`` steps, the swing stage (`ni4c_learn.swing`; ``["swing_stage"]``,
     ``["swing"]``). A stage's π replaces the one before it only if the model scores it strictly
     above both the seed and that π (the comparisons run on the same starts); else a π before
     it that beat the seed is restored (``kept == "before"``). Last, with a safety filter
@@ -136,10 +136,10 @@ def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) ->
     if tc.boundary_for(n_data):
         stages.append(("boundary", lambda: train_boundary(
             agent, tc.boundary_for(n_data), tc.boundary_horizon, tc.boundary_weight, log)))
-    if tc.swing_steps:
+    if tc.swing_for(n_data):
         from ni4c_learn.swing import train_swing
 
-        stages.append(("swing", lambda: train_swing(agent, tc.swing_steps, log)))
+        stages.append(("swing", lambda: train_swing(agent, tc.swing_for(n_data), log)))
     for name, run in stages:
         t0 = time.perf_counter()
         before = {k: v.detach().clone() for k, v in agent.model.pi.state_dict().items()}

@@ -32,9 +32,10 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
     optimiser steps), then the boundary stage (``boundary_steps=None``: π's learned part
     trained on the model to brake before X's bounds, kept only where the model favours it),
-    then the swing stage (``swing_steps=120``: π's learned part trained on the model over 3 s
-    towards x_eq, on data that also cover X with whole turns of the angles,
-    ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3`` in the ROA box; kept likewise),
+    then the swing stage (``swing_steps=None``: 120 steps at the paper's 10K; π's learned
+    part trained on the model over 3 s towards x_eq, on data that also cover X with whole
+    turns of the angles, ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3`` in the ROA
+    box; kept likewise),
     and a predictive safety filter on the model (``safety_filter=0.1``, `ni4c_learn.shield`,
     kept likewise).
 """
@@ -241,12 +242,13 @@ class TrainConfig:
     """Seconds of the learned model each boundary-stage start is simulated for."""
     boundary_weight: float = 0.01
     """Weight of the pull towards the seed law in the boundary stage's loss."""
-    swing_steps: int = 0
+    swing_steps: int | None = 0
     """Optimiser steps of the swing stage after the boundary stage (`ni4c_learn.swing`: π's
     learned part trained on the learned model over 3 s from ROA-box starts towards x_eq, the
     best of its snapshots by the model's ROA, kept only if the model scores it strictly above
-    the π before it); 0: off (the field's default; 120 in the "seeded" preset). Needs a seeded
-    π and a drift net; meant
+    the π before it); 0: off (the field's default); None (the "seeded" preset, NI4C's
+    default): one per 25 training samples, at most 120 (120 from 3,000 samples on). Needs a
+    seeded π and a drift net; meant
     with ``x_box_fraction`` > 0, so the model knows the states the swings pass."""
 
     def starts_for(self, n_data: int) -> int:
@@ -260,6 +262,12 @@ class TrainConfig:
         if self.boundary_steps is not None:
             return int(self.boundary_steps)
         return int(min(400, int(n_data) // 25))
+
+    def swing_for(self, n_data: int) -> int:
+        """``swing_steps``, or its default for ``n_data`` training samples (see above)."""
+        if self.swing_steps is not None:
+            return int(self.swing_steps)
+        return int(min(120, int(n_data) // 25))
 
     def search_for(self, n_data: int, n_error: int = 4) -> int:
         """``design_search``, or its default for ``n_data`` training samples and a design over
@@ -282,7 +290,7 @@ class TrainConfig:
         if not 0.0 <= self.x_box_fraction <= rest + 1e-12:
             raise ValueError("x_box_fraction must be in [0, 1 - near_eq_fraction - "
                              f"roa_box_fraction] = [0, {rest:g}], got {self.x_box_fraction}")
-        if int(self.swing_steps) < 0:
+        if self.swing_steps is not None and int(self.swing_steps) < 0:
             raise ValueError(f"swing_steps must be >= 0, got {self.swing_steps}")
         if not 0.0 < self.near_eq_scale <= 1.0:
             raise ValueError(f"near_eq_scale must be in (0, 1], got {self.near_eq_scale}")
@@ -331,7 +339,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "boundary_steps": None,
         "roa_box_fraction": 0.3,
         "x_box_fraction": 0.3,
-        "swing_steps": 120,
+        "swing_steps": None,
         "safety_filter": 0.1,
         "batch_size": 128,
         "epochs": 100,

@@ -90,3 +90,10 @@ def test_a_fit_with_the_stage_records_it_and_keeps_what_the_model_favours():
     zero = bool(torch.all(agent.model.pi.m.out.weight == 0))
     assert zero == (kept == "seed" and choice["final"]["kept"] == "seed")
     assert NI4C(_env(), preset="paper").train_config.swing_steps == 0
+
+
+def test_the_default_step_count_grows_with_the_data_up_to_120():
+    tc = NI4C(_env()).train_config
+    assert tc.swing_steps is None and tc.x_box_fraction == 0.3
+    assert [tc.swing_for(n) for n in (10, 1000, 3000, 10_000)] == [0, 40, 120, 120]
+    assert NI4C(_env(), swing_steps=7).train_config.swing_for(10_000) == 7
