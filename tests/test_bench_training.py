@@ -32,9 +32,10 @@ def test_default_path_splits_the_fit_into_phases_and_keeps_earlier_results(tmp_p
     assert set(results["default"]["fits"]) == {"Other-v0", "NLinkPendulum-v0:n=1"}
     fit = results["default"]["fits"]["NLinkPendulum-v0:n=1"]
     phases = fit["phases"]
-    # the default runs the boundary stage (150 // 25 steps) and chooses its safety filter
+    # the default runs the boundary and swing stages (150 // 25 steps each) and chooses its
+    # safety filter
     assert set(phases) == {"data_and_stage1", "design_choice", "stage2", "final_comparison",
-                           "boundary_stage", "safety_filter_choice"}
+                           "boundary_stage", "swing_stage", "safety_filter_choice"}
     assert all(v > 0 for v in phases.values()), phases
     # the phases are consecutive parts of one fit: together at most its wall time, and most of it
     assert 0.9 * fit["seconds"] <= sum(phases.values()) <= fit["seconds"] + 1e-6
