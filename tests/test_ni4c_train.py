@@ -39,10 +39,11 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
         "stage1/val_loss",
         "stage2/train_loss",
         "stage2/val_loss",
-        "boundary/loss",  # the default's boundary stage: one step per 25 training samples
+        "boundary/loss",  # the default's boundary and swing stages: one step per 25 samples
+        "swing/loss",
     }
     assert all(len(c) == 8 for k, c in curves.items() if k.startswith("stage"))
-    assert len(curves["boundary/loss"]) == 1000 // 25
+    assert len(curves["boundary/loss"]) == len(curves["swing/loss"]) == 1000 // 25
     assert curves["stage1/val_loss"][-1] < curves["stage1/val_loss"][0]
     assert di_agent.fit_seconds > 0
 
