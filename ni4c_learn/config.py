@@ -116,9 +116,9 @@ class ModelConfig:
     (`ni4c_learn.shield`): where the model predicts that π takes the state near X's bounds,
     `NI4C.policy` applies the box input it predicts keeps the state furthest inside instead.
     0: off (the field's default, so the "paper" and "near-eq" presets are unchanged); 0.1 in
-    the "seeded" preset, NI4C's default. Needs ``policy="lqr"`` and ``gain_choice="model"``
-    (the model's drift net); the fit turns it off (saved as 0) unless the learned model's ROA
-    is strictly larger with it."""
+    the "seeded" preset, NI4C's default. Needs ``policy="lqr"``; the fit turns it off (saved
+    as 0) unless the learned model's ROA is strictly larger with it, and without a drift net
+    (``gain_choice="region"``: no model to predict with)."""
 
     def __post_init__(self) -> None:
         _one_of("p_precondition", self.p_precondition, ("balanced", "none"))
@@ -144,10 +144,9 @@ class ModelConfig:
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
         if not (math.isfinite(self.safety_filter) and self.safety_filter >= 0):
             raise ValueError(f"safety_filter must be >= 0 seconds, got {self.safety_filter}")
-        if self.safety_filter > 0 and (self.policy, self.gain_choice) != ("lqr", "model"):
-            raise ValueError("safety_filter needs policy='lqr' and gain_choice='model' (the "
-                             f"learned model's drift net), got {self.policy!r}, "
-                             f"{self.gain_choice!r}")
+        if self.safety_filter > 0 and self.policy != "lqr":
+            raise ValueError("safety_filter needs policy='lqr' (a seeded π and, with "
+                             f"gain_choice='model', the learned drift), got {self.policy!r}")
 
 
 @dataclass

@@ -313,6 +313,8 @@ class NI4C:
                     from ni4c_learn.boundary import finish_policy
 
                     finish_policy(self, tc, len(data), log)
+                elif self.model_config.safety_filter > 0:
+                    self.model_config.safety_filter = 0.0  # no learned drift to predict with
                 if on_stage_end is not None:
                     on_stage_end("stage2", self)
             self.last_fit = {"train": dataclasses.asdict(tc), "n_train": len(data),
@@ -435,7 +437,8 @@ class NI4C:
         with torch.inference_mode():
             u = self.model.pi(xt, gain=gain, learned=learned)
             horizon = self.model_config.safety_filter
-            if safety and horizon > 0 and gain is None and learned is None:
+            if (safety and horizon > 0 and gain is None and learned is None
+                    and self.model.f0 is not None):
                 from ni4c_learn.shield import filter_actions
 
                 u = filter_actions(self, xt, u, horizon)
