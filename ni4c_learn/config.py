@@ -144,9 +144,6 @@ class ModelConfig:
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
         if not (math.isfinite(self.safety_filter) and self.safety_filter >= 0):
             raise ValueError(f"safety_filter must be >= 0 seconds, got {self.safety_filter}")
-        if self.safety_filter > 0 and self.policy != "lqr":
-            raise ValueError("safety_filter needs policy='lqr' (a seeded π and, with "
-                             f"gain_choice='model', the learned drift), got {self.policy!r}")
 
 
 @dataclass

@@ -32,8 +32,6 @@ def fitted():
 def test_filter_options_are_checked():
     with pytest.raises(ValueError, match="safety_filter must be >= 0"):
         NI4C(_env(), safety_filter=-0.1)
-    with pytest.raises(ValueError, match="safety_filter needs policy='lqr'"):
-        NI4C(_env(), preset="paper", safety_filter=0.1)
     # without a learned drift (gain_choice="region") the fit turns the filter off
     region = NI4C(_env(), seed=0, gain_choice="region", boundary_steps=0)
     region.fit(n_train=200, n_val=50, epochs=2, quiet=True)
