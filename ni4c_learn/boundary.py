@@ -24,7 +24,9 @@ model's ROA is strictly larger. No plant samples are spent.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -36,7 +38,7 @@ if TYPE_CHECKING:
     from ni4c_learn.config import TrainConfig
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["finish_policy", "train_boundary", "MARGIN", "BATCH", "LR"]
+__all__ = ["finish_policy", "train_boundary", "learned_part_only", "MARGIN", "BATCH", "LR"]
 
 MARGIN = 0.9  # the barrier starts at 90% of each bounded coordinate's half-width
 BATCH = 256  # starts per optimiser step (512 took 1.5x as long, no larger ROA)
@@ -64,15 +66,6 @@ def train_boundary(agent: NI4C, steps: int, horizon: float, weight: float,
     span = torch.as_tensor(system.u_high - system.u_low, dtype=torch.float32)
     box = torch.as_tensor(system.region("roa"), dtype=torch.float32)
     pi = m.pi
-    with torch.no_grad():  # the learned part now acts over the whole ROA box
-        corners = m.emap.normalise(box) - m.emap.normalise(m.emap.x_eq)
-        pi.reach.copy_(torch.maximum(pi.reach, corners.abs().amax(0)))
-    trainable = list(pi.m.parameters())
-    frozen = [p for p in m.parameters() if all(p is not q for q in trainable)]
-    was = [p.requires_grad for p in frozen]
-    for p in frozen:
-        p.requires_grad_(False)
-    opt = torch.optim.Adam(trainable, lr=LR)
     gen = torch.Generator().manual_seed(agent.seed + 17)
     seed_scale = torch.zeros(BATCH, 1)
 
@@ -82,7 +75,8 @@ def train_boundary(agent: NI4C, steps: int, horizon: float, weight: float,
     barrier_log = []
     t0 = time.perf_counter()
     m.train(False)
-    try:
+    with learned_part_only(agent, box) as trainable:  # it now acts over the whole ROA box
+        opt = torch.optim.Adam(trainable, lr=LR)
         for _step in range(steps):
             x = box[0] + (box[1] - box[0]) * torch.rand(BATCH, system.state_dim, generator=gen)
             barrier = deviation = 0.0
@@ -101,14 +95,34 @@ def train_boundary(agent: NI4C, steps: int, horizon: float, weight: float,
             barrier_log.append(float(barrier.detach().mean()) / n_steps)
             if log is not None:
                 log.point("boundary/loss", loss.item())
-    finally:
-        for p, r in zip(frozen, was, strict=True):
-            p.requires_grad_(r)
     tenth = max(1, steps // 10)
     return {"steps": steps, "horizon": float(horizon), "weight": float(weight),
             "barrier_first": float(np.mean(barrier_log[:tenth])),
             "barrier_last": float(np.mean(barrier_log[-tenth:])),
             "seconds": time.perf_counter() - t0}
+
+
+@contextlib.contextmanager
+def learned_part_only(agent: NI4C, box: Any) -> Iterator[list[torch.nn.Parameter]]:
+    """Within the block only π's learned part trains (its parameters are yielded; every other
+    parameter of the model is frozen, and restored after), and it acts over ``box`` (a
+    ``(2, nx)`` box of states): its reach (`ni4c_learn.nets.BoundedPolicy`) is widened to the
+    box's corners for good."""
+    m, pi = agent.model, agent.model.pi
+    with torch.no_grad():
+        corners = m.emap.normalise(torch.as_tensor(box, dtype=torch.float32))
+        far = (corners - m.emap.normalise(m.emap.x_eq)).abs().amax(0)
+        pi.reach.copy_(torch.maximum(pi.reach, far))
+    trainable = list(pi.m.parameters())
+    frozen = [p for p in m.parameters() if all(p is not q for q in trainable)]
+    was = [p.requires_grad for p in frozen]
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        yield trainable
+    finally:
+        for p, r in zip(frozen, was, strict=True):
+            p.requires_grad_(r)
 
 
 def finish_policy(agent: NI4C, tc: TrainConfig, n_data: int, log: Any = None) -> None:

@@ -30,14 +30,13 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     coordinates), its state-cost weights) chosen by simulated
     ROA on the model learned in stage 1 (``gain_choice="model"``, ``design_search``), trained
     with batches of 128 for 100 epochs per stage (the paper's data budget in ~1/12 of its
-    optimiser steps), then the boundary stage (``boundary_steps=None``: π's learned part
-    trained on the model to brake before X's bounds, kept only where the model favours it),
-    then the swing stage (``swing_steps=None``: 120 steps at the paper's 10K; π's learned
-    part trained on the model over 3 s towards x_eq, on data that also cover X with whole
-    turns of the angles, ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3`` in the ROA
-    box; kept likewise),
-    and a predictive safety filter on the model (``safety_filter=0.1``, `ni4c_learn.shield`,
-    kept likewise).
+    optimiser steps), then the swing stage (``swing_steps=None``: 120 steps at the paper's
+    10K; π's learned part trained on the model over 3 s towards x_eq, on data that also cover
+    X with whole turns of the angles, ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3``
+    in the ROA box; kept only where the model favours it), and a predictive safety filter on
+    the model (``safety_filter=0.1``, `ni4c_learn.shield`, kept likewise). The boundary stage
+    (``boundary_steps``) is off: with the filter it added ~50 s a fit and little else, and the
+    swing stage did worse after it on the cart-pole.
 """
 
 from __future__ import annotations
@@ -229,17 +228,17 @@ class TrainConfig:
     boundary_steps: int | None = 0
     """Optimiser steps of the boundary stage after stage 2 (`ni4c_learn.boundary`: π's learned
     part trained on the learned model to keep states inside X over ``boundary_horizon``, then
-    kept only if the model scores it strictly above the seed); 0: off (the field's default, so
-    the "paper" and "near-eq" presets stay as they were); None (the "seeded" preset, NI4C's
-    default): one per 25 training samples, at most 400 (400 at the paper's 10K: a small fit
-    spends little on it). Needs a seeded π and a drift net (``policy="lqr"``,
-    ``gain_choice="model"``)."""
+    kept only if the model scores it strictly above the seed); 0: off (in every preset; the
+    "seeded" preset used None until the safety filter made it redundant); None: one per 25
+    training samples, at most 400 (400 at the paper's 10K: a small fit spends little on it).
+    Needs a seeded π and a drift net (``policy="lqr"``, ``gain_choice="model"``)."""
     boundary_horizon: float = 0.15
     """Seconds of the learned model each boundary-stage start is simulated for."""
     boundary_weight: float = 0.01
     """Weight of the pull towards the seed law in the boundary stage's loss."""
     swing_steps: int | None = 0
-    """Optimiser steps of the swing stage after the boundary stage (`ni4c_learn.swing`: π's
+    """Optimiser steps of the swing stage after stage 2 (and the boundary stage, if on;
+    `ni4c_learn.swing`: π's
     learned part trained on the learned model over 3 s from ROA-box starts towards x_eq, the
     best of its snapshots by the model's ROA, kept only if the model scores it strictly above
     the π before it); 0: off (the field's default); None (the "seeded" preset, NI4C's
@@ -332,7 +331,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": "lqr",
         "gain_choice": "model",
         "design_search": None,
-        "boundary_steps": None,
         "roa_box_fraction": 0.3,
         "x_box_fraction": 0.3,
         "swing_steps": None,

@@ -123,13 +123,14 @@ def choose_filter(agent: NI4C, n: int, horizon: float) -> dict[str, Any]:
     model's ROA of the filtered π (``n`` starts, ``horizon`` seconds, `NI4C.policy`) is
     strictly larger than of π alone on the same starts; else set it to 0 (off, saved so).
     Returns both scores and whether it was kept."""
-    from ni4c_learn.surrogate import learned_plant, model_roa
+    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
 
     seconds = float(agent.model_config.safety_filter)
     plant = learned_plant(agent.model, agent.system)
     seed = agent.seed + 19
-    without = model_roa(plant, lambda x: agent.policy(x, safety=False), n, horizon, seed)
-    with_filter = model_roa(plant, agent.policy, n, horizon, seed)
+    without = model_roa(plant, lambda x: agent.policy(x, safety=False), n, horizon, seed,
+                        settle=SETTLE)
+    with_filter = model_roa(plant, agent.policy, n, horizon, seed, settle=SETTLE)
     kept = with_filter > without
     if not kept:
         agent.model_config.safety_filter = 0.0

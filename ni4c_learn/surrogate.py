@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 __all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
            "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND", "ELITES", "STEP",
-           "RACE"]
+           "RACE", "SETTLE"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 FINALISTS = 5  # designs of a search scored again on all starts
@@ -59,11 +59,14 @@ def learned_plant(model, system: ControlSystem) -> ControlSystem:
         return dataclasses.replace(system, f=f, name=f"{system.name} (learned model)")
 
 
-def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int) -> float:
+def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int,
+              settle: float | None = None) -> float:
     """Fraction of ``n`` uniform starts of the ROA box that ``policy`` brings to x_eq on
-    ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`)."""
+    ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`; with ``settle``,
+    `rollout`'s early verdict, e.g. `SETTLE`, as the fit's comparisons use)."""
     x0 = _starts(plant, n, seed)
-    return float(rollout(plant, policy, x0, _steps(plant, horizon)).success.mean())
+    return float(rollout(plant, policy, x0, _steps(plant, horizon), settle=settle)
+                 .success.mean())
 
 
 def variants_roa(agent: NI4C, plant: ControlSystem, gains: torch.Tensor, learned: torch.Tensor,

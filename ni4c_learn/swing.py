@@ -10,8 +10,8 @@ trajectories. `train_swing` does it on the learned model ``f̂₀ + ĝ``, for no
   angles (`ni4c_learn.data.full_state_box`) and trained alone, from `BATCH` uniform ROA-box
   starts a step, by backpropagation through `HORIZON` seconds of the model (the project's RK4
   with steps of `SUBSTEPS` plant dt, the input held over each), the gradient truncated every
-  `TRUNCATE` model steps; the first steps see 30% of the horizon, growing to all of it at 60%
-  of the steps (a curriculum); Adam with a cosine decay to a tenth, gradient norm clipped at 1.
+  `TRUNCATE` model steps; the first steps see 30% of the horizon, growing to all of it at
+  `CURRICULUM` of the steps; Adam with a cosine decay to a tenth, gradient norm clipped at 1.
 * Cost per model step: ``log(1 + V(e)/C)`` with V the learner's own Lyapunov function (the
   Riccati V of the default preset; the plant's Q, with its 1e-4 cart weights, let the cart
   drift away), plus a barrier ``Σ relu(|x_i − c_i|/h_i − 0.8)²`` near X's bounds, weighted by
@@ -19,7 +19,8 @@ trajectories. `train_swing` does it on the learned model ``f̂₀ + ĝ``, for no
   that leaves X); a start that has left X pays a fixed cost above the worst running cost, so
   leaving is never cheaper than struggling. A terminal term (weight 5) adds the last step's.
 * Every `EVAL_EVERY` steps π is scored by its ROA on the model (`EVAL_STARTS` starts), and the
-  best snapshot (the π before the stage included) is what the stage returns.
+  best snapshot (the π before the stage included) is what the stage returns. A score of 1 ends
+  the stage: no later snapshot could replace it.
 
 The fit then compares it with the π before it on the model (`ni4c_learn.surrogate`) and keeps it
 only if it scores strictly higher. It needs data where the swings go (``x_box_fraction``): on
@@ -37,12 +38,13 @@ import numpy as np
 import torch
 
 from ni4c_envs.system import rk4_step
+from ni4c_learn.boundary import learned_part_only
 from ni4c_learn.data import full_state_box
 
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["train_swing", "HORIZON", "SUBSTEPS", "TRUNCATE", "BATCH", "LR", "C",
+__all__ = ["train_swing", "HORIZON", "SUBSTEPS", "TRUNCATE", "BATCH", "LR", "C", "CURRICULUM",
            "EVAL_EVERY", "EVAL_STARTS"]
 
 HORIZON = 3.0  # seconds of the model per start
@@ -56,6 +58,7 @@ BARRIER_WEIGHT = 10.0
 TERMINAL_WEIGHT = 5.0
 SURVIVAL_WIDTH = 0.05
 DEAD_EXTRA = 5.0  # a start that left X pays this above the worst running log cost
+CURRICULUM = 0.6  # fraction of the steps over which the horizon grows from 30% to all of it
 EVAL_EVERY = 25
 EVAL_STARTS = 200
 EVAL_HORIZON = 10.0
@@ -63,9 +66,10 @@ EVAL_HORIZON = 10.0
 
 def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
     """Run the swing stage on ``agent`` (fitted, seeded policy, model with a drift net); leaves
-    π at the best snapshot by model ROA. Returns ``{"steps", "best_model_roa", "best_step",
-    "start_model_roa", "seconds"}`` (``best_step`` -1: the π before the stage)."""
-    from ni4c_learn.surrogate import learned_plant, model_roa
+    π at the best snapshot by model ROA. Returns ``{"steps", "steps_run", "best_model_roa",
+    "best_step", "start_model_roa", "scores", "seconds"}`` (``best_step`` -1: the π before the
+    stage; ``scores``: ``[step, model ROA]`` of every evaluation)."""
+    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
 
     m, system = agent.model, agent.system
     if m.f0 is None or not m.pi.seeded:
@@ -82,16 +86,6 @@ def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
     box = torch.as_tensor(system.region("roa"), dtype=torch.float32)
     dead_cost = float(np.log1p(np.max(np.diag(system.Q)) * np.pi**2 / C)) + DEAD_EXTRA
     pi = m.pi
-    with torch.no_grad():  # the learned part now acts over all of X
-        corners = m.emap.normalise(torch.as_tensor(full_state_box(system), dtype=torch.float32))
-        pi.reach.copy_(torch.maximum(pi.reach, (corners - m.emap.normalise(m.emap.x_eq)).abs()
-                                     .amax(0)))
-    trainable = list(pi.m.parameters())
-    frozen = [p for p in m.parameters() if all(p is not q for q in trainable)]
-    was = [p.requires_grad for p in frozen]
-    for p in frozen:
-        p.requires_grad_(False)
-    opt = torch.optim.Adam(trainable, lr=LR)
     plant = learned_plant(m, system)
     gen = torch.Generator().manual_seed(agent.seed + 17)
 
@@ -100,17 +94,25 @@ def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
 
     def score() -> float:
         return model_roa(plant, lambda x: agent.policy(x, safety=False), EVAL_STARTS,
-                         EVAL_HORIZON, agent.seed + 5)
+                         EVAL_HORIZON, agent.seed + 5, settle=SETTLE)
 
     t0 = time.perf_counter()
     m.train(False)
-    start = score()
-    best = (start, {k: v.detach().clone() for k, v in pi.m.state_dict().items()}, -1)
-    try:
+    with learned_part_only(agent, full_state_box(system)) as trainable:  # it acts over all of X
+        start = score()
+        best = (start, {k: v.detach().clone() for k, v in pi.m.state_dict().items()}, -1)
+        scores, run_steps = [[0, start]], 0
+        if log is not None:
+            log.point("swing/model_roa", start)
+        opt = torch.optim.Adam(trainable, lr=LR)
         for step in range(steps):
+            if best[0] >= 1.0:
+                break
+            run_steps = step + 1
             for group in opt.param_groups:  # cosine decay to a tenth
                 group["lr"] = LR * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
-            n_steps = max(2, int(round(min(1.0, 0.3 + 0.7 * step / (0.6 * steps)) * n_total)))
+            grown = min(1.0, 0.3 + 0.7 * step / (CURRICULUM * steps))
+            n_steps = max(2, int(round(grown * n_total)))
             x = box[0] + (box[1] - box[0]) * torch.rand(BATCH, system.state_dim, generator=gen)
             run = torch.zeros(BATCH)
             alive = torch.ones(BATCH)
@@ -142,12 +144,13 @@ def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
                 log.point("swing/loss", loss.item())
             if (step + 1) % EVAL_EVERY == 0 or step == steps - 1:
                 now = score()
+                scores.append([step + 1, now])
+                if log is not None:
+                    log.point("swing/model_roa", now)
                 if now > best[0]:
                     best = (now, {k: v.detach().clone() for k, v in pi.m.state_dict().items()},
                             step + 1)
-    finally:
-        for p, r in zip(frozen, was, strict=True):
-            p.requires_grad_(r)
     pi.m.load_state_dict(best[1])
-    return {"steps": steps, "best_model_roa": best[0], "best_step": best[2],
-            "start_model_roa": start, "seconds": time.perf_counter() - t0}
+    return {"steps": steps, "steps_run": run_steps, "best_model_roa": best[0],
+            "best_step": best[2], "start_model_roa": start, "scores": scores,
+            "seconds": time.perf_counter() - t0}

@@ -32,10 +32,9 @@ def test_default_path_splits_the_fit_into_phases_and_keeps_earlier_results(tmp_p
     assert set(results["default"]["fits"]) == {"Other-v0", "NLinkPendulum-v0:n=1"}
     fit = results["default"]["fits"]["NLinkPendulum-v0:n=1"]
     phases = fit["phases"]
-    # the default runs the boundary and swing stages (150 // 25 steps each) and chooses its
-    # safety filter
+    # the default runs the swing stage (150 // 25 steps) and chooses its safety filter
     assert set(phases) == {"data_and_stage1", "design_choice", "stage2", "final_comparison",
-                           "boundary_stage", "swing_stage", "safety_filter_choice"}
+                           "swing_stage", "safety_filter_choice"}
     assert all(v > 0 for v in phases.values()), phases
     # the phases are consecutive parts of one fit: together at most its wall time, and most of it
     assert 0.9 * fit["seconds"] <= sum(phases.values()) <= fit["seconds"] + 1e-6
@@ -49,12 +48,12 @@ def test_default_path_options_are_recorded_and_reach_the_fit(tmp_path):
     out.write_text(json.dumps({"default": {"config": plain, "fits": {"Other-v0": {}}}}))
     assert bench_training.main(["--paths", "default", "--default-envs", "NLinkPendulum-v0:n=1",
                                 "--n-train", "150", "--n-val", "60", "--default-options",
-                                "boundary_steps=0", "--out", str(out)]) == 0
+                                "boundary_steps=6", "--out", str(out)]) == 0
     default = json.loads(out.read_text())["default"]
-    assert default["config"] == {**plain, "options": ["boundary_steps=0"]}
+    assert default["config"] == {**plain, "options": ["boundary_steps=6"]}
     assert set(default["fits"]) == {"NLinkPendulum-v0:n=1"}  # another config: not merged
     fit = default["fits"]["NLinkPendulum-v0:n=1"]
-    assert "boundary_stage" not in fit["phases"]  # the option turned the default's stage off
+    assert "boundary_stage" in fit["phases"]  # the option turned the stage on
     assert 0.9 * fit["seconds"] <= sum(fit["phases"].values()) <= fit["seconds"] + 1e-6
 
 

@@ -71,7 +71,7 @@ def test_a_fit_with_the_stage_records_it_and_keeps_the_policy_the_model_favours(
     assert final["kept"] == ("trained" if final["trained"] > final["seed"] else "seed")
     zero = bool(torch.all(agent.model.pi.m.out.weight == 0))
     assert zero == (final["kept"] == "seed")
-    assert NI4C(_env()).train_config.boundary_steps is None  # on by default, scaled
+    assert NI4C(_env()).train_config.boundary_steps == 0  # off by default
     assert NI4C(_env(), preset="near-eq").train_config.boundary_steps == 0
     assert NI4C(_env(), preset="paper").train_config.boundary_steps == 0
 

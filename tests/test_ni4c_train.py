@@ -34,16 +34,15 @@ def test_double_integrator_closed_loop_is_hurwitz(di_agent):
     # learned model's anchor f(x_eq, 0) (one sample: two queries)
     assert di_agent.samples_used == 2 * (1000 + 300) + di_agent.design.queries + 2 == 2608
     curves = di_agent.learning_curves
-    assert set(curves) == {
-        "stage1/train_loss",
-        "stage1/val_loss",
-        "stage2/train_loss",
-        "stage2/val_loss",
-        "boundary/loss",  # the default's boundary and swing stages: one step per 25 samples
-        "swing/loss",
-    }
+    stages = {"stage1/train_loss", "stage1/val_loss", "stage2/train_loss", "stage2/val_loss"}
+    # the default's swing stage: its model ROA before it and every 25 steps, and its loss per
+    # step (at most one per 25 samples; none if the seed law already scores 1 on the model)
+    assert stages | {"swing/model_roa"} <= set(curves) <= stages | {"swing/model_roa",
+                                                                    "swing/loss"}
     assert all(len(c) == 8 for k, c in curves.items() if k.startswith("stage"))
-    assert len(curves["boundary/loss"]) == len(curves["swing/loss"]) == 1000 // 25
+    run = di_agent.design_choice["swing_stage"]["steps_run"]
+    assert len(curves.get("swing/loss", [])) == run <= 1000 // 25
+    assert len(curves["swing/model_roa"]) == len(di_agent.design_choice["swing_stage"]["scores"])
     assert curves["stage1/val_loss"][-1] < curves["stage1/val_loss"][0]
     assert di_agent.fit_seconds > 0
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from test_surrogate import _linear_env
 import ni4c_envs  # noqa: F401
 from ni4c_learn import NI4C
 from ni4c_learn.data import full_state_box, sample_states
-from ni4c_learn.surrogate import learned_plant, model_roa
+from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
 from ni4c_learn.swing import EVAL_HORIZON, EVAL_STARTS, train_swing
 
 
@@ -69,8 +71,10 @@ def test_the_stage_trains_only_the_learned_part_and_returns_its_best_snapshot(fi
         # the π left behind is the snapshot of the best score, on the stage's own starts
         plant = learned_plant(agent.model, system)
         again = model_roa(plant, lambda x: agent.policy(x, safety=False), EVAL_STARTS,
-                          EVAL_HORIZON, agent.seed + 5)
+                          EVAL_HORIZON, agent.seed + 5, settle=SETTLE)
         assert again == out["best_model_roa"] >= out["start_model_roa"]
+        assert out["scores"][0] == [0, out["start_model_roa"]]
+        assert max(s for _, s in out["scores"]) == out["best_model_roa"]
         if out["best_step"] == -1:
             assert torch.equal(agent.model.pi.m.out.weight, saved["m.out.weight"])
     finally:
@@ -97,3 +101,18 @@ def test_the_default_step_count_grows_with_the_data_up_to_120():
     assert tc.swing_steps is None and tc.x_box_fraction == 0.3
     assert [tc.swing_for(n) for n in (10, 1000, 3000, 10_000)] == [0, 40, 120, 120]
     assert NI4C(_env(), swing_steps=7).train_config.swing_for(10_000) == 7
+
+
+def test_a_perfect_score_ends_the_stage_before_it_trains(fitted):
+    agent, system = fitted, fitted.system
+    saved = {k: v.clone() for k, v in agent.model.pi.state_dict().items()}
+    try:  # starts next to x_eq, which the seed law brings home on the model: nothing to gain
+        agent.system = dataclasses.replace(system, roa_region=np.array([[-0.2, -0.2],
+                                                                         [0.2, 0.2]]))
+        out = train_swing(agent, 30)
+        assert out["start_model_roa"] == 1.0
+        assert out["steps_run"] == 0 and out["best_step"] == -1 and out["scores"] == [[0, 1.0]]
+        assert torch.equal(agent.model.pi.m.out.weight, saved["m.out.weight"])
+    finally:
+        agent.system = system
+        agent.model.pi.load_state_dict(saved)
