@@ -256,6 +256,7 @@ def test_a_swept_option_named_like_a_result_column_does_not_overwrite_it(tmp_pat
     assert rec["roa"]["fraction"] != 0.25
 
 
+@pytest.mark.slow  # 4-9 minutes (two full searches, one on Ray): the suite's longest test
 def test_ni4c_preset_search_on_tune_equals_the_local_search(tmp_path):
     """The preset search (and, through the same runner, the PPO search) on Ray Tune: one record
     per preset, appended by the driver, with the same held-out ROA as the sequential search."""
