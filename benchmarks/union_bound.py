@@ -24,9 +24,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 CELL = re.compile(r"^(?P<method>[^@]+)_seed(?P<seed>\d+)\.npz$")
 
 
-def plant_union(cells: Path) -> dict:
-    """``{"n_starts", "union", "methods": {method: {"seeds", "mean", "union"}}, "best_cell"}``
-    of one plant's cell folder. Raises ValueError if its cells were judged on other starts."""
+def cell_successes(cells: Path) -> tuple[np.ndarray, dict[str, dict[int, np.ndarray]]]:
+    """The shared starts of one plant's cell folder and every head-to-head cell's per-start
+    success, ``{method: {seed: (N,) bool}}``. Raises ValueError if its cells were judged on
+    other starts, or if it has none."""
     success: dict[str, dict[int, np.ndarray]] = {}
     starts = None
     for path in sorted(cells.glob("*.npz")):
@@ -44,6 +45,13 @@ def plant_union(cells: Path) -> dict:
         success.setdefault(match["method"], {})[int(match["seed"])] = ok
     if starts is None:
         raise ValueError(f"no head-to-head cells with per-start success in {cells}")
+    return starts, success
+
+
+def plant_union(cells: Path) -> dict:
+    """``{"n_starts", "union", "methods": {method: {"seeds", "mean", "union"}}, "best_cell"}``
+    of one plant's cell folder (`cell_successes`)."""
+    starts, success = cell_successes(cells)
     every = np.zeros(len(starts), dtype=bool)
     methods, best = {}, ("", -1.0)
     for method, seeds in sorted(success.items()):
