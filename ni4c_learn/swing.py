@@ -20,7 +20,12 @@ trajectories. `train_swing` does it on the learned model ``f̂₀ + ĝ``, for no
   leaving is never cheaper than struggling. A terminal term (weight 5) adds the last step's.
 * Every `EVAL_EVERY` steps π is scored by its ROA on the model (`EVAL_STARTS` starts), and the
   best snapshot (the π before the stage included) is what the stage returns. A score of 1 ends
-  the stage: no later snapshot could replace it.
+  the stage: no later snapshot could replace it. So does the first evaluation after a step on
+  the whole horizon that scores no higher than the π before the stage: the whole-horizon cost
+  has then led π below where it started, and the steps left, at a decaying rate, refine that.
+  Where the stage helps (the cart-pole) it is ahead by then; where it never did (the pendulums,
+  tracking and the vehicle, 15 of the record's 18 fits) the steps after it cost ~35% of the
+  stage and none of their snapshots was kept in the end.
 
 The fit then compares it with the π before it on the model (`ni4c_learn.surrogate`) and keeps it
 only if it scores strictly higher. It needs data where the swings go (``x_box_fraction``): on
@@ -67,8 +72,9 @@ EVAL_HORIZON = 10.0
 def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
     """Run the swing stage on ``agent`` (fitted, seeded policy, model with a drift net); leaves
     π at the best snapshot by model ROA. Returns ``{"steps", "steps_run", "best_model_roa",
-    "best_step", "start_model_roa", "scores", "seconds"}`` (``best_step`` -1: the π before the
-    stage; ``scores``: ``[step, model ROA]`` of every evaluation)."""
+    "best_step", "start_model_roa", "scores", "stopped", "seconds"}`` (``best_step`` -1: the π
+    before the stage; ``scores``: ``[step, model ROA]`` of every evaluation; ``stopped``: why it
+    ended before ``steps``, ``"perfect"`` or ``"behind"``, else None)."""
     from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
 
     m, system = agent.model, agent.system
@@ -105,8 +111,14 @@ def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
         if log is not None:
             log.point("swing/model_roa", start)
         opt = torch.optim.Adam(trainable, lr=LR)
+        whole_from = int(math.ceil(CURRICULUM * steps))  # the first step with the whole horizon
+        stopped = None
         for step in range(steps):
             if best[0] >= 1.0:
+                stopped = "perfect"
+                break
+            if step > whole_from and scores[-1][0] == step and scores[-1][1] <= start:
+                stopped = "behind"  # trained on the whole horizon, and no better than the start
                 break
             run_steps = step + 1
             for group in opt.param_groups:  # cosine decay to a tenth
@@ -153,4 +165,4 @@ def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
     pi.m.load_state_dict(best[1])
     return {"steps": steps, "steps_run": run_steps, "best_model_roa": best[0],
             "best_step": best[2], "start_model_roa": start, "scores": scores,
-            "seconds": time.perf_counter() - t0}
+            "stopped": stopped, "seconds": time.perf_counter() - t0}

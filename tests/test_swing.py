@@ -112,7 +112,28 @@ def test_a_perfect_score_ends_the_stage_before_it_trains(fitted):
         out = train_swing(agent, 30)
         assert out["start_model_roa"] == 1.0
         assert out["steps_run"] == 0 and out["best_step"] == -1 and out["scores"] == [[0, 1.0]]
+        assert out["stopped"] == "perfect"
         assert torch.equal(agent.model.pi.m.out.weight, saved["m.out.weight"])
     finally:
         agent.system = system
+        agent.model.pi.load_state_dict(saved)
+
+
+def test_the_stage_ends_at_the_first_whole_horizon_score_still_behind_the_start(fitted,
+                                                                                 monkeypatch):
+    import ni4c_learn.swing as swing
+
+    agent = fitted
+    saved = {k: v.clone() for k, v in agent.model.pi.state_dict().items()}
+    monkeypatch.setattr(swing, "LR", 0.0)  # π never moves: no snapshot beats the start
+    monkeypatch.setattr(swing, "EVAL_EVERY", 5)
+    try:
+        out = train_swing(agent, 40)  # the whole horizon from step 24; scores at 5, 10, ...
+        assert 0.0 < out["start_model_roa"] < 1.0
+        assert out["stopped"] == "behind" and out["steps_run"] == 25
+        assert [s for s, _ in out["scores"]] == [0, 5, 10, 15, 20, 25]
+        assert {score for _, score in out["scores"]} == {out["start_model_roa"]}
+        assert out["best_step"] == -1
+        assert torch.equal(agent.model.pi.m.out.weight, saved["m.out.weight"])
+    finally:
         agent.model.pi.load_state_dict(saved)
