@@ -10,7 +10,7 @@ starts (seed 12345). Plant samples are counted as in the bench. Writes
 ``benchmarks/results/unseen_plants.json``.
 
     python -m benchmarks.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle] [--n-eval 10000]
-                                       [--options boundary_steps=0 ...]
+                                       [--options boundary_steps=0 ...] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -71,20 +71,47 @@ def ball_beam():
 PLANTS = {"readme-pendulum": readme_pendulum, "duffing-saddle": duffing, "ball-beam": ball_beam}
 
 
-def main(argv=None) -> int:
+def run_plant_seed(name: str, seed: int, options: dict, n_eval: int) -> list[dict]:
+    """The NI4C and LQR rows of one plant and seed (fit, then `estimate_roa` on the shared
+    starts)."""
     import torch
 
     from baselines.lqr import LQR
     from ni4c_learn import NI4C
+    from ni4c_learn.roa import estimate_roa
+
+    torch.set_num_threads(1)
+    rows = []
+    for method in ("ni4c", "lqr"):
+        env = PLANTS[name]()
+        t0 = time.perf_counter()
+        m = (NI4C(env, seed=seed, **options).fit(n_train=10_000, n_val=5_000, quiet=True)
+             if method == "ni4c" else LQR(env, seed=seed).fit(quiet=True))
+        fit = time.perf_counter() - t0
+        res = estimate_roa(env, m.policy, n=n_eval, seed=12345)
+        row = {"plant": name, "method": method, "seed": seed, "roa": res.fraction,
+               "ci95": list(res.ci95), "inside_train": res.fraction_inside_train,
+               "plant_samples": int(m.plant_samples), "fit_seconds": fit}
+        if method == "ni4c":
+            row["alpha_chosen"] = m.model_config.alpha
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ni4c_learn import NI4C
     from ni4c_learn.cli import parse_kwargs
     from ni4c_learn.io import atomic_write_json
-    from ni4c_learn.roa import estimate_roa
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--plants", default=",".join(PLANTS), help=f"comma-separated, of {list(PLANTS)}")
     p.add_argument("--n-eval", type=int, default=10_000)
     p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--jobs", type=int, default=1, help="processes, one (plant, seed) each")
     p.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
                    help="NI4C options for every fit (e.g. boundary_steps=0); default none")
     args = p.parse_args(argv)
@@ -97,25 +124,16 @@ def main(argv=None) -> int:
         NI4C(PLANTS[names[0]](), **options)
     except ValueError as exc:
         p.error(str(exc))
-    torch.set_num_threads(1)
-    rows = []
-    for name, make in ((n, PLANTS[n]) for n in names):
-        for seed in (int(s) for s in args.seeds.split(",")):
-            for method in ("ni4c", "lqr"):
-                env = make()
-                t0 = time.perf_counter()
-                m = (NI4C(env, seed=seed, **options).fit(n_train=10_000, n_val=5_000, quiet=True)
-                     if method == "ni4c" else LQR(env, seed=seed).fit(quiet=True))
-                fit = time.perf_counter() - t0
-                res = estimate_roa(env, m.policy, n=args.n_eval, seed=12345)
-                row = {"plant": name, "method": method, "seed": seed,
-                       "roa": res.fraction, "ci95": list(res.ci95),
-                       "inside_train": res.fraction_inside_train,
-                       "plant_samples": int(m.plant_samples), "fit_seconds": fit}
-                if method == "ni4c":
-                    row["alpha_chosen"] = m.model_config.alpha
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
+    tasks = [(name, int(s)) for name in names for s in args.seeds.split(",")]
+    if args.jobs == 1:
+        done = [run_plant_seed(name, seed, options, args.n_eval) for name, seed in tasks]
+    else:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            done = list(pool.map(run_plant_seed, *zip(*tasks, strict=True),
+                                 [options] * len(tasks), [args.n_eval] * len(tasks)))
+    rows = [row for pair in done for row in pair]
     atomic_write_json(Path(args.out), {"seeds": args.seeds, "n_eval": args.n_eval,
                                        "options": options, "rows": rows})
     return 0
