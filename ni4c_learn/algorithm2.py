@@ -1,7 +1,8 @@
 """Algorithm 2 (paper sec. IV-C): data grown from a small safe region along the ROA.
 
 Round 1 trains on samples from the sampling box shrunk around x_eq. After each round the ROA of
-the current policy is estimated on the true plant (its simulated steps count as plant samples)
+the current policy is estimated on the true plant (its simulated steps count as plant samples),
+or on the learned model (``roa_fn="model"``, `model_check`: no plant samples),
 and the next round samples new states around the starts it stabilises — beyond the training box
 where the ROA reaches, never outside X — with the policy's action plus exploration noise. The
 validation data grow with the training data.
@@ -13,6 +14,7 @@ import dataclasses
 import time
 import warnings
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -24,7 +26,7 @@ from ni4c_learn.io import to_jsonable
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["fit_iterative"]
+__all__ = ["fit_iterative", "model_check"]
 
 
 def fit_iterative(
@@ -35,7 +37,7 @@ def fit_iterative(
     epochs: int = 100,
     initial_scale: float = 0.3,
     explore: float = 0.3,
-    roa_fn: Callable | None = None,
+    roa_fn: Callable | str | None = None,
     roa_n: int = 1_000,
     roa_horizon: float = 10.0,
     roa_kwargs: dict | None = None,
@@ -47,7 +49,8 @@ def fit_iterative(
     ``initial_scale``. After each round the ROA of the current π is estimated with
     ``roa_fn(env, policy, n=roa_n, seed=..., horizon=roa_horizon, **roa_kwargs)`` (default:
     `ni4c_learn.roa.estimate_roa`; any callable returning an object with ``fraction``,
-    ``success`` (N,) and ``x0`` (N, nx) works). The next round samples ``n_per_round`` new
+    ``success`` (N,) and ``x0`` (N, nx) works; ``"model"``: the same rule on the learned model
+    ``f̂₀ + ĝ``, `model_check`, for no plant samples). The next round samples ``n_per_round`` new
     states around the successful starts (jittered by 5% of the sampling box), applies
     ``π(x)`` plus uniform exploration of ``explore`` × the half-range, clipped to the bound,
     adds these samples to the data and retrains both stages. ``fit_options`` go to every
@@ -67,6 +70,10 @@ def fit_iterative(
         raise ValueError(f"rounds must be >= 1, got {rounds}")
     if not 0 < initial_scale <= 1:
         raise ValueError(f"initial_scale must be in (0, 1], got {initial_scale}")
+    if isinstance(roa_fn, str):
+        if roa_fn != "model":
+            raise ValueError(f"roa_fn must be a callable, 'model' or None, got {roa_fn!r}")
+        roa_fn = model_check(agent)
     roa_fn = roa_fn or estimate_roa
     sys_ = agent.system
     region = agent.model_config.region
@@ -88,7 +95,9 @@ def fit_iterative(
         # the ROA simulation runs the plant: count its steps as samples spent on learning
         full = int(round(roa_horizon / sys_.dt))
         stf = getattr(res, "steps_to_fail", None)
-        if stf is not None:
+        if getattr(res, "plant_steps", None) is not None:  # the estimator's own count
+            roa_steps = int(res.plant_steps)
+        elif stf is not None:
             roa_steps = int(np.where(np.asarray(stf) >= 0, stf, full).sum())
         else:
             roa_steps = int(len(np.asarray(res.success)) * full)
@@ -110,6 +119,26 @@ def fit_iterative(
     agent.dataset, agent.val_dataset = data, val
     agent.fit_seconds = time.perf_counter() - t0
     return agent.history
+
+
+def model_check(agent: NI4C) -> Callable:
+    """Algorithm 2's ROA check on the agent's learned model as it stands when called
+    (`ni4c_learn.surrogate.learned_plant`; needs a drift net, ``gain_choice="model"``): the ROA
+    rule from ``n`` uniform ROA-box starts, with `rollout`'s settle verdict as the fit's own
+    model comparisons use. Its result has ``plant_steps = 0``: it simulates no plant."""
+    from ni4c_learn.rollout import rollout, wrap_starts
+    from ni4c_learn.surrogate import SETTLE, learned_plant
+
+    def check(env, policy, n: int, seed: int, horizon: float, **_: Any) -> SimpleNamespace:
+        plant = learned_plant(agent.model, agent.system)
+        box = plant.region("roa")
+        x0 = wrap_starts(plant, np.random.default_rng(seed).uniform(
+            box[0], box[1], size=(int(n), plant.state_dim)))
+        res = rollout(plant, policy, x0, max(1, int(round(horizon / plant.dt))), settle=SETTLE)
+        return SimpleNamespace(fraction=float(res.success.mean()), success=res.success, x0=x0,
+                               plant_steps=0)
+
+    return check
 
 
 def _grow(agent: NI4C, ok: np.ndarray, n: int, explore: float, rng, tc: TrainConfig) -> Dataset:

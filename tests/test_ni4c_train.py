@@ -305,6 +305,29 @@ def test_fit_iterative_with_pluggable_roa():
     assert agent.train_config.epochs == NI4C(env).train_config.epochs != 3  # that fit's only
 
 
+def test_fit_iterative_can_judge_its_rounds_on_the_learned_model():
+    from test_surrogate import _linear_env
+
+    env = _linear_env(roa_region=[[-4, -4], [4, 4]])
+    agent = NI4C(env, seed=0, swing_steps=0, safety_filter=0.0, select_starts=20,
+                 select_horizon=2.0)
+    hist = agent.fit_iterative(rounds=2, n_per_round=300, n_val=100, epochs=8, roa_fn="model",
+                               roa_n=40, roa_horizon=10.0, quiet=True)
+    # no plant steps: only the data's queries are spent (the design's and the anchor's too)
+    assert [h["roa_steps"] for h in hist] == [0, 0]
+    assert agent.samples_used == 2 * (600 + 200) + agent.design.queries + 2 * 2
+    # the check is the ROA rule on the model as it stands: the same starts, the same verdict
+    from ni4c_learn.algorithm2 import model_check
+    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
+
+    again = model_check(agent)(env, agent.policy, n=40, seed=agent.seed + 1, horizon=10.0)
+    plant = learned_plant(agent.model, agent.system)
+    assert 0.0 < again.fraction == hist[1]["roa_fraction"] == model_roa(
+        plant, agent.policy, 40, 10.0, agent.seed + 1, settle=SETTLE)
+    with pytest.raises(ValueError, match="roa_fn must be a callable, 'model' or None"):
+        agent.fit_iterative(rounds=1, roa_fn="plant")
+
+
 def test_algorithm2_data_follow_the_roa_outside_the_training_box():
     env = double_integrator()
     sys_ = env.unwrapped.system

@@ -1,0 +1,33 @@
+"""`benchmarks.algorithm2_default`: its arguments are checked and its rows written as run."""
+
+import json
+
+import pytest
+
+from benchmarks import algorithm2_default as a2
+
+
+@pytest.mark.parametrize("given, says", [
+    (["--jobs", "0"], "--jobs must be >= 1, got 0"),
+    (["--plants", "NLinkPendulum-v0:n"], "expected Id[:key=value...], got 'NLinkPendulum-v0:n'"),
+])
+def test_bad_arguments_are_a_usage_error_naming_what_was_expected(given, says, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        a2.main([*given, "--out", str(tmp_path / "out.json")])
+    assert exit_info.value.code == 2
+    assert says in capsys.readouterr().err
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_one_row_per_plant_and_seed_in_that_order(monkeypatch, tmp_path):
+    monkeypatch.setattr(a2, "run", lambda spec, seed, record: {"plant": spec, "seed": seed,
+                                                                "record": str(record)})
+    out = tmp_path / "out.json"
+    assert a2.main(["--plants", "NLinkPendulum-v0:n=2,CartPole-NI4C-v0", "--seeds", "0,2",
+                    "--record", str(tmp_path), "--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert [(r["plant"], r["seed"]) for r in written["rows"]] == [
+        ("NLinkPendulum-v0:n=2", 0), ("NLinkPendulum-v0:n=2", 2), ("CartPole-NI4C-v0", 0),
+        ("CartPole-NI4C-v0", 2)]
+    assert {r["record"] for r in written["rows"]} == {str(tmp_path)}
+    assert written["rounds"] * written["n_per_round"] >= 10_000
