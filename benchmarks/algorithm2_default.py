@@ -8,7 +8,8 @@ starts it catches (beyond the training box, never outside X). Judged like the re
 (`estimate_roa`, its 10,000 starts of seed 12345, 20 s) beside the record's own default cell of
 the same seed (``benchmarks/results/paper/<plant>/cells/ni4c_seed<k>.json``, a one-shot
 ``fit(10_000, 5_000)`` with 30% of the data in the ROA box and 30% over X). Writes
-``benchmarks/results/algorithm2_default.json`` (atomic)::
+``benchmarks/results/algorithm2_default.json`` (atomic, after every row; a rerun keeps the rows
+it holds for the same settings and runs only the missing plants and seeds)::
 
     python -m benchmarks.algorithm2_default [--plants NLinkPendulum-v0:n=2,...] [--seeds 0]
                                             [--jobs 2]
@@ -73,7 +74,7 @@ def run(spec: str, seed: int, record: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from ni4c_learn.io import atomic_write_json
 
@@ -92,14 +93,34 @@ def main(argv=None) -> int:
     except ValueError as exc:
         p.error(str(exc))
     tasks = [(spec, seed) for spec, *_ in specs for seed in seeds]
-    record = [Path(args.record)] * len(tasks)
+    out, settings = Path(args.out), {"rounds": ROUNDS, "n_per_round": PER_ROUND,
+                                     "n_val_per_round": VAL_PER_ROUND}
+    done = {}  # resume: rows of an earlier run with the same settings are kept, not rerun
+    if out.exists():
+        earlier = json.loads(out.read_text())
+        if {k: earlier.get(k) for k in settings} == settings:
+            done = {(r["plant"], r["seed"]): r for r in earlier.get("rows", [])}
+
+    def save() -> None:
+        order = {task: k for k, task in enumerate(tasks)}
+        rows = sorted(done.values(), key=lambda r: order.get((r["plant"], r["seed"]), len(order)))
+        atomic_write_json(out, {**settings, "rows": rows})
+
+    todo = [task for task in tasks if task not in done]
     if args.jobs == 1:
-        rows = [run(spec, seed, Path(args.record)) for spec, seed in tasks]
+        rows = (run(spec, seed, Path(args.record)) for spec, seed in todo)
     else:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(run, *zip(*tasks, strict=True), record))
-    atomic_write_json(Path(args.out), {"rounds": ROUNDS, "n_per_round": PER_ROUND,
-                                       "n_val_per_round": VAL_PER_ROUND, "rows": rows})
+        pool = ProcessPoolExecutor(args.jobs)
+        rows = (f.result() for f in as_completed(
+            [pool.submit(run, spec, seed, Path(args.record)) for spec, seed in todo]))
+    try:
+        for row in rows:  # every row is saved as it arrives
+            done[(row["plant"], row["seed"])] = row
+            save()
+    finally:
+        if args.jobs > 1:
+            pool.shutdown(cancel_futures=True)
+    save()
     return 0
 
 
