@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -106,20 +107,17 @@ def main(argv=None) -> int:
         rows = sorted(done.values(), key=lambda r: order.get((r["plant"], r["seed"]), len(order)))
         atomic_write_json(out, {**settings, "rows": rows})
 
-    todo = [task for task in tasks if task not in done]
-    if args.jobs == 1:
-        rows = (run(spec, seed, Path(args.record)) for spec, seed in todo)
-    else:
-        pool = ProcessPoolExecutor(args.jobs)
-        rows = (f.result() for f in as_completed(
-            [pool.submit(run, spec, seed, Path(args.record)) for spec, seed in todo]))
-    try:
-        for row in rows:  # every row is saved as it arrives
-            done[(row["plant"], row["seed"])] = row
-            save()
-    finally:
-        if args.jobs > 1:
-            pool.shutdown(cancel_futures=True)
+    def rows(todo: list) -> Iterator[dict]:
+        if args.jobs == 1:
+            yield from (run(spec, seed, Path(args.record)) for spec, seed in todo)
+            return
+        with ProcessPoolExecutor(args.jobs) as pool:
+            futures = [pool.submit(run, spec, seed, Path(args.record)) for spec, seed in todo]
+            yield from (f.result() for f in as_completed(futures))
+
+    for row in rows([task for task in tasks if task not in done]):  # each saved as it arrives
+        done[(row["plant"], row["seed"])] = row
+        save()
     save()
     return 0
 

@@ -126,15 +126,11 @@ def model_check(agent: NI4C) -> Callable:
     (`ni4c_learn.surrogate.learned_plant`; needs a drift net, ``gain_choice="model"``): the ROA
     rule from ``n`` uniform ROA-box starts, with `rollout`'s settle verdict as the fit's own
     model comparisons use. Its result has ``plant_steps = 0``: it simulates no plant."""
-    from ni4c_learn.rollout import rollout, wrap_starts
-    from ni4c_learn.surrogate import SETTLE, learned_plant
+    from ni4c_learn.surrogate import SETTLE, learned_plant, model_rollout
 
     def check(env, policy, n: int, seed: int, horizon: float, **_: Any) -> SimpleNamespace:
-        plant = learned_plant(agent.model, agent.system)
-        box = plant.region("roa")
-        x0 = wrap_starts(plant, np.random.default_rng(seed).uniform(
-            box[0], box[1], size=(int(n), plant.state_dim)))
-        res = rollout(plant, policy, x0, max(1, int(round(horizon / plant.dt))), settle=SETTLE)
+        x0, res = model_rollout(learned_plant(agent.model, agent.system), policy, n, horizon,
+                                seed, settle=SETTLE)
         return SimpleNamespace(fraction=float(res.success.mean()), success=res.success, x0=x0,
                                plant_steps=0)
 

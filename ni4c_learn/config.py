@@ -241,10 +241,9 @@ class TrainConfig:
     (`ni4c_learn.swing`: π's learned part trained on the learned model over 3 s from ROA-box
     starts towards x_eq, the best of its snapshots by the model's ROA, kept only if the model
     scores it strictly above the π before it); 0: off (the field's default); None (the
-    "seeded" preset, NI4C's
-    default): one per 25 training samples, at most 120 (120 from 3,000 samples on). Needs a
-    seeded π and a drift net; meant
-    with ``x_box_fraction`` > 0, so the model knows the states the swings pass."""
+    "seeded" preset, NI4C's default): one per 25 training samples, at most 120 (120 from 3,000
+    samples on). Needs a seeded π and a drift net; meant with ``x_box_fraction`` > 0, so the
+    model knows the states the swings pass."""
 
     def starts_for(self, n_data: int) -> int:
         """``select_starts``, or its default for ``n_data`` training samples (see above)."""

@@ -20,14 +20,14 @@ import torch
 
 from ni4c_envs.system import ControlSystem, EquilibriumWarning
 from ni4c_learn.design import R_SCALES, design_weight, held_input_radius, redesign
-from ni4c_learn.rollout import rollout, wrap_starts
+from ni4c_learn.rollout import Rollout, rollout, wrap_starts
 
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
 
-__all__ = ["learned_plant", "model_roa", "variants_roa", "choose_gain", "search_designs",
-           "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND", "ELITES", "STEP",
-           "RACE", "SETTLE"]
+__all__ = ["learned_plant", "model_roa", "model_rollout", "variants_roa", "choose_gain",
+           "search_designs", "keep_better_policy", "CANDIDATE_R", "FINALISTS", "ROUND",
+           "ELITES", "STEP", "RACE", "SETTLE"]
 
 CANDIDATE_R = tuple(R_SCALES[::2])  # one input weight per decade, 1e-6 ... 1e3
 FINALISTS = 5  # designs of a search scored again on all starts
@@ -64,9 +64,14 @@ def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int,
     """Fraction of ``n`` uniform starts of the ROA box that ``policy`` brings to x_eq on
     ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`; with ``settle``,
     `rollout`'s early verdict, e.g. `SETTLE`, as the fit's comparisons use)."""
+    return float(model_rollout(plant, policy, n, horizon, seed, settle)[1].success.mean())
+
+
+def model_rollout(plant: ControlSystem, policy, n: int, horizon: float, seed: int,
+                  settle: float | None = None) -> tuple[np.ndarray, Rollout]:
+    """The starts and the `rollout` behind `model_roa`: ``(x0, result)``."""
     x0 = _starts(plant, n, seed)
-    return float(rollout(plant, policy, x0, _steps(plant, horizon), settle=settle)
-                 .success.mean())
+    return x0, rollout(plant, policy, x0, _steps(plant, horizon), settle=settle)
 
 
 def variants_roa(agent: NI4C, plant: ControlSystem, gains: torch.Tensor, learned: torch.Tensor,
