@@ -2,7 +2,7 @@
 
 ``from baselines import LQR, PPO`` (imported lazily: PPO pulls in stable-baselines3 and torch).
 Add your own method with ``register_method("name", factory)``; ``get_method("lqr")`` returns the
-class the bench uses. Both baselines follow `baselines.registry.Method`:
+class the bench uses. Both baselines follow `ni4c_learn.judge.methods.Method`:
 ``Method(env, seed=0, **options)`` (``Method.option_names()`` lists the options),
 ``fit(*, log_dir=None, quiet=False, **budget)``, ``policy``, ``save`` / ``load`` (pickle-free
 files) and ``samples_used``, ``plant_samples``, ``fit_seconds``, ``learning_curves``.
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from baselines.registry import available_methods, get_method, register_method
+from ni4c_learn.judge.methods import available_methods, get_method, register_method
 
 __all__ = ["LQR", "PPO", "register_method", "get_method", "available_methods"]
 

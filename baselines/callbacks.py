@@ -5,7 +5,7 @@ module adds what SB3 does not ship:
 
 * `RolloutCurves` records ``ep_rew_mean`` / ``ep_len_mean`` per rollout and counts episodes.
 * `ROACheckpoint` is an `~stable_baselines3.common.callbacks.EventCallback` in the role of SB3's
-  ``EvalCallback``, whose evaluation is the ROA estimator (`ni4c_learn.roa.estimate_roa`) on
+  ``EvalCallback``, whose evaluation is the ROA estimator (`ni4c_learn.judge.roa.estimate_roa`) on
   held-out starts instead of the mean episode return, and which keeps the best policy weights in
   memory and puts them back into the model when training ends.
 """
@@ -64,7 +64,7 @@ class ROACheckpoint(EventCallback):
 
     Every ``select_every`` env steps, right after a policy update (at the start of the next
     rollout, so the judged policy is the updated one), and once more when training ends, the
-    deterministic policy is judged by `ni4c_learn.roa.estimate_roa` on ``n_select`` uniform starts
+    deterministic policy is judged by `ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform starts
     in ``roa_region`` drawn with ``seed`` (choose one different from the evaluation's). Score: ROA
     fraction, ties broken by the fraction whose energy ends below `LOOSE_FACTOR` times the strict
     threshold, then by the later checkpoint. When training ends the best weights are loaded back
@@ -160,7 +160,7 @@ class ROACheckpoint(EventCallback):
         tuple[float, float]
             The score ``(roa, loose fraction)``.
         """
-        from ni4c_learn.roa import estimate_roa
+        from ni4c_learn.judge.roa import estimate_roa
 
         res = estimate_roa(
             self.env, self.policy, n=self.n_select, seed=self.seed, horizon=self.horizon

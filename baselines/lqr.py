@@ -4,7 +4,7 @@ Design
 ------
 1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` (``u_ff`` at x_eq's
    phase with the tracking feed-forward below) by central finite differences of the black-box
-   vector field ``env.unwrapped.f`` (`ni4c_learn.linearize.linearize`, the project's one
+   vector field ``env.unwrapped.f`` (`ni4c_learn.judge.linearize.linearize`, the project's one
    linearisation, re-exported here as ``baselines.lqr.linearize``): one batched query of
    ``2 * (nx + nu)`` points (counted in ``samples_used``), step ``h_i = fd_step * max(1, |z_i|)``.
 2. **Gain.** ``K = control.lqr(A_e, B_e, Q, R)`` with the system's Lyapunov weight ``Q``. For a
@@ -24,7 +24,7 @@ Design
    regulation about ``u_eq``, which cannot hold a moving reference).
 4. **Choice of R.** If ``R`` is not given, ``R = r I`` for each ``r`` of a log grid (default
    ``1e-5 ... 1e2``, 8 points) and the ``r`` with the largest ROA fraction
-   (`ni4c_learn.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn with seed
+   (`ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn with seed
    ``seed + SELECT_SEED_OFFSET``, i.e. a sample separate from the evaluation's ``seed=0`` sample,
    horizon ``horizon`` seconds) wins; ties go to the smaller ``r``. This makes the baseline as
    strong as an LQR with a scalar input weight can be. The simulated closed-loop steps of this
@@ -49,7 +49,7 @@ import numpy as np
 from ni4c_envs.system import ControlSystem, as_batch
 from ni4c_learn.design import feedforward_table, phase_lookup
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
-from ni4c_learn.linearize import linearize  # the project's one linearisation (re-exported)
+from ni4c_learn.judge.linearize import linearize  # the project's one linearisation (re-exported)
 
 __all__ = ["LQR", "linearize", "R_GRID", "SELECT_SEED_OFFSET"]
 
@@ -251,7 +251,7 @@ class LQR:
         LQR
             ``self``.
         """
-        from ni4c_learn.roa import estimate_roa
+        from ni4c_learn.judge.roa import estimate_roa
 
         unknown = sorted(set(budget) - set(_FIT_BUDGET))
         if unknown:

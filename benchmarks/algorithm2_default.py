@@ -48,7 +48,7 @@ def run(spec: str, seed: int, record: Path) -> dict:
     import ni4c_envs  # noqa: F401  (registers the plants)
     from benchmarks.cells import env_tag
     from ni4c_learn import NI4C
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     torch.set_num_threads(1)
     env_id, kwargs = parse_plant(spec)

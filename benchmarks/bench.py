@@ -20,9 +20,9 @@ driver); `benchmarks.store` writes cells atomically, keys them and holds the run
 `benchmarks.tables` and `benchmarks.figures` write the reports; `benchmarks.budgets` the budgets;
 `benchmarks.cli_args` the argument parser.
 
-Every cell calls its method through `baselines.registry.Method`: ``factory(env, seed=seed,
+Every cell calls its method through `ni4c_learn.judge.methods.Method`: ``factory(env, seed=seed,
 **options).fit(log_dir=..., quiet=..., **budget)`` (budgets in `benchmarks.budgets`), saves,
-reloads and evaluates the reloaded policy with `ni4c_learn.roa.estimate_roa` on starts drawn
+reloads and evaluates the reloaded policy with `ni4c_learn.judge.roa.estimate_roa` on starts drawn
 with one evaluation seed (the same starts for every method and seed), on the paper's 2-D slice
 and from a common start for the closed-loop response. The driver writes each cell to
 ``OUT/<env-tag>/cells/<method>_seed<k>.json`` (with ``.npz`` arrays and the saved model) as soon

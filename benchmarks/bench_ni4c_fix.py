@@ -7,8 +7,8 @@ For each env and seed, NI4C is fitted twice on the same budget:
   V-balanced near-x_eq samples, balanced P preconditioner; Theorem 1 holds for both).
 
 Reported per fit: max real part of the true closed loop's Jacobian eigenvalues at x_eq (finite
-differences of f(x, π(x)), `ni4c_learn.linearize.closed_loop_jacobian`), and the ROA fraction
-from `ni4c_learn.roa.estimate_roa`. Writes ``benchmarks/results/ni4c_fix.json`` (atomic).
+differences of f(x, π(x)), `ni4c_learn.judge.linearize.closed_loop_jacobian`), and the ROA fraction
+from `ni4c_learn.judge.roa.estimate_roa`. Writes ``benchmarks/results/ni4c_fix.json`` (atomic).
 
 Usage::
 
@@ -56,8 +56,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
     from ni4c_learn.io import atomic_write_json
-    from ni4c_learn.linearize import closed_loop_jacobian
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.linearize import closed_loop_jacobian
+    from ni4c_learn.judge.roa import estimate_roa
 
     torch.set_num_threads(1)
     rows = []

@@ -1,4 +1,4 @@
-"""ROA estimator throughput: batched RK4 (`ni4c_learn.roa.estimate_roa`) vs a per-trajectory
+"""ROA estimator throughput: batched RK4 (`ni4c_learn.judge.roa.estimate_roa`) vs a per-trajectory
 `scipy.integrate.solve_ivp` loop (the original code's way), on the 2-link pendulum.
 
 For each policy (the LQR baseline and a random-weight 3x64 ReLU MLP with a 10 tanh output):
@@ -111,7 +111,7 @@ def _simulated_steps(res: Any) -> int:
 
 def compare(env: Any, name: str, policy: Any, x0: np.ndarray, horizon: float) -> dict[str, Any]:
     """Batched estimator vs reference loop on the same starts."""
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     system = env.unwrapped.system
     t = time.perf_counter()
@@ -144,7 +144,7 @@ def compare(env: Any, name: str, policy: Any, x0: np.ndarray, horizon: float) ->
 
 def large(env: Any, name: str, policy: Any, n: int, horizon: float, x0: Any = None) -> dict:
     """Timing of the batched estimator on ``n`` starts."""
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     t = time.perf_counter()
     res = estimate_roa(env, policy, n=n, seed=0, horizon=horizon, x0=x0)

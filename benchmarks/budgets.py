@@ -14,7 +14,7 @@ Three levels:
     For the test suite only (hidden ``--budget tiny``): seconds per cell, the numbers mean nothing.
 
 A budget is ``{"init": {...}, "fit": {...}}``: the bench calls the method through
-`baselines.registry.Method`, ``get_method(name)(env, seed=seed, **init).fit(log_dir=...,
+`ni4c_learn.judge.methods.Method`, ``get_method(name)(env, seed=seed, **init).fit(log_dir=...,
 quiet=..., **fit)``. ``init`` keys are constructor options, checked against the method's
 ``option_names()`` before anything runs (a usage error otherwise); ``fit`` keys are passed as they
 are (a method that does not take one fails its cell with the ``TypeError``). Methods unknown here

@@ -3,13 +3,13 @@
 Every variant fits NI4C with the test's budget (2000 / 500 samples, 20 epochs) on
 ``CartPole-NI4C-v0`` and, as a control, on the 2-link pendulum, for 3 seeds, and reports
 
-* ``max_re``: max real eigenvalue of `ni4c_learn.linearize.closed_loop_jacobian` (the test's
+* ``max_re``: max real eigenvalue of `ni4c_learn.judge.linearize.closed_loop_jacobian` (the test's
   metric: central differences with its default step, through the float32 policy);
 * ``max_re64``: the same Jacobian through a float64 copy of the policy (the float32 policy's
   output is quantised to ~1e-7, which at a step of 1e-5 puts noise of ~0.1 on the gains);
 * ``K``: the policy's linear gains at x_eq (float64 copy), so the sign pattern can be read off
   (the cart-pole needs ``k1 > 0`` and ``k3 > 0``, see below);
-* ``roa``: `ni4c_learn.roa.estimate_roa` fraction (n = 2000, horizon 10 s).
+* ``roa``: `ni4c_learn.judge.roa.estimate_roa` fraction (n = 2000, horizon 10 s).
 
 Variants only change the loss, the data or fixed factors (never f_s's Theorem-1 form), using the
 public ``NI4C(env, seed, preset=None, **options)`` API; where the options have no knob, the
@@ -17,7 +17,7 @@ variant uses `NI4C.fit`'s extension points: a ``stage2_loss`` hook that maps eq.
 row-normalised residual by ``r -> M r`` before `ni4c_learn.model.squared_residual` (row weights,
 or a weight on the part of the residual that the input can not change, both estimated from the
 training data only), or an ``on_stage_end`` callback that warm-starts π at a black-box LQR law
-after stage 1 (``warm_lqr``). The black-box linearisation is `ni4c_learn.linearize.linearize`.
+after stage 1 (``warm_lqr``). The black-box linearisation is `ni4c_learn.judge.linearize.linearize`.
 Nothing in ``ni4c_learn`` is edited or patched.
 
 Why the cart-pole fails (derivation in the report; the numbers here confirm it): with a
@@ -166,9 +166,9 @@ def blackbox_lqr_gain(env, h: float = 1e-5) -> np.ndarray:
 
 
 def blackbox_linearisation(env, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
-    """Central differences of the black-box f at (x_eq, u_eq) (`ni4c_learn.linearize.linearize`,
+    """Central differences of the black-box f at (x_eq, u_eq) (`ni4c_learn.judge.linearize.linearize`,
     relative step ``h``; f queries only)."""
-    from ni4c_learn.linearize import linearize
+    from ni4c_learn.judge.linearize import linearize
 
     sys_ = env.unwrapped.system
     A, B, _ = linearize(env.unwrapped.f, sys_.x_eq, sys_.u_eq, fd_step=h)
@@ -281,8 +281,8 @@ def run_one(env_name: str, variant: str, seed: int, roa_n: int, horizon: float) 
 
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
-    from ni4c_learn.linearize import closed_loop_jacobian
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.linearize import closed_loop_jacobian
+    from ni4c_learn.judge.roa import estimate_roa
 
     env_id, kw = ENVS[env_name]
     env = gym.make(env_id, **kw)

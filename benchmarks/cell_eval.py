@@ -2,16 +2,16 @@
 certificate, the closed-loop field and response.
 
 Every cell is judged on the shared uniform starts of its `benchmarks.cells.EvalSettings` with
-`ni4c_learn.roa.estimate_roa` (the paper's rule, V̄ <= 1e-3), and on the *same trajectories*:
+`ni4c_learn.judge.roa.estimate_roa` (the paper's rule, V̄ <= 1e-3), and on the *same trajectories*:
 
 * ``roa_loose``: the looser threshold V̄ <= ``EvalSettings.v_loose`` (5e-2 by default), a
-  re-judgement of the final V̄ (`ni4c_learn.roa.ROAResult.judge`), not a second simulation;
+  re-judgement of the final V̄ (`ni4c_learn.judge.roa.ROAResult.judge`), not a second simulation;
 * ``roa_exempt[name]``: each rule variant the plant names in ``ControlSystem.roa_exempt`` (the
   cart-pole's ``"pole_only"``: cart position and velocity exempt from the convergence test),
   its V̄ kept during the same run;
-* ``certified``: a sampled-mode certificate `ni4c_learn.certify.certify_roa` of the method's own V
+* ``certified``: a sampled-mode certificate `ni4c_learn.judge.certify.certify_roa` of the method's own V
   (`certify_budget` sizes it per budget level), scored on the shared starts
-  (`ni4c_learn.certify.classify`); its plant queries and its confidence statement are recorded.
+  (`ni4c_learn.judge.certify.classify`); its plant queries and its confidence statement are recorded.
   A failing certificate is recorded as ``{"error": ...}`` and never fails the cell.
 
 The map's slice is ``EvalSettings.slice``: `paper_slice` gives the paper's per plant,
@@ -33,7 +33,7 @@ __all__ = [
     "grid_from_slice", "error_record",
 ]
 
-# Sampled-mode certificates per budget level (kwargs of `ni4c_learn.certify.certify_roa`; the
+# Sampled-mode certificates per budget level (kwargs of `ni4c_learn.judge.certify.certify_roa`; the
 # seed is the eval seed). "paper": the certify_suite's N = 20,000 final check (a few seconds per
 # cell on the shipped plants); "tiny": a smoke test of the bookkeeping, the numbers mean little.
 _CERT_COMMON = {"mode": "sampled", "condition": "discrete", "beta": 1e-3, "gamma": 0.01}
@@ -164,7 +164,7 @@ def rejudged(res: Any, v_threshold: float | None = None, exempt: str | None = No
              ) -> dict[str, Any]:
     """Fraction (Wilson 95%) of ``res``'s starts that succeed under another threshold and / or
     exempt set, judged on the same trajectories (`ROAResult.judge`)."""
-    from ni4c_learn.roa import wilson_interval
+    from ni4c_learn.judge.roa import wilson_interval
 
     ok = res.judge(v_threshold, exempt)
     k, n = int(ok.sum()), int(ok.size)
@@ -212,12 +212,12 @@ def grid_from_slice(res: Any, sl: tuple[int, int], values: Any = None
 # ------------------------------------------------------------------------ simulation helpers
 def simulate(system: Any, policy: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
              steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Closed loop from one start ``x0`` with the project's simulator `ni4c_learn.rollout.rollout`.
+    """Closed loop from one start ``x0`` with the project's simulator `ni4c_learn.judge.rollout.rollout`.
 
     Returns states ``(steps + 1, nx)`` and clipped actions ``(steps, nu)``; after the state
     leaves X (or becomes non-finite) the rest is NaN.
     """
-    from ni4c_learn.rollout import rollout, wrap_starts
+    from ni4c_learn.judge.rollout import rollout, wrap_starts
 
     res = rollout(system, policy, wrap_starts(system, x0), int(steps), record=True)
     return res.states[:, 0, :], res.actions[:, 0, :]
@@ -246,7 +246,7 @@ def _certify(env: Any, method: Any, res: Any, res_map: Any, sl: Sequence[int] | 
              kw: dict[str, Any], rec: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     """The cell's certificate into ``rec["certified"]`` (and ``arrays["map_certified"]``);
     any failure is recorded there, never raised."""
-    from ni4c_learn.certify import certificate_summary, certify_roa
+    from ni4c_learn.judge.certify import certificate_summary, certify_roa
 
     t0 = time.perf_counter()
     try:
@@ -267,7 +267,7 @@ def evaluate(env: Any, system: Any, method: Any, ev: Any, rec: dict[str, Any],
     (`benchmarks.cells.EvalSettings`) at budget ``level``; fills ``rec`` and returns the cell's
     arrays (``x0``, ``success``, ``v_bar``, ``v_bar_<variant>``, ``map_*``, ``field_*``,
     ``resp_*``)."""
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     policy = method.policy
     variants = list(getattr(system, "roa_exempt", {}) or {})

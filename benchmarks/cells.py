@@ -1,9 +1,9 @@
 """One bench cell: the typed `Task`, the pure `run_cell` and its `CellOutput`.
 
 A cell is one (env, method, seed) at one configuration. `run_cell` builds the env, calls the
-method through `baselines.registry.Method` (``factory(env, seed, **options)``, then
+method through `ni4c_learn.judge.methods.Method` (``factory(env, seed, **options)``, then
 ``fit(log_dir=..., quiet=..., **budget)``), saves the model to a temporary folder, reloads it,
-evaluates the reloaded policy with `ni4c_learn.roa.estimate_roa` and returns everything as a
+evaluates the reloaded policy with `ni4c_learn.judge.roa.estimate_roa` and returns everything as a
 `CellOutput`: it writes nothing outside its temporary folder, so any backend (local processes, a
 cluster) can run it and the driver alone writes the results (`benchmarks.store.write_cell`).
 
@@ -233,7 +233,7 @@ def _ensure_registered(task: Task) -> None:
 def _resolve_factory(task: Task) -> Any:
     if task.factory_pickle is not None:  # pickled by reference by this run's driver
         return pickle.loads(task.factory_pickle)
-    from baselines.registry import get_method
+    from ni4c_learn.judge.methods import get_method
 
     return get_method(task.method)
 

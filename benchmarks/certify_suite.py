@@ -1,8 +1,8 @@
 """Certified vs simulated ROA on every shipped plant (``python -m benchmarks.certify_suite``).
 
 For each plant: fit (LQR) or load (``--method ni4c|ppo --model-dir DIR``) the controller, estimate
-its simulated ROA on shared uniform starts (`ni4c_learn.roa.estimate_roa`, seed 0), certify a
-sublevel set (`ni4c_learn.certify.certify_roa`), score it as a classifier of the shared starts and
+its simulated ROA on shared uniform starts (`ni4c_learn.judge.roa.estimate_roa`, seed 0), certify a
+sublevel set (`ni4c_learn.judge.certify.certify_roa`), score it as a classifier of the shared starts and
 simulate states drawn uniformly from the certified set. Rows are merged into
 ``benchmarks/results/certified/results.json`` (keyed by plant and method, so NI4C rows can be
 added later without rerunning LQR) and ``table.md`` is rewritten from all rows.
@@ -43,7 +43,7 @@ def _controller(method: str, env: Any, tag: str, args: argparse.Namespace) -> An
         return LQR(env, seed=args.seed, n_select=args.n_select).fit()
     if not args.model_dir:
         raise SystemExit(f"--method {method} needs --model-dir")
-    from ni4c_learn.certify_cli import load_model
+    from ni4c_learn.judge.certify_cli import load_model
 
     d = Path(args.model_dir)
     return load_model(method, str(d / tag if (d / tag).is_dir() else d), env, args.trust_pickle)
@@ -53,9 +53,9 @@ def run_one(tag: str, method: str, args: argparse.Namespace) -> dict[str, Any]:
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401
-    from ni4c_learn.certify import certify_roa, classify
-    from ni4c_learn.roa import estimate_roa
-    from ni4c_learn.rollout import rollout
+    from ni4c_learn.judge.certify import certify_roa, classify
+    from ni4c_learn.judge.roa import estimate_roa
+    from ni4c_learn.judge.rollout import rollout
 
     env_id, kw = PLANTS[tag]
     env = gym.make(env_id, **kw)

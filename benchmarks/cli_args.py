@@ -206,7 +206,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401
-    from baselines.registry import get_method
+    from ni4c_learn.judge.methods import get_method
 
     for spec in args.envs:
         try:

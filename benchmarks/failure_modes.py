@@ -2,7 +2,7 @@
 
 For two methods' saved cells of one plant (``<cells>/<method>_seed<k>_model/model``, the
 bench's layout) the script simulates both closed loops on the true plant from the same
-``--n`` starts of the ROA box (20 s, the ROA rule of `ni4c_learn.rollout`) and, on the starts
+``--n`` starts of the ROA box (20 s, the ROA rule of `ni4c_learn.judge.rollout`) and, on the starts
 that ``--loser`` fails and ``--winner`` brings to x_eq, reports per method the largest
 excursion of every state coordinate from x_eq (angles wrapped: an angle coordinate near π has
 swung through the opposite position), the share of steps at the input bound (within 1% of
@@ -33,7 +33,7 @@ AT_BOUND = 0.01  # an input within 1% of the input range of a bound counts as at
 def excursions(system, policy: Callable, x0: np.ndarray, n_steps: int) -> dict[str, Any]:
     """Largest excursion per coordinate, input-bound share and failures of ``policy`` from
     ``x0`` on ``system`` (one recorded rollout)."""
-    from ni4c_learn.rollout import FAIL_REASONS, rollout
+    from ni4c_learn.judge.rollout import FAIL_REASONS, rollout
 
     res = rollout(system, policy, x0, n_steps, record=True)
     # the recorded states stop before the state that left X: add it (x_final) to each row
@@ -68,10 +68,10 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     import ni4c_envs  # noqa: F401
-    from baselines.registry import get_method
     from ni4c_learn.cli import parse_kwargs
     from ni4c_learn.io import atomic_write_json
-    from ni4c_learn.rollout import rollout, wrap_starts
+    from ni4c_learn.judge.methods import get_method
+    from ni4c_learn.judge.rollout import rollout, wrap_starts
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", required=True, help="Id[:key=value...], e.g. CartPole-NI4C-v0")

@@ -2,7 +2,7 @@
 
 For every finished cell of ``--results`` (a `ni4c-bench` output folder) whose method saved a model
 that its registry entry can reload, the central-difference Jacobian of the *true* closed loop
-``x ↦ f(x, π(x))`` at x_eq over the error coordinates (`ni4c_learn.linearize.closed_loop_jacobian`,
+``x ↦ f(x, π(x))`` at x_eq over the error coordinates (`ni4c_learn.judge.linearize.closed_loop_jacobian`,
 ``4·ne`` black-box queries, not part of any method's budget) and its largest real eigenvalue.
 Writes ``<results>/hurwitz.json`` and prints one line per cell.
 
@@ -19,9 +19,9 @@ import numpy as np
 
 
 def check(results: Path, methods: list[str]) -> list[dict]:
-    from baselines.registry import get_method
     from benchmarks.cells import make_env
-    from ni4c_learn.linearize import closed_loop_jacobian
+    from ni4c_learn.judge.linearize import closed_loop_jacobian
+    from ni4c_learn.judge.methods import get_method
 
     rows = []
     for cell in sorted(results.glob("*/cells/*.json")):

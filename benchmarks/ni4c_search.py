@@ -33,7 +33,7 @@ def trial(preset: str, *, env_id: str, env_kwargs: dict[str, Any], seed: int, n_
 
     import ni4c_envs  # noqa: F401
     from ni4c_learn import NI4C
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     torch.set_num_threads(1)
     env = gym.make(env_id, **env_kwargs)

@@ -1,7 +1,7 @@
 """Small PPO hyper-parameter search (the evidence behind `baselines.ppo.PPO_DEFAULTS`).
 
 Each configuration is trained on one env with one seed for ``--timesteps`` env steps (less than the
-paper's 600K, for time), then judged by `ni4c_learn.roa.estimate_roa` on ``--n-eval`` uniform starts
+paper's 600K, for time), then judged by `ni4c_learn.judge.roa.estimate_roa` on ``--n-eval`` uniform starts
 in ``roa_region`` drawn with seed 1234 (not the bench's evaluation seed 0). Results are appended to
 ``benchmarks/results/ppo_search.json`` (atomic rewrite after every configuration).
 
@@ -85,7 +85,7 @@ def run(
 
     import ni4c_envs  # noqa: F401
     from baselines.ppo import PPO
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     torch.set_num_threads(1)
     env = gym.make(env_id)

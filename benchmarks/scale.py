@@ -76,7 +76,7 @@ def ray_installed() -> bool:
 
 
 def _option_names(method: str) -> set[str]:
-    from baselines.registry import get_method
+    from ni4c_learn.judge.methods import get_method
 
     return set(get_method(method).option_names())
 
@@ -137,7 +137,7 @@ def expand_tasks(tasks: Sequence[Task], sweep: Mapping[str, Sequence[Any]] | Non
     values (in the order given), labelled `sweep_label`, with the values in its ``options``."""
     if not sweep:
         return list(tasks)
-    from baselines.registry import get_method
+    from ni4c_learn.judge.methods import get_method
 
     out: list[Task] = []
     for t in tasks:

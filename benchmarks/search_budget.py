@@ -7,7 +7,7 @@ race of ``--races`` (its ``race``: the 3 best finalists scored again on that man
 starts; 0 = none) and ``--draws`` draws of its own randomness. Draw k reseeds what the search
 draws and the model starts it scores designs on (the agent's seed + 1000 k); draw 0 is what a
 fit at that budget does. The chosen design's saturated LQR law is then simulated on the *true*
-plant from ``--n-eval`` starts of the ROA box (20 s, the ROA rule of `ni4c_learn.roa`). The
+plant from ``--n-eval`` starts of the ROA box (20 s, the ROA rule of `ni4c_learn.judge.roa`). The
 search spends no plant samples; the evaluation is this script's. Draw 0 at a cell's own budget
 and race must choose the design the cell saved (checked, reported as ``"reproduces_saved"``).
 

@@ -2,7 +2,7 @@
 benchmarks.slice_contrast``)?
 
 Every coordinate pair of the plant is mapped on a ``--grid`` x ``--grid`` slice grid (other
-coordinates at x_eq, `ni4c_learn.roa.estimate_roa`, the paper's rule) for each saved model of a
+coordinates at x_eq, `ni4c_learn.judge.roa.estimate_roa`, the paper's rule) for each saved model of a
 bench cells folder (``<method>_seed<k>_model/model``); a slice's score is the fraction of grid
 points on which the methods' verdicts disagree. The result (the basis of
 `benchmarks.cell_eval.CONTRAST_SLICES`) is written to ``--out`` as JSON.
@@ -36,9 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401
-    from baselines.registry import get_method
     from ni4c_learn.io import atomic_write_json
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.methods import get_method
+    from ni4c_learn.judge.roa import estimate_roa
 
     kw = json.loads(a.env_kwargs)
     env = gym.make(a.env, **kw)

@@ -78,7 +78,7 @@ def run_plant_seed(name: str, seed: int, options: dict, n_eval: int) -> list[dic
 
     from baselines.lqr import LQR
     from ni4c_learn import NI4C
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     torch.set_num_threads(1)
     rows = []

@@ -146,7 +146,7 @@ class ControlSystem:
     params : dict
         Physical constants, for documentation and tests only. Learners must not read them.
     roa_exempt : mapping of str to sequence of int, optional
-        Named variants of the ROA rule's convergence test (`ni4c_learn.roa.estimate_roa`'s
+        Named variants of the ROA rule's convergence test (`ni4c_learn.judge.roa.estimate_roa`'s
         ``exempt``): each name lists the error coordinates left out of the energy
         ``V = e^T Q e`` the test averages (their error is taken as 0, i.e. ``e_S^T Q_SS e_S``
         over the kept set S). The failure tests (leaving X, non-finite) are unchanged. The

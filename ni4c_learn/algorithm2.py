@@ -48,7 +48,7 @@ def fit_iterative(
     Round 1 trains on ``n_per_round`` samples from the sampling box shrunk around x_eq by
     ``initial_scale``. After each round the ROA of the current π is estimated with
     ``roa_fn(env, policy, n=roa_n, seed=..., horizon=roa_horizon, **roa_kwargs)`` (default:
-    `ni4c_learn.roa.estimate_roa`; any callable returning an object with ``fraction``,
+    `ni4c_learn.judge.roa.estimate_roa`; any callable returning an object with ``fraction``,
     ``success`` (N,) and ``x0`` (N, nx) works; ``"model"``: the same rule on the learned model
     ``f̂₀ + ĝ``, `model_check`, for no plant samples). The next round samples ``n_per_round`` new
     states around the successful starts (jittered by 5% of the sampling box), applies
@@ -63,7 +63,7 @@ def fit_iterative(
         plus the plant steps the ROA simulations took, ``roa_steps``), ``roa`` (the
         estimator's ``to_dict()`` where it has one).
     """
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     t0 = time.perf_counter()
     if int(rounds) < 1:

@@ -6,7 +6,7 @@ function to the plant. Everything comes from ``2 (nx + nu)`` black-box queries o
 phase, the queries of a feed-forward table (`feedforward_table`, shared with the LQR baseline):
 
 1. ``A = ∂f/∂x``, ``B = ∂f/∂u`` at ``(x_eq, u_eq)`` by central differences
-   (`ni4c_learn.linearize.linearize`), restricted to the error coordinates;
+   (`ni4c_learn.judge.linearize.linearize`), restricted to the error coordinates;
 2. ``K = lqr(A_e, B_e, Q, R)`` with the system's ``Q`` and ``R = r · diag(1/ū²)`` (``ū`` the
    half-range of the bound); ``r`` is the value of a log grid (1e-6 … 1e3) whose largest
    sublevel set of ``V_S`` that lies inside both the saturation-free set ``|K e| ≤ ū`` and the
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import eigvalsh, expm, solve_continuous_are
 
-from ni4c_learn.linearize import linearize
+from ni4c_learn.judge.linearize import linearize
 
 __all__ = [
     "LinearDesign",

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ni4c_learn.linearize import closed_loop_jacobian
-from ni4c_learn.rollout import rollout
+from ni4c_learn.judge.linearize import closed_loop_jacobian
+from ni4c_learn.judge.rollout import rollout
 from ni4c_learn.trainer import NI4C, env_system
 
 __all__ = ["failure_probability", "closed_loop_jacobian"]
@@ -26,7 +26,7 @@ def failure_probability(
 
     Each of the ``n_mc`` sampled policies (one fixed dropout mask each, see
     `NI4C.policy_samples`) is simulated from every start on the true plant with the ROA rule
-    (`ni4c_learn.rollout.rollout`: one batch of ``n_mc · N`` rows, row ``j·N + i`` is start
+    (`ni4c_learn.judge.rollout.rollout`: one batch of ``n_mc · N`` rows, row ``j·N + i`` is start
     ``i`` under mask ``j``); the result is the fraction of failed runs per start.
 
     Returns

@@ -3,7 +3,7 @@
 After stage 1 a model with a drift net (``gain_choice="model"``) is a full model of the plant,
 learned from the same data (`ni4c_learn.nets.DriftNet`, `ni4c_learn.nets.InputEffectNet`).
 `learned_plant` wraps it as a `ControlSystem` with the true plant's facts (bounds, regions, dt, Q)
-and that vector field, so the project's one rollout (`ni4c_learn.rollout.rollout`, RK4 over dt,
+and that vector field, so the project's one rollout (`ni4c_learn.judge.rollout.rollout`, RK4 over dt,
 the ROA rule) simulates it. `choose_gain` compares the seeded policy for every input weight of
 the design's grid by its simulated ROA on that model: what the LQR baseline does on the true
 plant with plant rollouts, here for no plant samples at all.
@@ -20,7 +20,7 @@ import torch
 
 from ni4c_envs.system import ControlSystem, EquilibriumWarning
 from ni4c_learn.design import R_SCALES, design_weight, held_input_radius, redesign
-from ni4c_learn.rollout import Rollout, rollout, wrap_starts
+from ni4c_learn.judge.rollout import Rollout, rollout, wrap_starts
 
 if TYPE_CHECKING:
     from ni4c_learn.trainer import NI4C
@@ -62,7 +62,7 @@ def learned_plant(model, system: ControlSystem) -> ControlSystem:
 def model_roa(plant: ControlSystem, policy, n: int, horizon: float, seed: int,
               settle: float | None = None) -> float:
     """Fraction of ``n`` uniform starts of the ROA box that ``policy`` brings to x_eq on
-    ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.roa`; with ``settle``,
+    ``plant`` within ``horizon`` seconds (the ROA rule of `ni4c_learn.judge.roa`; with ``settle``,
     `rollout`'s early verdict, e.g. `SETTLE`, as the fit's comparisons use)."""
     return float(model_rollout(plant, policy, n, horizon, seed, settle)[1].success.mean())
 

@@ -479,7 +479,7 @@ class NI4C:
         """The learner's own V (`ni4c_learn.lyapunov`: ``eᵀQe`` with the system's, the Riccati
         or the trained Q, or the convex neural V) as a batched numpy callable
         ``(B, nx) -> (B,)``; for a quadratic V its attribute ``S`` is Q (what
-        `ni4c_learn.certify` certifies sublevel sets of)."""
+        `ni4c_learn.judge.certify` certifies sublevel sets of)."""
         return numpy_lyapunov(self.model.fs.V, self.system)
 
     # ------------------------------------------------------------------ persistence

@@ -19,7 +19,7 @@ from baselines.callbacks import ROACheckpoint
 from baselines.lqr import linearize
 from baselines.ppo import PPO_DEFAULTS, RegionReset, ppo_settings
 from ni4c_envs import ControlEnv, ControlSystem
-from ni4c_learn.roa import estimate_roa
+from ni4c_learn.judge.roa import estimate_roa
 
 torch.set_num_threads(1)
 

@@ -20,9 +20,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from baselines.registry import get_method, register_method
 from benchmarks import bench
 from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn.judge.methods import get_method, register_method
 
 ENV_ID = "BenchLinear-v0"
 
@@ -59,7 +59,7 @@ if ENV_ID not in gym.registry:
 
 # ----------------------------------------------------------------------------------- the fakes
 class _FakeBase:
-    """Follows `baselines.registry.Method`."""
+    """Follows `ni4c_learn.judge.methods.Method`."""
 
     gain = np.zeros((1, 2))
 
@@ -185,7 +185,7 @@ def test_fake_methods_tables_failures_and_resume(tmp_path, capsys):
 
 
 def test_table_equals_estimate_roa_of_saved_policy(tmp_path):
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     env_dir = _run(tmp_path, "--n-eval", "120", methods="bgain", jobs="1")
     rows = _read_csv(env_dir / "table.csv")
@@ -280,7 +280,7 @@ def test_real_methods_end_to_end(tmp_path):
         assert (env_dir / name).is_file(), name
     assert any((out / "tb").rglob("events.out.tfevents*"))
     # the table is what the shared estimator gives for each saved (reloaded) policy
-    from ni4c_learn.roa import estimate_roa
+    from ni4c_learn.judge.roa import estimate_roa
 
     cfg = json.loads((env_dir / "config.json").read_text())
     env = gym.make("NLinkPendulum-v0", n=2)
@@ -351,7 +351,7 @@ def test_run_cell_is_pure_and_pickles(tmp_path):
 
 
 def test_simulate_is_the_project_rollout():
-    from ni4c_learn.rollout import rollout
+    from ni4c_learn.judge.rollout import rollout
 
     system = make_system()
     policy = GainMethod(None).policy

@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 import ni4c_envs  # noqa: F401
-from baselines.registry import register_method
 from benchmarks import bench, cell_eval, tables
 from ni4c_envs import ControlEnv, ControlSystem
-from ni4c_learn.roa import estimate_roa
+from ni4c_learn.judge.methods import register_method
+from ni4c_learn.judge.roa import estimate_roa
 
 ENV_ID = "BenchStable-v0"
 
@@ -61,7 +61,7 @@ class _EllipseV:
 
 class ZeroWithV:
     """u = 0 with its own Lyapunov function V = x1^2 + 4 x2^2 (follows
-    `baselines.registry.Method`)."""
+    `ni4c_learn.judge.methods.Method`)."""
 
     def __init__(self, env, seed=0):
         self.env, self.seed = env, seed

@@ -1,4 +1,4 @@
-"""Certified ROA (`ni4c_learn.certify`): analytic levels, soundness, failures, CLI."""
+"""Certified ROA (`ni4c_learn.judge.certify`): analytic levels, soundness, failures, CLI."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 import ni4c_envs  # noqa: F401
 from baselines.lqr import LQR
 from ni4c_envs import ControlEnv, ControlSystem
-from ni4c_learn.certify import certified_summary, certify_roa, classify, lqr_riccati
-from ni4c_learn.roa import estimate_roa
-from ni4c_learn.rollout import rollout
+from ni4c_learn.judge.certify import certified_summary, certify_roa, classify, lqr_riccati
+from ni4c_learn.judge.roa import estimate_roa
+from ni4c_learn.judge.rollout import rollout
 
 FAST = dict(n=4000, n_search=4000, restarts=16, search_steps=15, n_volume=4000)
 
@@ -176,7 +176,7 @@ def test_torch_V_and_duck_typed_lyapunov_function(di_wide):
 
 
 def test_cli_certifies_a_saved_lqr(tmp_path, capsys):
-    from ni4c_learn.certify_cli import main
+    from ni4c_learn.judge.certify_cli import main
 
     env = gym.make("VehiclePath-v0")
     lqr = LQR(env, R=1e-2).fit()

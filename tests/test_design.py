@@ -89,7 +89,7 @@ def test_lqr_seeded_policy_has_the_design_gain_as_its_linear_part_after_training
     import torch
 
     from ni4c_learn import NI4C
-    from ni4c_learn.linearize import closed_loop_jacobian
+    from ni4c_learn.judge.linearize import closed_loop_jacobian
 
     torch.set_num_threads(1)
     env = _linear_env(10.0)

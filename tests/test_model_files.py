@@ -24,7 +24,7 @@ import torch
 from stable_baselines3.common.save_util import json_to_data
 
 import ni4c_envs  # noqa: F401  (registers the ids)
-import ni4c_learn.linearize
+import ni4c_learn.judge.linearize
 from baselines import LQR, PPO
 from baselines import lqr as lqr_module
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
@@ -276,4 +276,4 @@ def test_lqr_round_trip_and_non_numeric_arrays(tmp_path, lqr_dir, pendulum):
 
 
 def test_lqr_uses_the_project_linearisation():
-    assert lqr_module.linearize is ni4c_learn.linearize.linearize
+    assert lqr_module.linearize is ni4c_learn.judge.linearize.linearize

@@ -19,7 +19,7 @@ import torch
 
 import ni4c_envs  # noqa: F401
 from ni4c_learn import NI4C
-from ni4c_learn.linearize import closed_loop_jacobian
+from ni4c_learn.judge.linearize import closed_loop_jacobian
 
 torch.set_num_threads(1)
 

@@ -11,8 +11,8 @@ from test_ni4c_plants import double_integrator, inverted_pendulum, tracking_inte
 
 from ni4c_learn import NI4C, TrainingDivergedError, failure_probability
 from ni4c_learn.data import Dataset, collect
-from ni4c_learn.linearize import closed_loop_jacobian
-from ni4c_learn.roa import estimate_roa
+from ni4c_learn.judge.linearize import closed_loop_jacobian
+from ni4c_learn.judge.roa import estimate_roa
 
 torch.set_num_threads(1)
 TINY = dict(n_train=1000, n_val=300, epochs=8, progress=False)

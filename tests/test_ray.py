@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 import ray
 
-from baselines.registry import register_method
 from benchmarks import bench
 from benchmarks.cells import Task
 from benchmarks.ray_backend import RayBackend
+from ni4c_learn.judge.methods import register_method
 
 MARKERS_ENV = "NI4C_TEST_RAY_MARKERS"
 ENV = ["--env", "VehiclePath-v0"]
@@ -36,7 +36,7 @@ TIMING = {"fit_seconds", "eval_seconds", "certified_seconds"}  # wall times diff
 
 # ----------------------------------------------------------------------------- a test method
 class SleepMethod:
-    """Follows `baselines.registry.Method`: u = 0; ``fit`` writes ``<seed>.pid`` (this worker's
+    """Follows `ni4c_learn.judge.methods.Method`: u = 0; ``fit`` writes ``<seed>.pid`` (this worker's
     pid) under ``$NI4C_TEST_RAY_MARKERS`` and, for seed 1, sleeps (the test kills it)."""
 
     def __init__(self, env, seed=0):

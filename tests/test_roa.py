@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ni4c_envs import ControlEnv, ControlSystem
-from ni4c_learn.roa import estimate_roa, get_system, wilson_interval
+from ni4c_learn.judge.roa import estimate_roa, get_system, wilson_interval
 
 
 def _linear_system(a: float, nx: int = 2, **kw) -> ControlSystem:
@@ -239,8 +239,8 @@ def test_fast_energy_and_bounds_match_system_methods():
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401
-    from ni4c_learn.rollout import bounds_checker as _bounds_checker
-    from ni4c_learn.rollout import energy_function as _energy
+    from ni4c_learn.judge.rollout import bounds_checker as _bounds_checker
+    from ni4c_learn.judge.rollout import energy_function as _energy
 
     rng = np.random.default_rng(0)
     track = gym.make("NLinkPendulumTrack-v0").unwrapped.system
@@ -259,7 +259,7 @@ def test_fast_energy_and_bounds_match_system_methods():
 
 
 def test_settle_keeps_the_verdicts_in_fewer_steps():
-    from ni4c_learn.rollout import rollout
+    from ni4c_learn.judge.rollout import rollout
 
     sysm = _cubic_system()
     x0 = np.random.default_rng(4).uniform(-1.5, 1.5, size=(500, 2))

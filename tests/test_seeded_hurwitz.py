@@ -11,7 +11,7 @@ import pytest
 import ni4c_envs  # noqa: F401
 from benchmarks.suite_def import PAPER_PLANTS
 from ni4c_learn import NI4C
-from ni4c_learn.linearize import closed_loop_jacobian
+from ni4c_learn.judge.linearize import closed_loop_jacobian
 
 PLANTS = PAPER_PLANTS  # every registered plant, in the configurations the bench compares
 

@@ -11,7 +11,7 @@ import pytest
 import ni4c_envs  # noqa: F401  (registers the ids)
 from benchmarks import vehicle_limit as vl
 from ni4c_envs.vehicle import make_vehicle_path_system
-from ni4c_learn.rollout import rollout
+from ni4c_learn.judge.rollout import rollout
 
 SMAX = np.pi / 6
 KAPPAS = (0.0, 0.1, -0.1)

@@ -229,8 +229,8 @@ class DepthAblation(_OptionSweep):
     option = "depth"
 
     def values(self, ctx: Any, spec: dict[str, Any]) -> list[tuple[Any, str, bool]]:
-        from baselines.registry import get_method
         from benchmarks.cells import make_env
+        from ni4c_learn.judge.methods import get_method
 
         s = self.settings(ctx)
         env = make_env(spec["id"], spec["kwargs"])

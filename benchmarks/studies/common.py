@@ -71,7 +71,7 @@ def variant(base: Task, folder: Path, label: str, options: dict | None = None,
         return base
     fpickle = base.factory_pickle
     if fpickle is None:  # a built-in: its label is no registry name, so ship the class
-        from baselines.registry import get_method
+        from ni4c_learn.judge.methods import get_method
 
         fpickle = pickle.dumps(get_method(base.method))
     return dataclasses.replace(base, method=label, options=opts, budget=bud,
@@ -180,7 +180,7 @@ def load_policy(task: Task, env: Any) -> Any:
     if task.factory_pickle is not None:
         factory = pickle.loads(task.factory_pickle)  # noqa: S301 - pickled by this run
     else:
-        from baselines.registry import get_method
+        from ni4c_learn.judge.methods import get_method
 
         factory = get_method(task.method)
     return factory.load(str(task.model_dir / "model"), env)

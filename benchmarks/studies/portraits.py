@@ -41,7 +41,7 @@ class RandomWeights(Study):
     def run(self, ctx: Any, folder: Path, records: list) -> dict:
         import torch
 
-        from baselines.registry import get_method
+        from ni4c_learn.judge.methods import get_method
 
         s = self.settings(ctx)
         env = make_env(*PLANT_2D)

@@ -52,9 +52,9 @@ class Algorithm2(Study):
         return [] if t is None else [t]
 
     def run(self, ctx: Any, folder: Path, records: list) -> dict:
-        from baselines.registry import get_method
         from ni4c_learn.algorithm2 import fit_iterative
-        from ni4c_learn.roa import estimate_roa
+        from ni4c_learn.judge.methods import get_method
+        from ni4c_learn.judge.roa import estimate_roa
 
         s = self.settings(ctx)
         args = ctx.args
@@ -134,7 +134,7 @@ class MCDropout(Study):
     name = "mc_dropout"
 
     def run(self, ctx: Any, folder: Path, records: list) -> dict:
-        from baselines.registry import get_method
+        from ni4c_learn.judge.methods import get_method
         from ni4c_learn.studies import failure_probability
 
         s = self.settings(ctx)

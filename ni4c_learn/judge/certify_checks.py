@@ -1,4 +1,4 @@
-"""The decrease condition of `ni4c_learn.certify`, evaluated point by point (internal).
+"""The decrease condition of `ni4c_learn.judge.certify`, evaluated point by point (internal).
 
 `VFun` is V over the full state (a quadratic ``e^T S e`` or a callable, with its gradient);
 `Checker` is the closed loop as the certificate sees it (the policy's clipped action held over one
@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ni4c_envs.system import wrap_angles
-from ni4c_learn.roa import get_system
+from ni4c_learn.judge.roa import get_system
 
 if TYPE_CHECKING:
-    from ni4c_learn.certify_levels import Level
+    from ni4c_learn.judge.certify_levels import Level
 
 __all__ = ["BIG", "VFun", "CountedPlant", "Checker", "central_points", "fd_jacobian",
            "grid_check"]

@@ -1,4 +1,4 @@
-"""Sublevel sets ``{V <= c}`` of `ni4c_learn.certify` (internal): steps 1 to 4 of its docstring.
+"""Sublevel sets ``{V <= c}`` of `ni4c_learn.judge.certify` (internal): steps 1 to 4 of its docstring.
 
 `error_domain` is the half-box of error coordinates V's level set must stay in; `Level` samples,
 projects and casts rays in the level sets (and bisects each ray to its first violation);
@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy import linalg
 
-from ni4c_learn.certify_checks import BIG, Checker, VFun, central_points, fd_jacobian
+from ni4c_learn.judge.certify_checks import BIG, Checker, VFun, central_points, fd_jacobian
 
 __all__ = ["error_domain", "Level", "containment_level", "local_ball", "Search"]
 
@@ -150,7 +150,7 @@ def containment_level(lv: Level, notes: list, n_face: int = 2000) -> float:
 
 
 def local_ball(lv: Level, n_shell: int, n_exo: int, notes: list) -> dict:
-    """Step 2: the inner-ball argument on the closed loop's linearisation (`ni4c_learn.certify`)."""
+    """Step 2: the inner-ball argument on the closed loop's linearisation (`ni4c_learn.judge.certify`)."""
     ck, V, s = lv.ck, lv.V, lv.ck.sys
     ne, disc = lv.ne, ck.condition == "discrete"
     exo = ck.exo_sample(lv.rng, n_exo if ck.exo else 1)

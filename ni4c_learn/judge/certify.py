@@ -30,8 +30,8 @@ fitted to its closed loop's linearisation), then
 Every true-plant evaluation (``system.f`` calls, 4 per RK4 step) is counted in
 ``Certificate.plant_queries``.
 
-This module holds the public API and the mode logic; `ni4c_learn.certify_checks` evaluates V and
-the decrease condition (and the grid mode's cells), `ni4c_learn.certify_levels` does steps 1 to 4
+This module holds the public API and the mode logic; `ni4c_learn.judge.certify_checks` evaluates V and
+the decrease condition (and the grid mode's cells), `ni4c_learn.judge.certify_levels` does steps 1 to 4
 on V's sublevel sets.
 """
 
@@ -46,10 +46,10 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 
-from ni4c_learn.certify_checks import Checker, CountedPlant, VFun, fd_jacobian, grid_check
-from ni4c_learn.certify_levels import Level, Search, containment_level, local_ball
-from ni4c_learn.linearize import closed_loop_jacobian
-from ni4c_learn.roa import get_system, wilson_interval
+from ni4c_learn.judge.certify_checks import Checker, CountedPlant, VFun, fd_jacobian, grid_check
+from ni4c_learn.judge.certify_levels import Level, Search, containment_level, local_ball
+from ni4c_learn.judge.linearize import closed_loop_jacobian
+from ni4c_learn.judge.roa import get_system, wilson_interval
 
 __all__ = ["Certificate", "certify_roa", "classify", "certified_summary", "certificate_summary",
            "lqr_riccati"]
@@ -386,7 +386,7 @@ def _statement(cert: Certificate, local: dict) -> str:
 def classify(cert: Certificate, roa_result: Any) -> dict[str, Any]:
     """Score ``{V <= c}`` as a classifier of the simulated outcomes of shared starts.
 
-    ``roa_result`` is an `ni4c_learn.roa.ROAResult` (its ``x0`` and ``success``). A sound
+    ``roa_result`` is an `ni4c_learn.judge.roa.ROAResult` (its ``x0`` and ``success``). A sound
     certificate contains no start that fails in simulation (``contained_failed == 0``).
     """
     x0, ok = np.asarray(roa_result.x0), np.asarray(roa_result.success, dtype=bool)

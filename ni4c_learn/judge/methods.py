@@ -85,7 +85,7 @@ def check_method(factory: Any) -> None:
         missing += [n for n in _INSTANCE_METHODS if not callable(getattr(factory, n, None))]
     if missing:
         name = getattr(factory, "__qualname__", repr(factory))
-        raise TypeError(f"{name} does not follow baselines.registry.Method: missing "
+        raise TypeError(f"{name} does not follow ni4c_learn.judge.methods.Method: missing "
                         f"{', '.join(missing)} (see the Method protocol's docstring)")
 
 

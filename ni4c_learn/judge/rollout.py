@@ -2,7 +2,7 @@
 
 ``rollout(system, policy, x0, n_steps)`` advances all starts at once with `ControlSystem.step`
 (classical RK4 over ``system.dt``, the policy's action clipped to the bound and held over the
-step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.roa` documents the rule):
+step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.judge.roa` documents the rule):
 
 * a row **fails** the step its state leaves X (``"left_X"``) or becomes NaN/inf
   (``"non_finite"``), or when the policy returns a NaN/inf action for it
@@ -117,7 +117,7 @@ def rollout(
     policy : callable
         ``policy(x) -> u`` (or ``policy(x, rows)`` with ``rows_arg``) on float64 ``(B, nx)``
         states, ``(B, nu)`` (or ``(B,)`` for ``nu == 1``) actions in physical units; states
-        with ``|x_i| < 1e-30`` are passed as exact zeros (see `ni4c_learn.roa.estimate_roa`).
+        with ``|x_i| < 1e-30`` are passed as exact zeros (see `ni4c_learn.judge.roa.estimate_roa`).
     x0 : numpy.ndarray, shape (N, nx)
         Finite starts (angles already wrapped).
     n_steps : int

@@ -35,7 +35,7 @@ def parse_kwargs(items: list[str]) -> dict[str, Any]:
 
 def load_model(method: str, model_dir: str, env: Any, trust_pickle: bool = False) -> Any:
     """Load a saved ``lqr``/``ppo``/``ni4c`` (or registered) model for ``env``."""
-    from baselines.registry import get_method
+    from ni4c_learn.judge.methods import get_method
 
     cls = get_method(method)
     if method.lower() == "ppo":
@@ -65,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401  (registers the plants)
-    from ni4c_learn.certify import certify_roa
     from ni4c_learn.io import atomic_write_json
+    from ni4c_learn.judge.certify import certify_roa
 
     env = gym.make(a.env, **parse_kwargs(a.env_kwargs))
     model = load_model(a.method, a.model, env, a.trust_pickle)

@@ -44,7 +44,7 @@ import numpy as np
 
 from ni4c_envs.system import ControlSystem, wrap_angles
 from ni4c_learn.io import to_jsonable
-from ni4c_learn.rollout import FAIL_REASONS, rollout
+from ni4c_learn.judge.rollout import FAIL_REASONS, rollout
 
 __all__ = ["ROAResult", "estimate_roa", "wilson_interval", "slice_grid", "get_system"]
 
