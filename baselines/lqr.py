@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs.system import ControlSystem, as_batch
-from ni4c_learn.design import feedforward_table, phase_lookup
+from ni4c_learn.judge.linearize import feedforward_table, phase_lookup
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json
 from ni4c_learn.judge.linearize import linearize  # the project's one linearisation (re-exported)
 
@@ -221,7 +221,7 @@ class LQR:
         return K, np.linalg.eigvals(Ae - Be @ Ke)
 
     def _feedforward_table(self, f: Any) -> tuple[int | None, np.ndarray | None, int]:
-        """`ni4c_learn.design.feedforward_table` of this plant (none when turned off)."""
+        """`ni4c_learn.judge.linearize.feedforward_table` of this plant (none when turned off)."""
         if not self.feedforward:
             return None, None, 0
         return feedforward_table(f, self.system, self.n_phase, self.fd_step)

@@ -6,7 +6,7 @@ and ``NLinkPendulumTrack-v0``. Bring your own plant with ``ControlEnv(ControlSys
 
 from gymnasium.envs.registration import register, registry
 
-from ni4c_envs.env import ControlEnv, ControlVectorEnv
+from ni4c_envs.env import ControlEnv, ControlVectorEnv, control_env
 from ni4c_envs.system import ControlSystem, EquilibriumWarning
 from ni4c_envs.wrappers import ZeroInputQuery
 
@@ -17,6 +17,7 @@ __all__ = [
     "ZeroInputQuery",
     "EquilibriumWarning",
     "ENV_IDS",
+    "control_env",
 ]
 
 _ENVS = {

@@ -13,9 +13,26 @@ from gymnasium.vector.utils import batch_space
 
 from ni4c_envs.system import ControlSystem, as_batch, rk4_step, wrap_angles
 
-__all__ = ["ControlEnv", "ControlVectorEnv", "PlantEnv", "PlantVectorEnv"]
+__all__ = ["ControlEnv", "ControlVectorEnv", "PlantEnv", "PlantVectorEnv", "control_env"]
 
 DEFAULT_HORIZON = 200  # the paper's RL episode length (steps); also the registered limit
+
+
+def control_env(env: Any, need_f: bool = True) -> tuple[Any, ControlSystem]:
+    """``(env.unwrapped, its ControlSystem)`` of an ni4c env, or a ValueError naming what lacks.
+
+    The one check that an object is a plant of this suite: ``env.unwrapped.system`` is a
+    `ControlSystem` and, with ``need_f``, ``env.unwrapped.f`` is its black-box vector field.
+    A bare `ControlSystem` is accepted where ``need_f`` is False (the judge simulates it)."""
+    if isinstance(env, ControlSystem) and not need_f:
+        return env, env
+    base = getattr(env, "unwrapped", env)
+    system = getattr(base, "system", None)
+    if not isinstance(system, ControlSystem) or (need_f and not callable(getattr(base, "f", None))):
+        wanted = "env.unwrapped.system and env.unwrapped.f" if need_f else (
+            "a ControlSystem, or env.unwrapped.system")
+        raise ValueError(f"expected an ni4c ControlEnv ({wanted}), got {type(env).__name__}")
+    return base, system
 
 
 def _spaces(system: ControlSystem) -> tuple[spaces.Box, spaces.Box]:

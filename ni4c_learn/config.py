@@ -100,7 +100,7 @@ class ModelConfig:
     (`ni4c_learn.surrogate.keep_better_policy`)."""
     feedforward: bool = True
     """With ``policy="lqr"`` on a plant with a reference phase (one exogenous angle, a tracking
-    task): a phase feed-forward table from the black box (`ni4c_learn.design.feedforward_table`)
+    task): a phase feed-forward table from the black box (`ni4c_learn.judge.linearize.feedforward_table`)
     replaces ``u_eq`` in π, so π holds the error at zero along the whole reference."""
     gain_r: float | None = None
     """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps

@@ -27,9 +27,9 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import eigvalsh, expm, solve_continuous_are
+from scipy.linalg import eigvalsh, expm
 
-from ni4c_learn.judge.linearize import linearize
+from ni4c_learn.judge.linearize import feedforward_table, linearize, lqr, phase_lookup
 
 __all__ = [
     "LinearDesign",
@@ -37,9 +37,6 @@ __all__ = [
     "redesign",
     "design_weight",
     "held_input_radius",
-    "phase_coordinate",
-    "feedforward_table",
-    "phase_lookup",
     "decay_alpha",
     "linear_region_level",
     "R_SCALES",
@@ -188,10 +185,9 @@ def _lqr(Ae, Be, Q, ubar, r) -> tuple[np.ndarray, np.ndarray] | None:
     """``(S, K)`` of the LQR problem with ``R = r · diag(1/ū²)``, or None where it has none."""
     R = r * np.diag(1.0 / ubar**2)
     try:
-        S = solve_continuous_are(Ae, Be, Q, R)
+        K, S = lqr(Ae, Be, Q, R)
     except (np.linalg.LinAlgError, ValueError):
         return None
-    K = np.linalg.solve(R, Be.T @ S)
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(S))):
         return None
     return 0.5 * (S + S.T), K
@@ -207,70 +203,6 @@ def held_input_radius(A: np.ndarray, B: np.ndarray, K: np.ndarray, dt: float) ->
     M[:ne, :ne], M[:ne, ne:] = A, B
     E = expm(M * float(dt))
     return float(np.abs(np.linalg.eigvals(E[:ne, :ne] - E[:ne, ne:] @ K)).max())
-
-
-def phase_coordinate(system) -> int | None:
-    """The exogenous coordinate when it is the only one and an angle (a tracking task's
-    reference phase), else None: where holding the error at zero needs a phase feed-forward."""
-    exo = [i for i in range(system.state_dim) if i not in system.error_indices]
-    return exo[0] if len(exo) == 1 and exo[0] in system.angle_indices else None
-
-
-def feedforward_table(f, system, n_phase: int = 128, fd_step: float = 1e-5
-                      ) -> tuple[int | None, np.ndarray | None, int]:
-    """Newton solve of ``f_e(x_eq with phase φ, u) = 0`` on ``n_phase`` phases.
-
-    ``f`` is the black box (every evaluation of a phase batch counts ``n_phase`` queries; the
-    input Jacobian is a central difference). Used by NI4C's design and the LQR baseline alike.
-
-    Returns
-    -------
-    index : int or None
-        The phase coordinate (`phase_coordinate`); None (and no queries) when there is none.
-    table : numpy.ndarray or None
-        ``(n_phase, nu)`` inputs on ``linspace(-π, π, n_phase, endpoint=False)``, clipped to
-        the bound (read with `phase_lookup`).
-    queries : int
-    """
-    j = phase_coordinate(system)
-    if j is None:
-        return None, None, 0
-    e, nu = list(system.error_indices), system.action_dim
-    phases = np.linspace(-np.pi, np.pi, int(n_phase), endpoint=False)
-    X = np.repeat(system.x_eq[None, :], len(phases), axis=0)
-    X[:, j] = phases
-    u = np.repeat(system.u_eq[None, :], len(phases), axis=0)
-    h = fd_step * np.maximum(1.0, np.abs(system.u_eq))
-    n_q = 0
-    for _ in range(6):
-        F = np.asarray(f(X, u), dtype=np.float64)[:, e]
-        n_q += len(phases)
-        if not np.isfinite(F).all():
-            raise ValueError(
-                f"{system.name}: f is not finite on the reference at some phases of coordinate "
-                f"{j}; a feed-forward table needs f along the whole circle (feedforward=False "
-                "turns it off)")
-        if np.abs(F).max() < 1e-9:
-            break
-        Bk = np.empty((len(phases), len(e), nu))
-        for k in range(nu):
-            d = np.zeros(nu)
-            d[k] = h[k]
-            Bk[:, :, k] = (f(X, u + d)[:, e] - f(X, u - d)[:, e]) / (2.0 * h[k])
-            n_q += 2 * len(phases)
-        u = u - np.einsum("pij,pj->pi", np.linalg.pinv(Bk), F)
-    return j, np.clip(u, system.u_low, system.u_high), n_q
-
-
-def phase_lookup(table: np.ndarray, phase: np.ndarray) -> np.ndarray:
-    """``table`` (n_phase, nu) of `feedforward_table` at phases ``phase`` (B,): periodic
-    linear interpolation, (B, nu)."""
-    n = table.shape[0]
-    pos = (np.asarray(phase, dtype=np.float64) + np.pi) / (2.0 * np.pi) * n
-    lo = np.floor(pos)
-    w = (pos - lo)[:, None]
-    i0 = lo.astype(np.int64) % n
-    return (1.0 - w) * table[i0] + w * table[(i0 + 1) % n]
 
 
 def redesign(design: LinearDesign, system, r: float, Q=None) -> LinearDesign:

@@ -19,7 +19,7 @@ from torch import nn
 
 from ni4c_learn.config import ModelConfig, TrainConfig
 from ni4c_learn.data import Dataset
-from ni4c_learn.design import phase_coordinate
+from ni4c_learn.judge.linearize import phase_coordinate
 from ni4c_learn.lyapunov import make_lyapunov
 from ni4c_learn.nets import (
     BoundedPolicy,

@@ -285,7 +285,7 @@ class BoundedPolicy(nn.Module):
     training starts from the saturated linear law.
 
     With a reference phase (``phase_index``, seeded only) ``u_eq`` becomes the feed-forward
-    ``u_ff(φ)`` of a table (buffer ``ff_table``, `ni4c_learn.design.feedforward_table`) and x_eq
+    ``u_ff(φ)`` of a table (buffer ``ff_table``, `ni4c_learn.judge.linearize.feedforward_table`) and x_eq
     the reference point ``x_ref(x)`` (x_eq with x's phase): b, σ'(b), ρ and ``m(x̃_ref)`` are taken
     there, so π holds the error at zero along the whole reference.
     """

@@ -8,7 +8,8 @@ import torch
 import ni4c_envs  # noqa: F401
 from ni4c_envs import ControlEnv, ControlSystem
 from ni4c_learn import NI4C
-from ni4c_learn.design import held_input_radius, phase_lookup, redesign
+from ni4c_learn.design import held_input_radius, redesign
+from ni4c_learn.judge.linearize import phase_lookup
 from ni4c_learn.judge.rollout import rollout
 from ni4c_learn.surrogate import (
     FINALISTS,
