@@ -1,16 +1,21 @@
-"""Write the README's *Results* and *Does it reproduce?* sections from committed tables.
+"""Write the generated results of the README and of ``docs/results.md`` from committed tables.
 
 Usage::
 
     python -m benchmarks.paper_report [--results benchmarks/results/paper \\
-        --results benchmarks/results/paper_budget] [--readme README.md] [--print]
+        --results benchmarks/results/paper_budget] [--readme README.md] \\
+        [--results-doc docs/results.md] [--root .] [--print]
 
-Every number written comes from a table a bench or suite run committed: per plant, the first
-``--results`` folder holding ``<plant>/results.json`` (the head-to-head) and, for the studies,
-``<folder>/studies/<name>/table.json``. What no folder holds is reported as *not run*, never
-filled in. The generated Markdown replaces what lies between ``<!-- paper-results -->`` /
-``<!-- /paper-results -->`` and ``<!-- paper-reproduce -->`` / ``<!-- /paper-reproduce -->``
-in the README (atomic write); ``--print`` prints it instead.
+Every number written comes from a JSON table a bench or suite run committed: per plant, the
+first ``--results`` folder holding ``<plant>/results.json`` (the head-to-head) and, for the
+studies, ``<folder>/studies/<name>/table.json``; the record's time sums the cells' own JSON
+records. What no folder holds is reported as *not run*, never filled in. Three sections, each
+between its markers: the headline table (``<!-- paper-headline -->``, in the README), the full
+head-to-head table with its figures (``<!-- paper-results -->``) and the paper's claims
+(``<!-- paper-reproduce -->``), both in ``docs/results.md``. Each file gets the sections whose
+markers it holds (atomic write); ``--print`` prints them instead. Paths in the text are
+relative to ``--root`` (default: the README's folder), links relative to the file they are in,
+so the output does not depend on where the files are written.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,14 +33,23 @@ from benchmarks.cells import env_tag
 from benchmarks.suite_def import PAPER_METHODS, PAPER_PLANTS
 from ni4c_learn.io import atomic_write_text
 
-__all__ = ["results_section", "reproduce_section", "update_readme", "main", "MARKERS"]
+__all__ = ["headline_section", "results_section", "reproduce_section", "update_file", "main",
+           "MARKERS"]
 
 DEFAULT_RESULTS = ("benchmarks/results/paper", "benchmarks/results/paper_budget")
-MARKERS = {"results": ("<!-- paper-results -->", "<!-- /paper-results -->"),
+MARKERS = {"headline": ("<!-- paper-headline -->", "<!-- /paper-headline -->"),
+           "results": ("<!-- paper-results -->", "<!-- /paper-results -->"),
            "reproduce": ("<!-- paper-reproduce -->", "<!-- /paper-reproduce -->")}
 COMPARABLE = 0.02  # "comparable" ROA: within 2 percentage points
 BEYOND = 0.5  # "the ROA extends beyond the training region": most starts outside it converge
 CART_POLE = ("CartPole-NI4C-v0", {})
+HEADLINE = (("ni4c", "NI4C (`ni4c`)"), ("ni4c-paper", "paper's method (`ni4c-paper`)"),
+            ("lqr", "LQR"), ("ppo", "PPO"))
+
+
+def _rel(path: Path, base: Path) -> str:
+    """``path`` relative to ``base`` (``..`` where needed), with forward slashes."""
+    return Path(os.path.relpath(path, base)).as_posix()
 
 
 def _f(v: Any, d: int = 3) -> str:
@@ -94,68 +109,102 @@ def _ms(stat: dict[str, Any], d: int = 3) -> str:
     return f"{stat['mean']:.{d}f} ± {(stat.get('std') or 0.0):.{d}f}"
 
 
-def results_section(folders: Sequence[Path], root: Path) -> str:
-    """The Results table (every plant × method) and the key figures, as Markdown."""
+def results_section(folders: Sequence[Path], root: Path, link_base: Path | None = None) -> str:
+    """The full table (every plant × method) and the key figures, as Markdown; sources
+    relative to ``root``, links relative to ``link_base`` (default ``root``)."""
+    base = root if link_base is None else link_base
     lines = ["| plant | method | seeds ok | ROA (mean ± std) | 95% interval | ROA, loose V̄ | "
              "inside train | outside train | plant samples | fit time [s] | source |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     figs = []
     for env_id, kw in PAPER_PLANTS:
-        tag = env_tag(env_id, kw)
-        where, res = _plant_results(folders, tag)
+        where, res = _plant_results(folders, env_tag(env_id, kw))
         for m in PAPER_METHODS:
             st = _method_stats(res, m) if res else None
             if st is None:
                 lines.append(f"| {_label(env_id, kw)} | {m} | – | not run | | | | | | | |")
                 continue
             ci = st["ci"]
-            src = where.relative_to(root) if where.is_relative_to(root) else where
             lines.append(
                 f"| {_label(env_id, kw)} | {m} | {st['seeds']} | {_ms(st['roa_fraction'])} | "
                 + (f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "–")
                 + f" | {_ms(st['roa_loose'])} | {_ms(st['roa_inside_train'])} | "
                 f"{_ms(st['roa_outside_train'])} | "
-                f"{_ms(st['plant_samples'], 0)} | {_ms(st['fit_seconds'], 1)} | `{src}` |")
-        if where is not None and (where / "roa_maps.png").exists():
-            figs.append(f"[{_label(env_id, kw)}]({(where / 'roa_maps.png').relative_to(root)})"
-                        if (where / "roa_maps.png").is_relative_to(root) else "")
+                f"{_ms(st['plant_samples'], 0)} | {_ms(st['fit_seconds'], 1)} | "
+                f"`{_rel(where, root)}` |")
+        if where is not None and (where / "roa_maps.png").is_file():
+            figs.append(f"[{_label(env_id, kw)}]({_rel(where / 'roa_maps.png', base)})")
     notes = ["", "ROA: fraction of the plant's shared evaluation starts the closed loop brings to "
-             "x_eq (the README's rule); mean ± std over seeds; 95% interval: the union of the "
-             "per-seed Wilson intervals; loose: the same trajectories judged by V̄ ≤ 5e-2 "
+             "x_eq (the ROA rule of the judge); mean ± std over seeds; 95% interval: the union "
+             "of the per-seed Wilson intervals; loose: the same trajectories judged by V̄ ≤ 5e-2 "
              "instead of the paper's 1e-3; plant samples: each method's own count "
              "(`plant_samples`). *not run*: no committed table holds that cell yet."]
     if figs:
-        notes.append("ROA maps: " + " · ".join(f for f in figs if f) + ".")
+        notes.append("ROA maps: " + " · ".join(figs) + ".")
     studies = []
     for f in folders:
-        for fig in sorted((f / "studies").glob("*/figure.png")):
-            if fig.is_relative_to(root):
-                studies.append(f"[{fig.parent.name}]({fig.relative_to(root)})")
+        studies = [f"[{fig.parent.name}]({_rel(fig, base)})"
+                   for fig in sorted((f / "studies").glob("*/figure.png"))]
         if studies:
             break
     notes.append("Study figures: " + (" · ".join(studies) if studies else
                                       "not run yet (`ni4c-bench --suite paper`)") + ".")
-    notes += [f"\n![{label}]({path})" for label, path in _key_figures(folders, root)]
+    notes += [f"\n![{label}]({_rel(path, base)})" for label, path in _key_figures(folders)]
     notes.append(suite_time_note(folders[0]))
     return "\n".join(lines + notes)
+
+
+def _big(v: float | None) -> str:
+    """A sample count in K / M."""
+    if v is None:
+        return "–"
+    return f"{v / 1e6:.1f}M" if v >= 1e6 else f"{v / 1e3:.0f}K" if v >= 1e3 else f"{v:.0f}"
+
+
+def headline_section(folders: Sequence[Path], docs_link: str = "docs/results.md") -> str:
+    """The README's table: each method's mean ROA per plant and the plant samples it used."""
+    lines = ["| plant | " + " | ".join(label for _, label in HEADLINE)
+             + " | plant samples (NI4C / LQR / PPO) |", "|---|" + "---|" * (len(HEADLINE) + 1)]
+    n_eval, seeds = set(), set()
+    for env_id, kw in PAPER_PLANTS:
+        _, res = _plant_results(folders, env_tag(env_id, kw))
+        roa = {m: _stat(folders, env_id, kw, m, "roa_fraction") for m, _ in HEADLINE}
+        best = max((round(v, 3) for v in roa.values() if v is not None), default=None)
+        cells = [("not run" if v is None else f"**{v:.3f}**" if round(v, 3) == best
+                  else f"{v:.3f}") for v in roa.values()]
+        samples = " / ".join(_big(_stat(folders, env_id, kw, m, "plant_samples"))
+                             for m in ("ni4c", "lqr", "ppo"))
+        lines.append(f"| {_label(env_id, kw)} | " + " | ".join(cells) + f" | {samples} |")
+        cfg = (res or {}).get("config") or {}
+        n_eval.add(cfg.get("n_eval"))
+        seeds.add(", ".join(str(s) for s in cfg.get("seeds") or []))
+    starts = (f"{next(iter(n_eval)):,}" if len(n_eval) == 1 and None not in n_eval
+              else "the")
+    seed_text = next(iter(seeds)) if len(seeds) == 1 else "the committed seeds"
+    lines += ["", f"ROA: the fraction of {starts} shared starts of the plant's ROA box that the "
+              "closed loop brings to x_eq on the true plant (bold: the best), mean over seeds "
+              f"{seed_text}, at the paper's data budget; plant samples: every true-plant sample "
+              "a method used, its data and its tuning or selection rollouts. Intervals, figures "
+              f"and the paper's claims: [results]({docs_link})."]
+    return "\n".join(lines)
 
 
 KEY_FIGURES = (("NLinkPendulum-v0", {"n": 2}, "roa_maps.png"), (*CART_POLE, "roa_maps.png"))
 KEY_STUDIES = ("sample_efficiency", "algorithm2", "mc_dropout")
 
 
-def _key_figures(folders: Sequence[Path], root: Path) -> list[tuple[str, str]]:
+def _key_figures(folders: Sequence[Path]) -> list[tuple[str, Path]]:
     """The figures shown inline: the ROA maps of the 2-link and the cart-pole (where the
     methods differ most) and the headline studies, those that exist."""
     out = []
     for env_id, kw, name in KEY_FIGURES:
         where, _ = _plant_results(folders, env_tag(env_id, kw))
-        if where is not None and (where / name).is_file() and where.is_relative_to(root):
-            out.append((f"ROA maps, {_label(env_id, kw)}", str((where / name).relative_to(root))))
+        if where is not None and (where / name).is_file():
+            out.append((f"ROA maps, {_label(env_id, kw)}", where / name))
     for study in KEY_STUDIES:
         where, _ = _study(folders, study)
-        if where is not None and (where / "figure.png").is_file() and where.is_relative_to(root):
-            out.append((f"study: {study}", str((where / "figure.png").relative_to(root))))
+        if where is not None and (where / "figure.png").is_file():
+            out.append((f"study: {study}", where / "figure.png"))
     return out
 
 
@@ -377,16 +426,25 @@ def reproduce_section(folders: Sequence[Path]) -> str:
     return "\n".join(lines)
 
 
-def update_readme(readme: Path, sections: dict[str, str]) -> None:
-    """Replace the text between each section's markers (both must be present)."""
-    text = readme.read_text()
+def update_file(path: Path, sections: dict[str, str]) -> list[str]:
+    """Replace the text between the markers of each section ``path`` holds; returns their names
+    (a file holding none, or a start marker without its end, is an error)."""
+    text, done = path.read_text(), []
     for name, body in sections.items():
         start, end = MARKERS[name]
-        i, j = text.find(start), text.find(end)
-        if i < 0 or j < i:
-            raise ValueError(f"{readme} lacks the markers {start} ... {end}")
+        i = text.find(start)
+        if i < 0:
+            continue
+        j = text.find(end, i)
+        if j < 0:
+            raise ValueError(f"{path} has {start} without {end}")
         text = text[: i + len(start)] + "\n" + body.strip() + "\n" + text[j:]
-    atomic_write_text(readme, text)
+        done.append(name)
+    if not done:
+        raise ValueError(f"{path} holds none of the markers "
+                         + ", ".join(m[0] for m in MARKERS.values()))
+    atomic_write_text(path, text)
+    return done
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -396,18 +454,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--results", action="append", default=None,
                    help=f"results folder, repeatable, first wins (default {DEFAULT_RESULTS})")
     p.add_argument("--readme", default="README.md")
-    p.add_argument("--print", action="store_true", help="print instead of editing the README")
+    p.add_argument("--results-doc", default=None,
+                   help="the long results page (default: docs/results.md beside the README; "
+                        "skipped when the default does not exist)")
+    p.add_argument("--root", default=None,
+                   help="the repository root paths are written relative to (default: the "
+                        "README's folder)")
+    p.add_argument("--print", action="store_true", help="print instead of editing the files")
     args = p.parse_args(argv)
-    folders = [Path(f) for f in (args.results or DEFAULT_RESULTS)]
     readme = Path(args.readme)
-    root = readme.resolve().parent
-    folders = [f.resolve() for f in folders]
-    sections = {"results": results_section(folders, root), "reproduce": reproduce_section(folders)}
-    if args.print:
-        print("\n\n".join(sections.values()))
-        return 0
+    root = Path(args.root).resolve() if args.root else readme.resolve().parent
+    folders = [Path(f).resolve() for f in (args.results or DEFAULT_RESULTS)]
+    doc = Path(args.results_doc) if args.results_doc else readme.parent / "docs" / "results.md"
+    targets = [(readme, root)]
+    if args.results_doc or doc.is_file():  # its links: relative to where it lies beside the README
+        targets.append((doc, root / os.path.relpath(doc.resolve().parent, readme.resolve().parent)))
     try:
-        update_readme(readme, sections)
+        for path, base in targets:
+            sections = {"headline": headline_section(folders, _rel(root / "docs/results.md",
+                                                                   base)),
+                        "results": results_section(folders, root, base),
+                        "reproduce": reproduce_section(folders)}
+            if args.print:
+                print(f"## {path}\n\n" + "\n\n".join(sections.values()))
+                continue
+            update_file(path, sections)
     except (OSError, ValueError) as exc:
         print(f"paper_report: error: {exc}", file=sys.stderr)
         return 2

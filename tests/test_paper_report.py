@@ -1,8 +1,14 @@
-"""The README report's claims and time note, from hand-made tables with known verdicts."""
+"""The generated results (README and docs/results.md): claims and time note from hand-made
+tables with known verdicts, and the committed pages rebuilt byte for byte from the committed
+tables."""
 
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
+
+import pytest
 
 from benchmarks import paper_report
 from benchmarks.cells import env_tag
@@ -160,3 +166,50 @@ def test_seeds_column_counts_the_seeds_asked_for_not_only_the_cells_on_disk(tmp_
             for line in paper_report.results_section([tmp_path], tmp_path).splitlines()
             if line.startswith(f"| {paper_report._label(env_id, kw)} |")}
     assert rows == {"ni4c-paper": "–", "ni4c": "–", "lqr": "2/3", "ppo": "2/3"}
+
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = ("README.md", "docs/results.md")
+
+
+def test_committed_pages_are_what_the_committed_tables_generate(tmp_path):
+    """``python -m benchmarks.paper_report`` on the committed tables writes the committed README
+    and docs/results.md again, byte for byte (regenerated into a copy, then compared)."""
+    for page in PAGES:
+        (tmp_path / page).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ROOT / page, tmp_path / page)
+    results = [str(ROOT / f) for f in paper_report.DEFAULT_RESULTS]
+    argv = ["--root", str(ROOT), "--readme", str(tmp_path / "README.md")]
+    assert paper_report.main(argv + [a for f in results for a in ("--results", f)]) == 0
+    for page in PAGES:
+        assert (tmp_path / page).read_bytes() == (ROOT / page).read_bytes(), (
+            f"{page} is not what the committed tables give: run python -m benchmarks.paper_report")
+    readme = (ROOT / "README.md").read_text()
+    assert "<!-- paper-headline -->\n| plant | NI4C (`ni4c`)" in readme
+    doc = (ROOT / "docs" / "results.md").read_text()
+    assert "<!-- paper-results -->\n| plant | method | seeds ok |" in doc
+    assert "<!-- paper-reproduce -->\n| paper claim |" in doc
+    assert "](../benchmarks/results/paper/" in doc  # links relative to docs/
+
+
+def test_each_file_gets_the_sections_whose_markers_it_holds(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("a\n<!-- paper-headline -->\nold\n<!-- /paper-headline -->\nb\n")
+    assert paper_report.update_file(page, {"headline": "new", "results": "x"}) == ["headline"]
+    assert page.read_text() == "a\n<!-- paper-headline -->\nnew\n<!-- /paper-headline -->\nb\n"
+    page.write_text("no markers\n")
+    with pytest.raises(ValueError, match="holds none"):
+        paper_report.update_file(page, {"headline": "new"})
+    page.write_text("<!-- paper-results -->\n")
+    with pytest.raises(ValueError, match="without"):
+        paper_report.update_file(page, {"results": "new"})
+
+
+def test_headline_bolds_the_best_and_says_what_is_missing(tmp_path):
+    env_id, kw = PAPER_PLANTS[0]
+    _write_plant(tmp_path, env_id, kw, {"ni4c": {"roa_fraction": 0.9, "plant_samples": 30_014},
+                                        "lqr": {"roa_fraction": 0.8,
+                                                "plant_samples": 13_659_058}})
+    rows = paper_report.headline_section([tmp_path]).splitlines()
+    row = next(r for r in rows if r.startswith(f"| {paper_report._label(env_id, kw)} |"))
+    assert row.endswith("| **0.900** | not run | 0.800 | not run | 30K / 13.7M / – |")
