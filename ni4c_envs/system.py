@@ -7,6 +7,8 @@ system description.
 
 from __future__ import annotations
 
+import math
+
 import numbers
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -15,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ControlSystem", "EquilibriumWarning", "as_batch", "wrap_angles", "rk4_step"]
+__all__ = ["ControlSystem", "EquilibriumWarning", "as_batch", "wrap_angles", "wrap_to_pi",
+           "rk4_step"]
 
 VectorField = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -78,14 +81,32 @@ def as_batch(x: Any, dim: int, name: str = "x") -> tuple[np.ndarray, bool]:
     return arr, single
 
 
-def wrap_angles(x: np.ndarray, angle_indices: Sequence[int]) -> np.ndarray:
-    """Wrap the given columns of a (B, nx) array to [-pi, pi), in place; returns ``x``."""
-    if len(angle_indices):
-        idx = list(angle_indices)
-        ang = x[:, idx]
-        outside = (ang < -np.pi) | (ang >= np.pi)
-        if outside.any():  # leave in-range values bit-exact
-            x[:, idx] = np.where(outside, (ang + np.pi) % (2.0 * np.pi) - np.pi, ang)
+def wrap_to_pi(a):
+    """``(a + π) mod 2π − π`` elementwise, for numpy arrays and torch tensors alike (the
+    project's one angle wrap; `wrap_angles` applies it to a state's angle columns)."""
+    if isinstance(a, np.ndarray) or np.isscalar(a):
+        return (a + np.pi) % (2.0 * np.pi) - np.pi
+    import torch
+
+    return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+
+
+def wrap_angles(x, angle_indices: Sequence[int]):
+    """Wrap the given columns of a (B, nx) state batch to [-pi, pi); returns the batch.
+
+    A numpy array is changed in place and its in-range values are left bit-exact; a torch
+    tensor is returned as a new tensor with every angle value wrapped (differentiable)."""
+    if not len(angle_indices):
+        return x
+    idx = list(angle_indices)
+    if not isinstance(x, np.ndarray):
+        import torch
+
+        return x.index_copy(1, torch.as_tensor(idx), wrap_to_pi(x[:, idx]))
+    ang = x[:, idx]
+    outside = (ang < -np.pi) | (ang >= np.pi)
+    if outside.any():  # leave in-range values bit-exact
+        x[:, idx] = np.where(outside, wrap_to_pi(ang), ang)
     return x
 
 
@@ -414,6 +435,14 @@ class ControlSystem:
         if self.angle_indices:
             inside[:, list(self.angle_indices)] = True
         return inside.all(axis=1) & np.isfinite(x).all(axis=1)
+
+    def bounded_box(self) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """``(indices, centres, half-widths)`` of X's bounded coordinates (angles exempt): the
+        part of X a state can leave."""
+        low, high = self.state_bounds
+        idx = [i for i in range(self.state_dim)
+               if i not in set(self.angle_indices) and np.isfinite(low[i]) and np.isfinite(high[i])]
+        return idx, 0.5 * (low[idx] + high[idx]), 0.5 * (high[idx] - low[idx])
 
     def sample(self, rng: np.random.Generator, n: int, region: str = "train") -> np.ndarray:
         """``n`` states uniform in ``train_region`` ("train") or ``roa_region`` ("roa")."""

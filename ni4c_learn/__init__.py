@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 _WHERE = {
-    "NI4C": "ni4c_learn.trainer",
+    "NI4C": "ni4c_learn.agent",
     "ModelConfig": "ni4c_learn.config",
     "TrainConfig": "ni4c_learn.config",
     "PRESETS": "ni4c_learn.config",

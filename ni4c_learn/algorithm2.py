@@ -24,7 +24,7 @@ from ni4c_learn.data import Dataset, sample_states
 from ni4c_learn.io import to_jsonable
 
 if TYPE_CHECKING:
-    from ni4c_learn.trainer import NI4C
+    from ni4c_learn.agent import NI4C
 
 __all__ = ["fit_iterative", "model_check"]
 
@@ -123,14 +123,14 @@ def fit_iterative(
 
 def model_check(agent: NI4C) -> Callable:
     """Algorithm 2's ROA check on the agent's learned model as it stands when called
-    (`ni4c_learn.surrogate.learned_plant`; needs a drift net, ``gain_choice="model"``): the ROA
+    (`ni4c_learn.learned_plant.LearnedPlant`; needs a drift net, ``gain_choice="model"``): the ROA
     rule from ``n`` uniform ROA-box starts, with `rollout`'s settle verdict as the fit's own
     model comparisons use. Its result has ``plant_steps = 0``: it simulates no plant."""
-    from ni4c_learn.surrogate import SETTLE, learned_plant, model_rollout
+    from ni4c_learn.learned_plant import SETTLE, LearnedPlant
 
     def check(env, policy, n: int, seed: int, horizon: float, **_: Any) -> SimpleNamespace:
-        x0, res = model_rollout(learned_plant(agent.model, agent.system), policy, n, horizon,
-                                seed, settle=SETTLE)
+        plant = LearnedPlant(agent.model, agent.system)
+        x0, res = plant.rollout(policy, n, horizon, seed, settle=SETTLE)
         return SimpleNamespace(fraction=float(res.success.mean()), success=res.success, x0=x0,
                                plant_steps=0)
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import dataclasses
 import json
 import os
 import sys
@@ -140,9 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401  (registers the ids)
+    from ni4c_learn.agent import NI4C
     from ni4c_learn.data import Dataset
     from ni4c_learn.io import atomic_write_json, to_jsonable
-    from ni4c_learn.trainer import NI4C
     from ni4c_learn.training import save_state
 
     try:
@@ -196,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             save_state(ag.model, marker)
             atomic_write_json(marker.with_suffix(".json"), to_jsonable({
                 "learning_curves": ag.learning_curves, "samples_used": int(ag.samples_used),
-                "gain_r": ag.model_config.gain_r, "gain_q": ag.model_config.gain_q,
-                "design_choice": ag.design_choice}))
+                "gain_r": ag.fitted_.gain_r, "gain_q": ag.fitted_.gain_q,
+                "design_choice": ag.fitted_.design_choice}))
 
     try:
         agent.fit(dataset=data, val_dataset=val, skip_stage1=skip_stage1, log_dir=dirs["tb"],
@@ -222,25 +221,10 @@ def _resume_stage1(agent, data, marker: Path) -> None:
     """Rebuild the model as the interrupted run did and load its stage-1 weights and records."""
     import torch
 
-    from ni4c_learn.model import NI4CModel, compute_scales
-
     info = marker.with_suffix(".json")
     rec = json.loads(info.read_text()) if info.exists() else {}
-    if rec.get("gain_r") is not None:  # the design stage 1 chose on the learned model
-        agent.model_config = dataclasses.replace(agent.model_config, gain_r=float(rec["gain_r"]),
-                                                 gain_q=rec.get("gain_q"))
-        agent.design_choice = rec.get("design_choice")
-    agent.prepare_design()  # the same V, alpha and gain choices as the interrupted run
-    scales = compute_scales(agent.system, data, agent.model_config, agent.train_config)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(agent.seed + 1)  # as `NI4C._train` builds it
-        agent.model = NI4CModel(agent.system, agent.model_config, scales)
     state = torch.load(marker, map_location="cpu", weights_only=True)
-    agent.model.load_state_dict(state, strict=True)
-    if rec:
-        agent.learning_curves = {k: list(v) for k, v in rec.get("learning_curves", {}).items()}
-        agent.samples_used = int(rec.get("samples_used", agent.samples_used))
-        agent._lr_steps = len(agent.learning_curves.get("stage1/val_loss", []))
+    agent.restore_stage1(data, state, rec)
 
 
 def exit_with(status: int) -> None:

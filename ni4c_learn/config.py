@@ -34,9 +34,7 @@ Presets (``NI4C(env, preset=...)``; explicit keyword arguments override a preset
     10K; π's learned part trained on the model over 3 s towards x_eq, on data that also cover
     X with whole turns of the angles, ``x_box_fraction=0.3``, beside ``roa_box_fraction=0.3``
     in the ROA box; kept only where the model favours it), and a predictive safety filter on
-    the model (``safety_filter=0.1``, `ni4c_learn.shield`, kept likewise). The boundary stage
-    (``boundary_steps``) is off: with the filter it added ~50 s a fit and little else, and the
-    swing stage did worse after it on the cart-pole.
+    the model (``safety_filter=0.1``, `ni4c_learn.shield`, kept likewise).
 """
 
 from __future__ import annotations
@@ -94,10 +92,10 @@ class ModelConfig:
     saturation-free Riccati ellipsoid inside the training box, from the linearisation alone) or
     "model" (largest simulated ROA of the seeded policy on the learned model ``f̂₀ + ĝ`` after
     stage 1; with ``policy="lqr"`` only, else "region" applies): adds a drift net f̂₀ to the
-    model, trained in stage 1 on the same data; no plant rollouts, see `ni4c_learn.surrogate`.
+    model, trained in stage 1 on the same data; no plant rollouts, see `ni4c_learn.learned_plant`.
     With "model" the fit also ends by comparing the trained π with its seed (the saturated LQR
     law) on that model and keeps the trained one only if it scores strictly higher
-    (`ni4c_learn.surrogate.keep_better_policy`)."""
+    (`ni4c_learn.refine`)."""
     feedforward: bool = True
     """With ``policy="lqr"`` on a plant with a reference phase (one exogenous angle, a tracking
     task): a phase feed-forward table from the black box (`ni4c_learn.judge.linearize.feedforward_table`)
@@ -175,10 +173,9 @@ class TrainConfig:
     corner, so coordinates with Q ~ 1e-4 dominate V there); "scaled": the sampling box shrunk
     around x_eq by ``near_eq_scale``."""
     weighting: str = "none"
-    """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper), "lyapunov"
-    (residual² · (1 + c) / (V(x)/mean V + c)) or "distance" (the same with the squared distance
-    to x_eq in box-normalised error coordinates instead of V, so coordinates with tiny Q weights
-    count too). Only the loss changes, never f_s, so Theorem 1 stays intact."""
+    """Stage-2 residual weighting: "none" (plain eq. 11 MSE, the paper) or "lyapunov"
+    (residual² · (1 + c) / (V(x)/mean V + c)). Only the loss changes, never f_s, so Theorem 1
+    stays intact."""
     weight_c: float = 0.05
     """Offset c of the weighting (relative to the mean V of the data)."""
     normalise_residual: bool = True
@@ -208,16 +205,11 @@ class TrainConfig:
     at the paper's 10K: a model fitted to little data is not worth many rollouts)."""
     select_horizon: float = 10.0
     """Seconds simulated per start in those comparisons."""
-    select_race: int = 0
-    """A final race of the design choice: the 3 best finalists are scored again on
-    ``select_race`` times as many new starts, and the design with the largest fraction over
-    all its starts wins (`ni4c_learn.surrogate.choose_gain`); 0: the finalists' first score
-    decides."""
     design_search: int | None = 0
     """Designs tried on the learned model besides the r grid (``gain_choice="model"``): LQR
     designs with the system's Q reweighted per error coordinate and their own r: a third drawn
     log-uniformly (weights 1e-2..1e2, r 1e-4..1e2), then rounds of 16 around the 8 best designs
-    so far (a cross-entropy search, `ni4c_learn.surrogate.choose_gain`); 0: the r grid only;
+    so far (a cross-entropy search, `ni4c_learn.design_search.choose_design`); 0: the r grid only;
     None: one per 50 training samples, at most 192 (192 at the paper's 10K), times
     ``(d/5)²`` where a design has ``d = ne + 1 > 5`` parameters (r and one weight per error
     coordinate): a cross-entropy search needs ~d² evaluations to settle in d parameters, so a
@@ -225,19 +217,8 @@ class TrainConfig:
     each of its 3 saved fits: the chosen design's true ROA 0.847 ± 0.038 with 192 designs,
     0.883 ± 0.022 with 376)."""
 
-    boundary_steps: int | None = 0
-    """Optimiser steps of the boundary stage after stage 2 (`ni4c_learn.boundary`: π's learned
-    part trained on the learned model to keep states inside X over ``boundary_horizon``, then
-    kept only if the model scores it strictly above the seed); 0: off (in every preset; the
-    "seeded" preset used None until the safety filter made it redundant); None: one per 25
-    training samples, at most 400 (400 at the paper's 10K: a small fit spends little on it).
-    Needs a seeded π and a drift net (``policy="lqr"``, ``gain_choice="model"``)."""
-    boundary_horizon: float = 0.15
-    """Seconds of the learned model each boundary-stage start is simulated for."""
-    boundary_weight: float = 0.01
-    """Weight of the pull towards the seed law in the boundary stage's loss."""
     swing_steps: int | None = 0
-    """Optimiser steps of the swing stage after stage 2 and the boundary stage, if on
+    """Optimiser steps of the swing stage after stage 2
     (`ni4c_learn.swing`: π's learned part trained on the learned model over 3 s from ROA-box
     starts towards x_eq, the best of its snapshots by the model's ROA, kept only if the model
     scores it strictly above the π before it); 0: off (the field's default); None (the
@@ -250,12 +231,6 @@ class TrainConfig:
         if self.select_starts is not None:
             return int(self.select_starts)
         return int(min(300, max(20, n_data // 30)))
-
-    def boundary_for(self, n_data: int) -> int:
-        """``boundary_steps``, or its default for ``n_data`` training samples (see above)."""
-        if self.boundary_steps is not None:
-            return int(self.boundary_steps)
-        return int(min(400, int(n_data) // 25))
 
     def swing_for(self, n_data: int) -> int:
         """``swing_steps``, or its default for ``n_data`` training samples (see above)."""
@@ -273,7 +248,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _one_of("data", self.data, ("derivatives", "transitions"))
-        _one_of("weighting", self.weighting, ("none", "lyapunov", "distance"))
+        _one_of("weighting", self.weighting, ("none", "lyapunov"))
         _one_of("near_eq_shape", self.near_eq_shape, ("lyapunov", "scaled"))
         if not 0.0 <= self.near_eq_fraction < 1.0:
             raise ValueError(f"near_eq_fraction must be in [0, 1), got {self.near_eq_fraction}")
@@ -299,15 +274,8 @@ class TrainConfig:
             )
         if self.select_starts is not None and int(self.select_starts) < 1:
             raise ValueError(f"select_starts must be >= 1, got {self.select_starts}")
-        if int(self.select_race) < 0:
-            raise ValueError(f"select_race must be >= 0, got {self.select_race}")
         if self.design_search is not None and int(self.design_search) < 0:
             raise ValueError(f"design_search must be >= 0, got {self.design_search}")
-        if self.boundary_steps is not None and int(self.boundary_steps) < 0:
-            raise ValueError(f"boundary_steps must be >= 0, got {self.boundary_steps}")
-        if not (self.boundary_horizon > 0 and self.boundary_weight >= 0):
-            raise ValueError("boundary_horizon must be > 0 and boundary_weight >= 0, got "
-                             f"{self.boundary_horizon} and {self.boundary_weight}")
         if not self.select_horizon > 0:
             raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:

@@ -13,7 +13,7 @@ phase, the queries of a feed-forward table (`feedforward_table`, shared with the
    training region has the largest volume: the classical certified region of a saturated LQR
    loop, computed from the linearisation alone (the LQR baseline instead tunes ``r`` by
    simulated ROA, which costs plant rollouts; NI4C's ``gain_choice="model"`` does that on its
-   learned model, `ni4c_learn.surrogate`, and `redesign` gives the design of the chosen r).
+   learned model, `ni4c_learn.design_search`, and `redesign` gives the design of the chosen r).
    Only gains whose loop stays stable with the input held over dt count
    (`held_input_radius`);
 3. ``S``: the Riccati solution, so ``V_S = eᵀSe`` is a Lyapunov function of the linear closed

@@ -112,14 +112,9 @@ class NI4CModel(nn.Module):
         self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
         self.register_buffer("d_mean", torch.as_tensor(float(scales.get("d_mean", 1.0))))
 
-    def weight_distance(self, x: torch.Tensor, kind: str) -> torch.Tensor:
-        """Distance-to-x_eq measure of the loss weighting, normalised to mean 1 over the data:
-        ``V(x)/mean V`` ("lyapunov") or ``‖e/h‖²/mean`` with h the box half-widths ("distance")."""
-        e = self.emap.error(x)
-        if kind == "lyapunov":
-            return self.fs.lyapunov(e) / self.v_mean
-        h = self.emap.x_scale.index_select(-1, self.emap.err_idx)
-        return ((e / h) ** 2).sum(-1) / self.d_mean
+    def weight_distance(self, x: torch.Tensor) -> torch.Tensor:
+        """The loss weighting's distance to x_eq: ``V(x)/mean V`` over the data (mean 1)."""
+        return self.fs.lyapunov(self.emap.error(x)) / self.v_mean
 
     def closed_loop_residual(self, x: torch.Tensor, f0e: torch.Tensor) -> torch.Tensor:
         """Eq. 11 residual ``f(x,0) + ĝ(x, π(x)) − f_s(x)`` on error rows, divided by res_scale."""
@@ -213,7 +208,7 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
             w = torch.ones(len(x), dtype=dt)
         else:
             c = float(tc.weight_c)
-            w = (1.0 + c) / (m.weight_distance(x, tc.weighting) + c)
+            w = (1.0 + c) / (m.weight_distance(x) + c)
         u0 = (-g.u_center / g.u_scale).expand(len(x), -1)
         was = g.h.training
         g.h.eval()

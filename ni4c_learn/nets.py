@@ -165,7 +165,7 @@ class DriftNet(nn.Module):
 
     With ĝ it makes a full learned model ``f̂(x, u) = f̂₀(x) + ĝ(x, u)`` of the plant, on which
     NI4C judges candidate designs by simulation instead of spending plant rollouts
-    (`ni4c_learn.surrogate`). ``f(x_eq, 0)`` (buffer ``f_eq``, one black-box query) anchors it,
+    (`ni4c_learn.design_search`). ``f(x_eq, 0)`` (buffer ``f_eq``, one black-box query) anchors it,
     so ``f̂(x_eq, 0) = f(x_eq, 0)`` exactly (with ``u_eq = 0`` the learned model keeps the plant's
     equilibrium; otherwise ĝ's fit error at ``(x_eq, u_eq)`` remains)
 

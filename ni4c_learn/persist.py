@@ -1,15 +1,14 @@
 """NI4C model files: ``model.pt`` (a state dict of tensors) and ``config.json``.
 
 Loading uses ``torch.load(..., weights_only=True)``, so a file cannot run code. The JSON holds
-the structural `ModelConfig` (restored), the last fit's `TrainConfig` (a record, not restored),
-counts, curves and the plant's signature: a model is refused for a plant with other dimensions,
-indices, equilibrium or bounds, and loaded with a warning when only the plant's constants, dt,
-regions, Q or α differ.
+the structural `ModelConfig` as given (restored), what the fit decided (``fitted``, restored),
+the last fit's `TrainConfig` (a record, not restored), counts, curves and the plant's signature:
+a model is refused for a plant with other dimensions, indices, equilibrium or bounds, and loaded
+with a warning when only the plant's constants, dt, regions, Q or α differ.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import os
@@ -26,7 +25,7 @@ __all__ = ["save", "load", "system_signature", "PlantMismatchWarning"]
 
 MODEL_FILE = "model.pt"
 CONFIG_FILE = "config.json"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 # signature entries a model cannot be used without (network shapes, what π(x_eq) is, the bound)
 _STRUCTURAL = ("name", "state_dim", "action_dim", "error_indices", "angle_indices", "x_eq",
@@ -63,39 +62,30 @@ def system_signature(system) -> dict[str, Any]:
     })
 
 
-def save(agent, path: str | os.PathLike) -> Path:
-    """Write ``path/model.pt`` and ``path/config.json`` for ``agent`` (atomic)."""
+def save(path: str | os.PathLike, state: dict[str, torch.Tensor], meta: dict[str, Any]) -> Path:
+    """Write ``path/model.pt`` (the state dict ``state``) and ``path/config.json`` (``meta``
+    with the format version); each file atomic."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    torch.save({k: v.detach().clone() for k, v in agent.model.state_dict().items()}, buf)
+    torch.save({k: v.detach().clone() for k, v in state.items()}, buf)
     atomic_write_bytes(path / MODEL_FILE, buf.getvalue())
-    atomic_write_json(path / CONFIG_FILE, {
-        "format_version": FORMAT_VERSION,
-        "method": "ni4c",
-        "seed": agent.seed,
-        "preset": agent.preset,
-        "model": to_jsonable(dataclasses.asdict(agent.model_config)),
-        "train": to_jsonable(agent.last_fit.get("train", dataclasses.asdict(agent.train_config))),
-        "fit": to_jsonable({k: v for k, v in agent.last_fit.items() if k != "train"}),
-        "system": system_signature(agent.system),
-        "samples_used": int(agent.samples_used),
-        "fit_seconds": float(agent.fit_seconds),
-        "learning_curves": agent.learning_curves,
-        "history": to_jsonable(agent.history),
-        "design_choice": to_jsonable(agent.design_choice),
-    })
+    atomic_write_json(path / CONFIG_FILE, {"format_version": FORMAT_VERSION, "method": "ni4c",
+                                           **to_jsonable(meta)})
     return path
 
 
 # ModelConfig fields newer than some saved files, with the behaviour those files were made with
 _BEFORE_FIELDS = {"gain_choice": "region", "lyapunov_trained": False}
+# options no longer offered, with the value that kept them off (a file made with that loads)
+_REMOVED_FIELDS = {"boundary_steps": 0, "boundary_horizon": None, "boundary_weight": None,
+                   "select_race": 0}
 
 
-def load(cls, path: str | os.PathLike, env):
-    """Rebuild an agent of class ``cls`` from ``path`` for ``env`` (see `save`)."""
-    from ni4c_learn.trainer import env_system
-
+def load(path: str | os.PathLike, system) -> tuple[dict[str, Any], dict[str, Any],
+                                                    dict[str, torch.Tensor]]:
+    """``(meta, model options, state)`` of a folder written by `save`, checked against
+    ``system`` (see the module docstring); raises FileNotFoundError or ValueError."""
     path = Path(path)
     cfg_path, model_path = path / CONFIG_FILE, path / MODEL_FILE
     if not cfg_path.exists() or not model_path.exists():
@@ -105,9 +95,8 @@ def load(cls, path: str | os.PathLike, env):
         model_cfg = dict(meta["model"])
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f"{cfg_path}: corrupt NI4C config ({exc})") from exc
-    if meta.get("method") != "ni4c" or meta.get("format_version") != FORMAT_VERSION:
+    if meta.get("method") != "ni4c" or meta.get("format_version") not in (2, FORMAT_VERSION):
         raise ValueError(f"{cfg_path}: not an NI4C model of format {FORMAT_VERSION}")
-    _, system = env_system(env)
     want, got = system_signature(system), meta.get("system") or {}
     hard = sorted(k for k in _STRUCTURAL if want.get(k) != got.get(k))
     if hard:
@@ -127,21 +116,11 @@ def load(cls, path: str | os.PathLike, env):
         raise ValueError(f"{model_path}: expected a state dict of tensors")
     if "fs.Q" in state:  # files written before V became a module of its own
         state["fs.V.Q"] = state.pop("fs.Q")
+    for name, off in _REMOVED_FIELDS.items():
+        value = model_cfg.pop(name, off)
+        if off is not None and value not in (off, None):
+            raise ValueError(f"{cfg_path}: made with {name}={value!r}, an option no longer "
+                             "offered")
     # fields added since a file was written take the behaviour it was made with
     model_cfg = {**_BEFORE_FIELDS, "feedforward": "pi.ff_table" in state, **model_cfg}
-    # the saved model fields override the preset's; the preset's training options are the
-    # defaults of a later refit (training options are never restored)
-    agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"), **model_cfg)
-    try:
-        agent.model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"{model_path}: weights do not match the config ({exc})") from exc
-    agent.model.eval()
-    agent.samples_used = int(meta.get("samples_used", 0))
-    agent.fit_seconds = float(meta.get("fit_seconds", 0.0))
-    agent.learning_curves = {k: list(v) for k, v in meta.get("learning_curves", {}).items()}
-    agent.history = list(meta.get("history", []))
-    agent.design_choice = meta.get("design_choice")
-    curves = agent.learning_curves
-    agent._lr_steps = sum(len(v) for k, v in curves.items() if k.endswith("val_loss"))
-    return agent
+    return meta, model_cfg, state

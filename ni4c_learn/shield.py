@@ -24,32 +24,19 @@ fit keeps it only if the learned model's ROA with it is strictly larger than wit
 from __future__ import annotations
 
 import itertools
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
-from ni4c_envs.system import rk4_step
+from ni4c_learn.judge.rollout import closed_loop
 
-if TYPE_CHECKING:
-    from ni4c_learn.trainer import NI4C
-
-__all__ = ["filter_actions", "candidate_inputs", "bounded_box", "choose_filter", "LIMIT",
-           "SCREEN", "MAX_GRID_INPUTS"]
+__all__ = ["filter_actions", "candidate_inputs", "SafetyFilter", "LIMIT", "SCREEN",
+           "MAX_GRID_INPUTS"]
 
 LIMIT = 0.95  # the predicted state must stay within 95% of each bounded half-width
 SCREEN = 0.6  # states within 60% of every half-width are not checked
 MAX_GRID_INPUTS = 3  # up to 3 inputs: all 3^nu low/centre/high combinations are candidates
-
-
-def bounded_box(system) -> tuple[list[int], torch.Tensor, torch.Tensor]:
-    """Indices, centres and half-widths of X's bounded, non-angle coordinates."""
-    X = np.asarray(system.region("X"), dtype=np.float64)
-    idx = [i for i in range(system.state_dim)
-           if i not in set(system.angle_indices) and np.all(np.isfinite(X[:, i]))]
-    centre = torch.as_tensor(0.5 * (X[0] + X[1])[idx], dtype=torch.float32)
-    half = torch.as_tensor(0.5 * (X[1] - X[0])[idx], dtype=torch.float32)
-    return idx, centre, half
 
 
 def candidate_inputs(system) -> torch.Tensor:
@@ -71,15 +58,18 @@ def candidate_inputs(system) -> torch.Tensor:
     return torch.as_tensor(np.array(rows), dtype=torch.float32)
 
 
-def filter_actions(agent: NI4C, x: torch.Tensor, u: torch.Tensor,
+def filter_actions(plant, pi, x: torch.Tensor, u: torch.Tensor,
                    horizon: float) -> torch.Tensor:
     """π's actions ``u`` (B, nu) at float32 states ``x`` (B, nx), with the filter's
-    replacements (see the module docstring); call under ``torch.inference_mode()``."""
-    m, system = agent.model, agent.system
-    idx, centre, half = bounded_box(system)
-    n_steps = max(1, int(round(float(horizon) / system.dt)))
+    replacements (see the module docstring) predicted on ``plant`` (a `LearnedPlant`) under
+    ``pi``; call under ``torch.inference_mode()``."""
+    system = plant.system
+    idx, centre, half = system.bounded_box()
     if not idx:
         return u
+    centre = torch.as_tensor(centre, dtype=torch.float32)
+    half = torch.as_tensor(half, dtype=torch.float32)
+    n_steps = max(1, int(round(float(horizon) / system.dt)))
 
     def reach(s: torch.Tensor) -> torch.Tensor:
         return ((s[:, idx] - centre).abs() / half)
@@ -87,7 +77,7 @@ def filter_actions(agent: NI4C, x: torch.Tensor, u: torch.Tensor,
     checked = (reach(x).amax(-1) > SCREEN).nonzero().squeeze(-1)
     if not len(checked):
         return u
-    own, peak = _predict(m, x[checked], None, n_steps, system.dt, reach)
+    own, peak = _predict(plant, pi, x[checked], None, n_steps, reach)
     out = peak > LIMIT
     if not out.any():
         return u
@@ -95,7 +85,7 @@ def filter_actions(agent: NI4C, x: torch.Tensor, u: torch.Tensor,
     cands = candidate_inputs(system)
     n_c = len(cands)
     x_rep = x[rows].repeat_interleave(n_c, 0)
-    cost, _ = _predict(m, x_rep, cands.repeat(len(rows), 1), n_steps, system.dt, reach)
+    cost, _ = _predict(plant, pi, x_rep, cands.repeat(len(rows), 1), n_steps, reach)
     best = cost.reshape(len(rows), n_c).min(1)
     replace = best.values < own[out]
     u = u.clone()
@@ -103,36 +93,39 @@ def filter_actions(agent: NI4C, x: torch.Tensor, u: torch.Tensor,
     return u
 
 
-def _predict(m, x: torch.Tensor, first: torch.Tensor | None, n_steps: int, dt: float,
+def _predict(plant, pi, x: torch.Tensor, first: torch.Tensor | None, n_steps: int,
              reach) -> tuple[torch.Tensor, torch.Tensor]:
-    """The excess over `LIMIT` and the peak reach of the model's prediction from ``x``: the
+    """The excess over `LIMIT` and the peak reach of the plant's prediction from ``x``: the
     first step under ``first`` (None: π), then π."""
     cost = torch.zeros(len(x))
     peak = torch.zeros(len(x))
-    for k in range(n_steps):
-        u = first if (k == 0 and first is not None) else m.pi(x)
-        x = rk4_step(lambda s, a: m.f0(s) + m.g(s, a), x, u, dt)
-        r = reach(x)
+    dt = plant.system.dt
+
+    def act(k: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return s, first if (k == 1 and first is not None) else pi(s)
+
+    def after(k: int, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        nonlocal cost, peak
+        r = reach(s)
         cost = torch.maximum(cost, (torch.relu(r - LIMIT) ** 2).sum(-1))
         peak = torch.maximum(peak, r.amax(-1))
+        return s
+
+    closed_loop(x, n_steps, act, lambda s, a: plant.step(s, a, dt), after)
     return cost, peak
 
 
-def choose_filter(agent: NI4C, n: int, horizon: float) -> dict[str, Any]:
-    """Keep the filter (``agent.model_config.safety_filter`` seconds) only if the learned
-    model's ROA of the filtered π (``n`` starts, ``horizon`` seconds, `NI4C.policy`) is
-    strictly larger than of π alone on the same starts; else set it to 0 (off, saved so).
-    Returns both scores and whether it was kept."""
-    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
+class SafetyFilter:
+    """The filter as a refinement (`ni4c_learn.refine`): its candidate is the π before it with
+    the filter of ``horizon`` seconds switched on, judged against that π alone on the learned
+    plant by the keep rule (kept only where the model ROA is strictly larger)."""
 
-    seconds = float(agent.model_config.safety_filter)
-    plant = learned_plant(agent.model, agent.system)
-    seed = agent.seed + 19
-    without = model_roa(plant, lambda x: agent.policy(x, safety=False), n, horizon, seed,
-                        settle=SETTLE)
-    with_filter = model_roa(plant, agent.policy, n, horizon, seed, settle=SETTLE)
-    kept = with_filter > without
-    if not kept:
-        agent.model_config.safety_filter = 0.0
-    return {"horizon": seconds, "with": with_filter, "without": without, "kept": bool(kept),
-            "starts": int(n)}
+    name = "safety_filter"
+    judge_seed = 19  # the comparison's starts: seed + 19
+
+    def __init__(self, horizon: float):
+        self.horizon = float(horizon)
+
+    def propose(self, plant, pi, seed: int, log: Any = None) -> dict[str, Any]:
+        """The filter's setting: ``{"safety_filter": horizon}`` (nothing is trained)."""
+        return {"safety_filter": self.horizon}

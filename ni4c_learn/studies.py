@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ni4c_envs.env import control_env
 from ni4c_learn.judge.linearize import closed_loop_jacobian
 from ni4c_learn.judge.rollout import rollout
-from ni4c_learn.trainer import NI4C, env_system
 
 __all__ = ["failure_probability", "closed_loop_jacobian"]
 
 
 def failure_probability(
-    agent: NI4C,
+    agent,
     x0: np.ndarray,
     n_mc: int = 50,
     horizon: float = 20.0,
@@ -33,7 +33,7 @@ def failure_probability(
     -------
     numpy.ndarray, shape (N,)
     """
-    _, system = env_system(env if env is not None else agent.env)
+    _, system = control_env(env if env is not None else agent.env)
     x0 = np.array(x0, dtype=np.float64, ndmin=2)
     n, k = len(x0), int(n_mc)
     masks = agent.sample_policy_masks(k, seed)  # each (k, 1, H)

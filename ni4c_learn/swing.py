@@ -27,7 +27,7 @@ trajectories. `train_swing` does it on the learned model ``f̂₀ + ĝ``, for no
   tracking and the vehicle, 15 of the record's 18 fits) the steps after it cost ~35% of the
   stage and none of their snapshots was kept in the end.
 
-The fit then compares it with the π before it on the model (`ni4c_learn.surrogate`) and keeps it
+The fit then compares it with the π before it on the model (`ni4c_learn.refine`) and keeps it
 only if it scores strictly higher. It needs data where the swings go (``x_box_fraction``): on
 the training box and the ROA box alone the cart-pole's model is 38% off in ω̇ past |θ| ≈ 2 and
 the stage's policies, good on the model, fail on the plant.
@@ -35,22 +35,24 @@ the stage's policies, good on the model, fail on the plant.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
 import time
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import torch
 
-from ni4c_envs.system import rk4_step
-from ni4c_learn.boundary import learned_part_only
+from ni4c_envs.system import wrap_angles
 from ni4c_learn.data import full_state_box
+from ni4c_learn.judge.rollout import closed_loop
+from ni4c_learn.learned_plant import SETTLE
+from ni4c_learn.policy import PolicyFunction
 
-if TYPE_CHECKING:
-    from ni4c_learn.trainer import NI4C
-
-__all__ = ["train_swing", "HORIZON", "SUBSTEPS", "TRUNCATE", "BATCH", "LR", "C", "CURRICULUM",
-           "EVAL_EVERY", "EVAL_STARTS"]
+__all__ = ["SwingStage", "frozen", "widen_reach", "HORIZON", "SUBSTEPS", "TRUNCATE", "BATCH",
+           "LR", "C", "CURRICULUM", "EVAL_EVERY", "EVAL_STARTS"]
 
 HORIZON = 3.0  # seconds of the model per start
 SUBSTEPS = 5  # plant dt per model step
@@ -69,100 +71,149 @@ EVAL_STARTS = 200
 EVAL_HORIZON = 10.0
 
 
-def train_swing(agent: NI4C, steps: int, log: Any = None) -> dict[str, Any]:
-    """Run the swing stage on ``agent`` (fitted, seeded policy, model with a drift net); leaves
-    π at the best snapshot by model ROA. Returns ``{"steps", "steps_run", "best_model_roa",
-    "best_step", "start_model_roa", "scores", "stopped", "seconds"}`` (``best_step`` -1: the π
-    before the stage; ``scores``: ``[step, model ROA]`` of every evaluation; ``stopped``: why it
-    ended before ``steps``, ``"perfect"`` or ``"behind"``, else None)."""
-    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
+class SwingStage:
+    """The swing stage as a refinement (`ni4c_learn.refine`): ``propose`` trains a copy of the
+    incumbent π's learned part for ``steps`` optimiser steps (see the module docstring) and
+    returns the best snapshot by model ROA as the candidate; the keep rule then judges it."""
 
-    m, system = agent.model, agent.system
-    if m.f0 is None or not m.pi.seeded:
-        raise ValueError("the swing stage needs policy='lqr' and gain_choice='model'")
-    steps = int(steps)
+    name = "swing"
+    judge_seed = 13  # the comparison's starts (shared with stage 2's): seed + 13
+
+    def __init__(self, steps: int):
+        self.steps = int(steps)
+
+    def propose(self, plant, pi, seed: int, log: Any = None) -> dict[str, Any]:
+        """``{"pi": the candidate π's state dict, "record": {...}}`` with the record
+        ``{"steps", "steps_run", "best_model_roa", "best_step", "start_model_roa", "scores",
+        "stopped", "seconds"}`` (``best_step`` -1: the π before the stage; ``scores``:
+        ``[step, model ROA]`` of every evaluation; ``stopped``: why it ended before ``steps``,
+        ``"perfect"`` or ``"behind"``, else None)."""
+        if not pi.seeded:
+            raise ValueError("the swing stage needs a seeded policy (policy='lqr')")
+        pi = copy.deepcopy(pi)
+        with frozen(plant.model):
+            record = _train(plant, pi, self.steps, seed, log)
+        return {"pi": {k: v.detach().clone() for k, v in pi.state_dict().items()},
+                "record": record}
+
+
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module) -> Iterator[None]:
+    """Within the block no parameter of ``module`` takes gradients (restored after)."""
+    params = list(module.parameters())
+    was = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, r in zip(params, was, strict=True):
+            p.requires_grad_(r)
+
+
+def widen_reach(pi, box: Any) -> None:
+    """Widen the reach of π's learned part (`ni4c_learn.nets.BoundedPolicy`) to the corners of
+    ``box`` (a ``(2, nx)`` box of states), so it acts over the whole box."""
+    emap = pi.emap
+    with torch.no_grad():
+        corners = emap.normalise(torch.as_tensor(box, dtype=torch.float32))
+        far = (corners - emap.normalise(emap.x_eq)).abs().amax(0)
+        pi.reach.copy_(torch.maximum(pi.reach, far))
+
+
+def _train(plant, pi, steps: int, seed: int, log: Any = None) -> dict[str, Any]:
+    """Train ``pi``'s learned part in place on ``plant``; leaves it at the best snapshot."""
+    model, system = plant.model, plant.system
     dt = system.dt * SUBSTEPS
     n_total = max(1, int(round(HORIZON / dt)))
-    X = np.asarray(system.region("X"), dtype=np.float64)
     angles = list(system.angle_indices)
-    bounded = [i for i in range(system.state_dim)
-               if i not in set(angles) and np.all(np.isfinite(X[:, i]))]
-    centre = torch.as_tensor(0.5 * (X[0] + X[1])[bounded], dtype=torch.float32)
-    half = torch.as_tensor(0.5 * (X[1] - X[0])[bounded], dtype=torch.float32)
+    bounded, centre, half = system.bounded_box()
+    centre = torch.as_tensor(centre, dtype=torch.float32)
+    half = torch.as_tensor(half, dtype=torch.float32)
     box = torch.as_tensor(system.region("roa"), dtype=torch.float32)
     dead_cost = float(np.log1p(np.max(np.diag(system.Q)) * np.pi**2 / C)) + DEAD_EXTRA
-    pi = m.pi
-    plant = learned_plant(m, system)
-    gen = torch.Generator().manual_seed(agent.seed + 17)
-
-    def field(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return m.f0(x) + m.g(x, u)
+    gen = torch.Generator().manual_seed(seed + 17)
+    policy = PolicyFunction(pi, system)
+    lyapunov, error = model.fs.lyapunov, model.emap.error
 
     def score() -> float:
-        return model_roa(plant, lambda x: agent.policy(x, safety=False), EVAL_STARTS,
-                         EVAL_HORIZON, agent.seed + 5, settle=SETTLE)
+        return plant.roa(policy, EVAL_STARTS, EVAL_HORIZON, seed + 5, settle=SETTLE)
 
     t0 = time.perf_counter()
-    m.train(False)
-    with learned_part_only(agent, full_state_box(system)) as trainable:  # it acts over all of X
-        start = score()
-        best = (start, {k: v.detach().clone() for k, v in pi.m.state_dict().items()}, -1)
-        scores, run_steps = [[0, start]], 0
+    model.train(False)
+    pi.train(False)
+    widen_reach(pi, full_state_box(system))  # the learned part acts over all of X
+    trainable = list(pi.m.parameters())
+    for p in pi.parameters():
+        p.requires_grad_(False)
+    for p in trainable:
+        p.requires_grad_(True)
+    start = score()
+    best = (start, {k: v.detach().clone() for k, v in pi.m.state_dict().items()}, -1)
+    scores, run_steps = [[0, start]], 0
+    if log is not None:
+        log.point("swing/model_roa", start)
+    acc: dict[str, Any] = {}  # one optimiser step's running cost, survival, last cost
+
+    def act(k: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if k > 1 and (k - 1) % TRUNCATE == 0:  # truncated backpropagation through time
+            s = s.detach()
+            acc["alive"] = acc["alive"].detach()
+        return s, pi(s)
+
+    def after(k: int, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        s = wrap_angles(s, angles)
+        reach = (s[:, bounded] - centre).abs() / half
+        alive = acc["alive"] * torch.sigmoid((1.0 - reach.amax(-1)) / SURVIVAL_WIDTH)
+        over = torch.relu(reach - BARRIER_FROM)
+        cost = torch.log1p(lyapunov(error(s)) / C)
+        step_cost = cost + BARRIER_WEIGHT * (over * over).sum(-1)
+        acc["run"] = acc["run"] + alive * step_cost + (1 - alive) * dead_cost
+        acc["alive"], acc["last"] = alive, cost
+        # keep the model's inputs finite far outside X (no gradient through the clamp)
+        held = torch.maximum(torch.minimum(s[:, bounded], centre + 1.5 * half),
+                             centre - 1.5 * half)
+        s = s.index_copy(1, torch.as_tensor(bounded), held)
+        return torch.where((alive < 1e-4)[:, None], s.detach(), s)
+
+    opt = torch.optim.Adam(trainable, lr=LR)
+    whole_from = int(math.ceil(CURRICULUM * steps))  # the first step with the whole horizon
+    stopped = None
+    for step in range(steps):
+        if best[0] >= 1.0:
+            stopped = "perfect"
+            break
+        if step > whole_from and scores[-1][0] == step and scores[-1][1] <= start:
+            stopped = "behind"  # trained on the whole horizon, and no better than the start
+            break
+        run_steps = step + 1
+        for group in opt.param_groups:  # cosine decay to a tenth
+            group["lr"] = LR * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
+        grown = min(1.0, 0.3 + 0.7 * step / (CURRICULUM * steps))
+        n_steps = max(2, int(round(grown * n_total)))
+        x = box[0] + (box[1] - box[0]) * torch.rand(BATCH, system.state_dim, generator=gen)
+        acc.update(run=torch.zeros(BATCH), alive=torch.ones(BATCH), last=None)
+        closed_loop(x, n_steps, act, lambda s, u: plant.step(s, u, dt), after)
+        alive = acc["alive"]
+        terminal = alive * acc["last"] + (1 - alive) * dead_cost
+        loss = (acc["run"] / n_steps + TERMINAL_WEIGHT * terminal).mean()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        opt.step()
         if log is not None:
-            log.point("swing/model_roa", start)
-        opt = torch.optim.Adam(trainable, lr=LR)
-        whole_from = int(math.ceil(CURRICULUM * steps))  # the first step with the whole horizon
-        stopped = None
-        for step in range(steps):
-            if best[0] >= 1.0:
-                stopped = "perfect"
-                break
-            if step > whole_from and scores[-1][0] == step and scores[-1][1] <= start:
-                stopped = "behind"  # trained on the whole horizon, and no better than the start
-                break
-            run_steps = step + 1
-            for group in opt.param_groups:  # cosine decay to a tenth
-                group["lr"] = LR * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / steps)))
-            grown = min(1.0, 0.3 + 0.7 * step / (CURRICULUM * steps))
-            n_steps = max(2, int(round(grown * n_total)))
-            x = box[0] + (box[1] - box[0]) * torch.rand(BATCH, system.state_dim, generator=gen)
-            run = torch.zeros(BATCH)
-            alive = torch.ones(BATCH)
-            for k in range(n_steps):
-                if k and k % TRUNCATE == 0:
-                    x, alive = x.detach(), alive.detach()
-                x = rk4_step(field, x, pi(x), dt)
-                if angles:
-                    wrapped = torch.remainder(x[:, angles] + math.pi, 2 * math.pi) - math.pi
-                    x = x.index_copy(1, torch.as_tensor(angles), wrapped)
-                reach = (x[:, bounded] - centre).abs() / half
-                alive = alive * torch.sigmoid((1.0 - reach.amax(-1)) / SURVIVAL_WIDTH)
-                over = torch.relu(reach - BARRIER_FROM)
-                cost = torch.log1p(m.fs.lyapunov(m.emap.error(x)) / C)
-                step_cost = cost + BARRIER_WEIGHT * (over * over).sum(-1)
-                run = run + alive * step_cost + (1 - alive) * dead_cost
-                # keep the model's inputs finite far outside X (no gradient through the clamp)
-                held = torch.maximum(torch.minimum(x[:, bounded], centre + 1.5 * half),
-                                     centre - 1.5 * half)
-                x = x.index_copy(1, torch.as_tensor(bounded), held)
-                x = torch.where((alive < 1e-4)[:, None], x.detach(), x)
-            terminal = alive * cost + (1 - alive) * dead_cost
-            loss = (run / n_steps + TERMINAL_WEIGHT * terminal).mean()
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(trainable, 1.0)
-            opt.step()
+            log.point("swing/loss", loss.item())
+        if (step + 1) % EVAL_EVERY == 0 or step == steps - 1:
+            now = score()
+            scores.append([step + 1, now])
             if log is not None:
-                log.point("swing/loss", loss.item())
-            if (step + 1) % EVAL_EVERY == 0 or step == steps - 1:
-                now = score()
-                scores.append([step + 1, now])
-                if log is not None:
-                    log.point("swing/model_roa", now)
-                if now > best[0]:
-                    best = (now, {k: v.detach().clone() for k, v in pi.m.state_dict().items()},
-                            step + 1)
+                log.point("swing/model_roa", now)
+            if now > best[0]:
+                best = (now, {k: v.detach().clone() for k, v in pi.m.state_dict().items()},
+                        step + 1)
     pi.m.load_state_dict(best[1])
+    for p in pi.parameters():
+        p.requires_grad_(False)
     return {"steps": steps, "steps_run": run_steps, "best_model_roa": best[0],
             "best_step": best[2], "start_model_roa": start, "scores": scores,
             "stopped": stopped, "seconds": time.perf_counter() - t0}

@@ -9,9 +9,11 @@ the stage and epoch when a loss turns NaN/inf.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import io
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,8 @@ from torch import nn
 
 from ni4c_learn.io import atomic_write_bytes
 
-__all__ = ["Stage", "TrainingLog", "TrainingDivergedError", "run_stage", "denormals_flushed"]
+__all__ = ["Stage", "TrainingLog", "TrainingDivergedError", "run_stage", "denormals_flushed",
+           "training_context", "checkpointer", "write_hparams"]
 
 
 class TrainingDivergedError(RuntimeError):
@@ -186,3 +189,45 @@ def save_state(module: nn.Module, path: Path) -> None:
 def denormals_flushed() -> bool:
     """Whether this thread currently flushes subnormal float32 values to zero."""
     return bool(torch.tensor(1e-40, dtype=torch.float32).mul(1.0).item() == 0.0)
+
+
+@contextlib.contextmanager
+def training_context(threads: int | None, log_dir) -> Iterator[Any]:
+    """Torch threads set to ``threads`` and subnormals flushed while training (both restored);
+    yields a TensorBoard writer for ``log_dir`` (None: no logs), closed after."""
+    threads_before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    # subnormal floats (Adam's moments of rarely-used weights decay into them) make the
+    # kernels touching them several times slower; flush them to zero while training
+    flushed_before = torch.tensor(1e-40).mul(1.0).item() == 0.0
+    torch.set_flush_denormal(True)
+    writer = None
+    if log_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(log_dir))
+    try:
+        yield writer
+    finally:
+        if writer is not None:
+            writer.close()
+        if threads:
+            torch.set_num_threads(threads_before)
+        torch.set_flush_denormal(flushed_before)
+
+
+def checkpointer(model, checkpoint_dir) -> Callable[[str], None] | None:
+    """``ckpt(stage_name)``: write the model's weights as ``<stage>_best.pt`` in the folder."""
+    if checkpoint_dir is None:
+        return None
+    Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
+    return lambda name: save_state(model, Path(checkpoint_dir) / f"{name}_best.pt")
+
+
+def write_hparams(writer, structure, tc,
+                   curves: dict[str, list[float]]) -> None:
+    hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
+          for k, v in {**dataclasses.asdict(structure), **dataclasses.asdict(tc)}.items()}
+    final = {f"hparam/{k}": min(c) for k, c in curves.items() if k.endswith("val_loss") and c}
+    writer.add_hparams(hp, final, run_name="hparams")

@@ -92,7 +92,7 @@ def check_method(factory: Any) -> None:
 # ----------------------------------------------------------------------------- the registry
 _BUILTIN = {
     "ni4c": "ni4c_learn:NI4C",
-    "ni4c-paper": "ni4c_learn.trainer:PaperNI4C",
+    "ni4c-paper": "ni4c_learn.agent:PaperNI4C",
     "lqr": "baselines.lqr:LQR",
     "ppo": "baselines.ppo:PPO",
 }

@@ -23,12 +23,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ni4c_envs.system import ControlSystem
 
-__all__ = ["Rollout", "rollout", "FAIL_REASONS", "TINY"]
+__all__ = ["Rollout", "rollout", "closed_loop", "FAIL_REASONS", "TINY"]
 
 TINY = 1e-30  # policy inputs below this magnitude are passed as exact zeros
 
@@ -91,6 +92,25 @@ def _actions(policy: Callable, x: np.ndarray, rows: np.ndarray | None, nu: int) 
                 f"got {u.shape}"
             )
     return u
+
+
+def closed_loop(x: Any, n_steps: int, act: Callable, step: Callable,
+                after: Callable | None = None) -> Any:
+    """The one fixed-step closed-loop loop (numpy or torch): for k = 1 … ``n_steps``,
+    ``x, u = act(k, x)`` (the policy, and whatever a use does before the step: validation,
+    dropping rows, truncating gradients), ``x = step(x, u)`` (one step of a plant), then
+    ``x = after(k, x, u)`` (a use's bookkeeping: the X check, V̄, costs; it may drop rows).
+    Stops early once no row is left; returns the last ``x``."""
+    for k in range(1, int(n_steps) + 1):
+        if len(x) == 0:
+            break
+        x, u = act(k, x)
+        if len(x) == 0:
+            break
+        x = step(x, u)
+        if after is not None:
+            x = after(k, x, u)
+    return x
 
 
 def rollout(
@@ -170,60 +190,69 @@ def rollout(
     extra = [energy_function(system, ex) for ex in also_exempt]
     v_also = [v_bar.copy() for _ in extra]
     ones_x, ones_u = np.ones(nx), np.ones(nu)
-    plant_steps = 0
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        for k in range(1, int(n_steps) + 1):
-            if idx.size == 0:
-                break
-            tiny = np.abs(x) < TINY  # float32 nets slow ~100x on denormals
-            u = _actions(policy, np.where(tiny, 0.0, x) if tiny.any() else x,
-                         idx if rows_arg else None, nu)
-            if not np.isfinite(u @ ones_u).all():
-                bad_u = ~np.isfinite(u).all(axis=1)
-                reason[idx[bad_u]] = 3
-                steps_to_fail[idx[bad_u]] = k - 1
-                x_final[idx[bad_u]] = x[bad_u]
-                keep = ~bad_u
-                idx, x, v_bar, u = idx[keep], x[keep], v_bar[keep], u[keep]
-                v_also = [v[keep] for v in v_also]
-                if idx.size == 0:
-                    break
-            np.clip(u, system.u_low, system.u_high, out=u)
-            x = system.step(x, u)
-            plant_steps += idx.size
-            if record:
-                actions[k - 1, idx] = u
-            ok = in_x(x)
-            maybe_inf = ~np.isfinite(x @ ones_x)  # cheap filter; exact test on flagged rows only
-            if maybe_inf.any():
-                flagged = np.flatnonzero(maybe_inf)
-                nonfinite = flagged[~np.isfinite(x[flagged]).all(axis=1)]
-                ok[nonfinite] = False
-            else:
-                nonfinite = np.empty(0, dtype=np.int64)
-            if not ok.all():
-                failed = ~ok
-                reason[idx[failed]] = 1
-                reason[idx[nonfinite]] = 2
-                steps_to_fail[idx[failed]] = k
-                x_final[idx[failed]] = x[failed]
-                idx, x, v_bar = idx[ok], x[ok], v_bar[ok]
-                v_also = [v[ok] for v in v_also]
-            if record:
-                states[k, idx] = x
-            v_bar *= s
-            v_now = energy(x)
-            v_bar += one_minus_s * v_now
-            if settle is not None:
-                rest = (v_bar <= settle * v_threshold) & (v_now <= settle * v_threshold)
-                if rest.any():
-                    x_final[idx[rest]], v_bar_out[idx[rest]] = x[rest], v_bar[rest]
-                    keep = ~rest
-                    idx, x, v_bar = idx[keep], x[keep], v_bar[keep]
-            for v, en in zip(v_also, extra, strict=True):
-                v *= s
-                v += one_minus_s * en(x)
+    live = {"idx": idx, "v_bar": v_bar, "v_also": v_also, "plant_steps": 0}
 
+    def keep_rows(keep: np.ndarray, x: np.ndarray, *more: np.ndarray) -> tuple:
+        live["idx"], live["v_bar"] = live["idx"][keep], live["v_bar"][keep]
+        live["v_also"] = [v[keep] for v in live["v_also"]]
+        return (x[keep], *(m[keep] for m in more))
+
+    def act(k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = live["idx"]
+        tiny = np.abs(x) < TINY  # float32 nets slow ~100x on denormals
+        seen = np.where(tiny, 0.0, x) if tiny.any() else x.copy()
+        seen.flags.writeable = False  # the policy sees a read-only copy, never the state
+        u = _actions(policy, seen, idx if rows_arg else None, nu)
+        if not np.isfinite(u @ ones_u).all():
+            bad_u = ~np.isfinite(u).all(axis=1)
+            reason[idx[bad_u]] = 3
+            steps_to_fail[idx[bad_u]] = k - 1
+            x_final[idx[bad_u]] = x[bad_u]
+            x, u = keep_rows(~bad_u, x, u)
+        np.clip(u, system.u_low, system.u_high, out=u)
+        return x, u
+
+    def after(k: int, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        idx = live["idx"]
+        live["plant_steps"] += idx.size
+        if record:
+            actions[k - 1, idx] = u
+        ok = in_x(x)
+        maybe_inf = ~np.isfinite(x @ ones_x)  # cheap filter; exact test on flagged rows only
+        if maybe_inf.any():
+            flagged = np.flatnonzero(maybe_inf)
+            nonfinite = flagged[~np.isfinite(x[flagged]).all(axis=1)]
+            ok[nonfinite] = False
+        else:
+            nonfinite = np.empty(0, dtype=np.int64)
+        if not ok.all():
+            failed = ~ok
+            reason[idx[failed]] = 1
+            reason[idx[nonfinite]] = 2
+            steps_to_fail[idx[failed]] = k
+            x_final[idx[failed]] = x[failed]
+            (x,) = keep_rows(ok, x)
+            idx = live["idx"]
+        if record:
+            states[k, idx] = x
+        v_bar = live["v_bar"]
+        v_bar *= s
+        v_now = energy(x)
+        v_bar += one_minus_s * v_now
+        if settle is not None:
+            rest = (v_bar <= settle * v_threshold) & (v_now <= settle * v_threshold)
+            if rest.any():
+                x_final[idx[rest]], v_bar_out[idx[rest]] = x[rest], v_bar[rest]
+                (x,) = keep_rows(~rest, x)
+        for v, en in zip(live["v_also"], extra, strict=True):
+            v *= s
+            v += one_minus_s * en(x)
+        return x
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        x = closed_loop(x, int(n_steps), act, system.step, after)
+    idx, v_bar, v_also, plant_steps = (live[k] for k in ("idx", "v_bar", "v_also",
+                                                          "plant_steps"))
     x_final[idx] = x
     v_bar_out[idx] = v_bar
     reason[idx[~(v_bar <= v_threshold)]] = 4
