@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 
+from baselines.common import selection_roa
+
 __all__ = ["RolloutCurves", "ROACheckpoint", "LOOSE_FACTOR"]
 
 # The tie-break of the checkpoint choice: the fraction of starts whose energy ends below
@@ -64,11 +66,12 @@ class ROACheckpoint(EventCallback):
 
     Every ``select_every`` env steps, right after a policy update (at the start of the next
     rollout, so the judged policy is the updated one), and once more when training ends, the
-    deterministic policy is judged by `ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform starts
-    in ``roa_region`` drawn with ``seed`` (choose one different from the evaluation's). Score: ROA
-    fraction, ties broken by the fraction whose energy ends below `LOOSE_FACTOR` times the strict
-    threshold, then by the later checkpoint. When training ends the best weights are loaded back
-    into ``model.policy``.
+    deterministic policy is judged by `ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform
+    starts in ``roa_region`` drawn with ``seed`` (choose one different from the evaluation's;
+    `baselines.common.selection_roa`, as for LQR's choice of R). Score: ROA fraction, ties
+    broken by the fraction whose energy ends below `LOOSE_FACTOR` times the strict threshold, then
+    by the later checkpoint. When training ends the best weights are loaded back into
+    ``model.policy``.
 
     Parameters
     ----------
@@ -160,14 +163,8 @@ class ROACheckpoint(EventCallback):
         tuple[float, float]
             The score ``(roa, loose fraction)``.
         """
-        from ni4c_learn.judge.roa import estimate_roa
-
-        res = estimate_roa(
-            self.env, self.policy, n=self.n_select, seed=self.seed, horizon=self.horizon
-        )
-        self.tuning_steps += int(
-            np.where(res.steps_to_fail >= 0, res.steps_to_fail, res.n_steps).sum()
-        )
+        res, steps = selection_roa(self.env, self.policy, self.n_select, self.seed, self.horizon)
+        self.tuning_steps += steps
         threshold = LOOSE_FACTOR * float(res.settings.get("v_threshold", 1e-3))
         loose = float(np.mean(np.nan_to_num(res.v_bar, nan=np.inf) <= threshold))
         score = (float(res.fraction), loose)

@@ -4,41 +4,43 @@ Design
 ------
 1. **Linearisation.** ``A = df/dx`` and ``B = df/du`` at ``(x_eq, u_eq)`` (``u_ff`` at x_eq's
    phase with the tracking feed-forward below) by central finite differences of the black-box
-   vector field ``env.unwrapped.f`` (`ni4c_learn.judge.linearize.linearize`, the project's one
-   linearisation, re-exported here as ``baselines.lqr.linearize``): one batched query of
-   ``2 * (nx + nu)`` points (counted in ``samples_used``), step ``h_i = fd_step * max(1, |z_i|)``.
-2. **Gain.** ``K = control.lqr(A_e, B_e, Q, R)`` with the system's Lyapunov weight ``Q``. For a
-   plant whose V weighs only some coordinates (``system.error_indices``, e.g. the tracking env,
-   whose reference phase is exogenous and uncontrollable), the design is done on the error
-   sub-block ``A_e = A[e][:, e]``, ``B_e = B[e]`` and the exogenous columns of the full gain are
-   zero (the coupling of the reference into the error dynamics is ignored). With all coordinates
-   weighted (every stabilisation task) this is plain LQR on the full state.
+   vector field ``env.unwrapped.f`` (`ni4c_learn.judge.linearize.linearize`): one batched query
+   of ``2 * (nx + nu)`` points (counted in ``samples_used``), step
+   ``h_i = fd_step * max(1, |z_i|)``.
+2. **Gain.** ``K`` of `ni4c_learn.judge.linearize.lqr` ``(A_e, B_e, Q, R)`` (python-control's
+   ``control.lqr``) with the system's Lyapunov weight ``Q``. For a plant whose V weighs only
+   some coordinates (``system.error_indices``, e.g. the tracking env, whose reference phase is
+   exogenous and uncontrollable), the design is done on the error sub-block
+   ``A_e = A[e][:, e]``, ``B_e = B[e]`` and the exogenous columns of the full gain are zero (the
+   coupling of the reference into the error dynamics is ignored). With all coordinates weighted
+   (every stabilisation task) this is plain LQR on the full state.
 3. **Control law.** ``u = clip(u_eq - K (x - x_eq))`` with angle coordinates of ``x - x_eq``
    wrapped to [-pi, pi).
    *Tracking feed-forward.* When the exogenous coordinates are a single phase angle (the
    tracking env's reference phase), holding the error at zero needs a phase-dependent input, so
    ``u_eq`` is replaced by a feed-forward table ``u_ff(phi)``: on ``n_phase`` (128) phases, with
    the error coordinates at ``x_eq``, Newton iterations on ``f_e(x, u) = 0`` (least squares,
-   finite-difference input Jacobian, all black-box queries counted in ``samples_used``), then
-   periodic linear interpolation in ``phi``. ``feedforward=False`` turns it off (plain
+   finite-difference input Jacobian, all black-box queries counted in ``samples_used``;
+   `ni4c_learn.judge.linearize.feedforward_table`), then periodic linear interpolation in ``phi``
+   (`ni4c_learn.judge.linearize.phase_lookup`). ``feedforward=False`` turns it off (plain
    regulation about ``u_eq``, which cannot hold a moving reference).
 4. **Choice of R.** If ``R`` is not given, ``R = r I`` for each ``r`` of a log grid (default
    ``1e-5 ... 1e2``, 8 points) and the ``r`` with the largest ROA fraction
-   (`ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn with seed
-   ``seed + SELECT_SEED_OFFSET``, i.e. a sample separate from the evaluation's ``seed=0`` sample,
-   horizon ``horizon`` seconds) wins; ties go to the smaller ``r``. This makes the baseline as
-   strong as an LQR with a scalar input weight can be. The simulated closed-loop steps of this
-   search are recorded as ``tuning_steps`` (a tuning cost like a hyper-parameter search, not part
-   of ``samples_used``; ``plant_samples`` is their sum).
+   (`ni4c_learn.judge.roa.estimate_roa` on ``n_select`` uniform starts in ``roa_region`` drawn
+   with seed ``seed + SELECT_SEED_OFFSET``, i.e. a sample separate from the evaluation's
+   ``seed=0`` sample, horizon ``horizon`` seconds; `baselines.common.selection_roa`) wins; ties
+   go to the smaller ``r``. This makes the baseline as strong as an LQR with a scalar input
+   weight can be. The simulated closed-loop steps of this search are recorded as
+   ``tuning_steps`` (a tuning cost like a hyper-parameter search, not part of ``samples_used``;
+   ``plant_samples`` is their sum).
 
 Files: ``lqr.json`` (settings, counts, curves) and ``lqr.npz`` (numeric arrays only, read with
-``allow_pickle=False``); a missing, truncated or corrupt file raises ValueError.
+``allow_pickle=False``), see `baselines.lqr_files`; a missing, truncated or corrupt file raises
+ValueError.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import os
 import time
 from pathlib import Path
@@ -46,16 +48,15 @@ from typing import Any
 
 import numpy as np
 
-from ni4c_envs.system import ControlSystem, as_batch
-from ni4c_learn.judge.linearize import feedforward_table, phase_lookup
-from ni4c_learn.io import atomic_write_bytes, atomic_write_json
-from ni4c_learn.judge.linearize import linearize  # the project's one linearisation (re-exported)
+from baselines.common import SELECT_SEED_OFFSET, reject_unknown, selection_roa
+from baselines.lqr_files import FORMAT_VERSION, read_lqr, write_lqr  # noqa: F401  (re-exported)
+from ni4c_envs.env import control_env
+from ni4c_envs.system import as_batch
+from ni4c_learn.judge.linearize import feedforward_table, linearize, lqr, phase_lookup
 
-__all__ = ["LQR", "linearize", "R_GRID", "SELECT_SEED_OFFSET"]
+__all__ = ["LQR", "R_GRID", "SELECT_SEED_OFFSET"]
 
 R_GRID = tuple(10.0**k for k in range(-5, 3))  # 1e-5 ... 1e2
-SELECT_SEED_OFFSET = 10_007
-FORMAT_VERSION = 1
 # Constructor options and their defaults (see the class docstring).
 _OPTIONS: dict[str, Any] = {
     "R": None,
@@ -67,13 +68,6 @@ _OPTIONS: dict[str, Any] = {
     "n_phase": 128,
 }
 _FIT_BUDGET = ("r_grid", "n_select", "horizon", "R")
-
-
-def _system(env: Any) -> ControlSystem:
-    system = getattr(getattr(env, "unwrapped", None), "system", None)
-    if not isinstance(system, ControlSystem) or not hasattr(env.unwrapped, "f"):
-        raise ValueError("LQR needs an ni4c gym env (env.unwrapped.system and env.unwrapped.f)")
-    return system
 
 
 class LQR:
@@ -124,17 +118,22 @@ class LQR:
     fit_seconds : float
     ff_index, ff_u : int or None, numpy.ndarray or None
         Phase coordinate and ``(n_phase, nu)`` table of the tracking feed-forward (None if unused).
+
+    Raises
+    ------
+    ValueError
+        ``env`` is not an ni4c env (`ni4c_envs.env.control_env`), an unknown option, or a bad
+        ``R``, ``r_grid``, ``n_select`` or ``n_phase``.
     """
 
     def __init__(self, env: Any, seed: int = 0, **options: Any) -> None:
-        unknown = sorted(set(options) - self.option_names())
-        if unknown:
-            raise ValueError(
-                f"unknown LQR option(s) {unknown}; expected some of {sorted(self.option_names())}"
-            )
+        reject_unknown(options, self.option_names(), "LQR option(s)")
         opts = {**_OPTIONS, **options}
         self.env = env
-        self.system = _system(env)
+        try:
+            _, self.system = control_env(env)
+        except ValueError as exc:
+            raise ValueError(f"LQR: {exc}") from None
         self.seed = int(seed)
         R, r_grid = opts["R"], opts["r_grid"]
         self._R_given = None if R is None else self._as_R(R)
@@ -209,13 +208,10 @@ class LQR:
 
     # ------------------------------------------------------------------ fitting
     def _design(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        import control
-
         sysm = self.system
         e = list(sysm.error_indices)
         Ae, Be = self.A[np.ix_(e, e)], self.B[e]
-        Ke, _, _ = control.lqr(Ae, Be, sysm.Q, R)
-        Ke = np.asarray(Ke, dtype=np.float64)
+        Ke, _ = lqr(Ae, Be, sysm.Q, R)
         K = np.zeros((sysm.action_dim, sysm.state_dim))
         K[:, e] = Ke
         return K, np.linalg.eigvals(Ae - Be @ Ke)
@@ -251,13 +247,7 @@ class LQR:
         LQR
             ``self``.
         """
-        from ni4c_learn.judge.roa import estimate_roa
-
-        unknown = sorted(set(budget) - set(_FIT_BUDGET))
-        if unknown:
-            raise ValueError(
-                f"unknown LQR.fit budget key(s) {unknown}; expected some of {sorted(_FIT_BUDGET)}"
-            )
+        reject_unknown(budget, _FIT_BUDGET, "LQR.fit budget key(s)")
         r_grid, n_select = budget.get("r_grid"), budget.get("n_select")
         horizon, R = budget.get("horizon"), budget.get("R")
 
@@ -298,16 +288,11 @@ class LQR:
                     roas.append(float("nan"))
                     continue
                 self.K = K
-                res = estimate_roa(
-                    self.env,
-                    self.policy,
-                    n=self.n_select,
-                    seed=self.seed + SELECT_SEED_OFFSET,
-                    horizon=self.horizon,
+                res, steps = selection_roa(
+                    self.env, self.policy, self.n_select, self.seed + SELECT_SEED_OFFSET,
+                    self.horizon,
                 )
-                self.tuning_steps += int(
-                    np.where(res.steps_to_fail >= 0, res.steps_to_fail, res.n_steps).sum()
-                )
+                self.tuning_steps += steps
                 rs.append(r)
                 roas.append(res.fraction)
                 if best is None or res.fraction > best[0]:
@@ -350,58 +335,14 @@ class LQR:
     __call__ = policy
 
     # ------------------------------------------------------------------ persistence
-    def _meta(self) -> dict[str, Any]:
-        spec = getattr(self.env, "spec", None)
-        return {
-            "method": "lqr",
-            "format_version": FORMAT_VERSION,
-            "env_id": getattr(spec, "id", None),
-            "system": self.system.name,
-            "state_dim": self.system.state_dim,
-            "action_dim": self.system.action_dim,
-            "seed": self.seed,
-            "r_grid": list(self.r_grid),
-            "n_select": self.n_select,
-            "horizon": self.horizon,
-            "fd_step": self.fd_step,
-            "feedforward": self.feedforward,
-            "n_phase": self.n_phase,
-            "ff_index": self.ff_index,
-            "R_given": self._R_given is not None,
-            "samples_used": int(self.samples_used),
-            "tuning_steps": int(self.tuning_steps),
-            "plant_samples": int(self.plant_samples),
-            "fit_seconds": float(self.fit_seconds),
-            "learning_curves": {
-                k: [None if not np.isfinite(v) else float(v) for v in vals]
-                for k, vals in self.learning_curves.items()
-            },
-        }
-
     def save(self, path: str | os.PathLike) -> None:
         """Write ``path/lqr.json`` (settings, counts) and ``path/lqr.npz`` (A, B, K, R,
-        eigenvalues), each atomically (temporary file + ``os.replace``)."""
-        if self.K is None:
-            raise RuntimeError("call fit() before save()")
-        d = Path(path)
-        d.mkdir(parents=True, exist_ok=True)
-        arrays = {
-            "A": self.A,
-            "B": self.B,
-            "K": self.K,
-            "R": self.R,
-            "eigenvalues": np.asarray(self.eigenvalues, dtype=np.complex128),
-        }
-        if self.ff_u is not None:
-            arrays["ff_u"] = self.ff_u
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        atomic_write_bytes(d / "lqr.npz", buf.getvalue())
-        atomic_write_json(d / "lqr.json", self._meta(), sort_keys=False)
+        eigenvalues), each atomically (`baselines.lqr_files.write_lqr`)."""
+        write_lqr(self, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: Any) -> LQR:
-        """Rebuild a fitted LQR saved by `save` for ``env``.
+        """Rebuild a fitted LQR saved by `save` for ``env`` (`baselines.lqr_files.read_lqr`).
 
         Both files load without unpickling (``np.load(..., allow_pickle=False)``; object arrays
         are refused).
@@ -412,53 +353,4 @@ class LQR:
             Missing, corrupt or truncated files, non-numeric arrays, or dimensions that do not
             match ``env``.
         """
-        d = Path(path)
-        try:
-            meta = json.loads((d / "lqr.json").read_text())
-            with np.load(d / "lqr.npz", allow_pickle=False) as z:
-                arrays = {k: np.asarray(z[k]) for k in z.files}
-        except Exception as exc:  # noqa: BLE001  (OSError, BadZipFile, zlib/format errors alike)
-            raise ValueError(
-                f"cannot read an LQR model from {d} (expected lqr.json and a pickle-free "
-                f"lqr.npz written by LQR.save): {type(exc).__name__}: {exc}"
-            ) from exc
-        if not isinstance(meta, dict) or meta.get("method") != "lqr":
-            got = meta.get("method") if isinstance(meta, dict) else type(meta).__name__
-            raise ValueError(f"{d} does not hold an LQR model (method={got!r})")
-        bad = sorted(k for k, a in arrays.items() if a.dtype.kind not in "fc")
-        if bad:
-            raise ValueError(f"{d / 'lqr.npz'}: arrays {bad} are not real/complex numbers")
-        obj = cls(
-            env,
-            seed=meta.get("seed", 0),
-            r_grid=meta.get("r_grid") or None,
-            n_select=meta.get("n_select", _OPTIONS["n_select"]),
-            horizon=meta.get("horizon", _OPTIONS["horizon"]),
-            fd_step=meta.get("fd_step", _OPTIONS["fd_step"]),
-            feedforward=meta.get("feedforward", _OPTIONS["feedforward"]),
-            n_phase=meta.get("n_phase", _OPTIONS["n_phase"]),
-        )
-        nx, nu = obj.system.state_dim, obj.system.action_dim
-        need = {"A": (nx, nx), "B": (nx, nu), "K": (nu, nx), "R": (nu, nu)}
-        for k, shape in need.items():
-            if k not in arrays or arrays[k].shape != shape:
-                got = None if k not in arrays else arrays[k].shape
-                raise ValueError(f"{d}: {k} has shape {got}, expected {shape} for this env")
-        obj.A, obj.B, obj.K, obj.R = (arrays[k].astype(np.float64) for k in ("A", "B", "K", "R"))
-        eig = arrays.get("eigenvalues")
-        obj.eigenvalues = eig if eig is None or np.any(eig.imag) else eig.real
-        if meta.get("ff_index") is not None:
-            ff = arrays.get("ff_u")
-            if ff is None or ff.ndim != 2 or ff.shape[1] != nu:
-                raise ValueError(f"{d}: feed-forward table missing or of the wrong shape")
-            obj.ff_index, obj.ff_u = int(meta["ff_index"]), ff.astype(np.float64)
-        if meta.get("R_given"):
-            obj._R_given = obj.R
-        obj.samples_used = int(meta.get("samples_used", 0))
-        obj.tuning_steps = int(meta.get("tuning_steps", 0))
-        obj.fit_seconds = float(meta.get("fit_seconds", 0.0))
-        obj.learning_curves = {
-            k: [float("nan") if v is None else float(v) for v in vals]
-            for k, vals in (meta.get("learning_curves") or {}).items()
-        }
-        return obj
+        return read_lqr(cls, path, env)

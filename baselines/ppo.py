@@ -14,12 +14,13 @@ Setup (paper sec. IV-A, "Baselines for comparisons")
   then the buffer is emptied (SB3's PPO is exactly the paper's description).
 * Actor and critic: separate MLPs, 3 hidden layers of 64, ReLU.
 * The remaining hyper-parameters per env id are `PPO_DEFAULTS` (any of them can be overridden by
-  keyword); the search behind them is in ``benchmarks/results/ppo_search.json``
-  (`ppo_search_records`, also ``PPO_SEARCH``: the same records grouped by env id).
+  keyword), constants of `baselines.ppo_settings` chosen by
+  ``python -m benchmarks.experiments.ppo_search`` (its records:
+  ``benchmarks/results/ppo_search.json``).
 * Checkpoint choice: every ``select_every`` (10K) env steps the deterministic policy is judged by
   the ROA estimator on a separate seeded sample and the best weights are kept
-  (`baselines.callbacks.ROACheckpoint`; the LQR baseline's R is chosen the same way). Pass
-  ``select_every=None`` for the last policy.
+  (`baselines.callbacks.ROACheckpoint`; the LQR baseline's R is chosen the same way,
+  `baselines.common`). Pass ``select_every=None`` for the last policy.
 
 Model files
 -----------
@@ -33,7 +34,6 @@ entry holds cloudpickled objects that run code when loaded) are refused unless
 
 from __future__ import annotations
 
-import inspect
 import os
 import time
 from typing import Any
@@ -42,9 +42,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import RescaleAction, TimeLimit
 from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
-from stable_baselines3.common.utils import LinearSchedule
 
 from baselines.callbacks import ROACheckpoint, RolloutCurves
+from baselines.common import SELECT_SEED_OFFSET, reject_unknown
 from baselines.ppo_files import FORMAT_VERSION, read_ppo, write_ppo  # noqa: F401  (re-exported)
 from baselines.ppo_settings import (  # noqa: F401  (re-exported)
     PAPER_EPISODE_STEPS,
@@ -53,11 +53,12 @@ from baselines.ppo_settings import (  # noqa: F401  (re-exported)
     PPO_BASE,
     PPO_COMMON,
     PPO_DEFAULTS,
-    SEARCH_FILE,
-    ppo_search_records,
+    hyperparameter_names,
     ppo_settings,
+    sb3_arguments,
 )
-from ni4c_envs.system import ControlSystem, as_batch
+from ni4c_envs.env import control_env
+from ni4c_envs.system import as_batch
 
 __all__ = [
     "PPO",
@@ -65,17 +66,8 @@ __all__ = [
     "PPO_COMMON",
     "RegionReset",
     "ppo_settings",
-    "ppo_search_records",
 ]
 
-SELECT_SEED_OFFSET = 10_007
-
-_POLICY_KEYS = {"log_std_init", "net_arch", "activation_fn", "ortho_init"}
-# SB3 PPO keywords this class sets itself (or that cannot be stored as JSON).
-_SB3_RESERVED = {
-    "self", "policy", "env", "tensorboard_log", "policy_kwargs", "verbose", "seed", "device",
-    "_init_setup_model", "rollout_buffer_class", "rollout_buffer_kwargs",
-}
 # Constructor options besides the hyper-parameters, with their defaults.
 _OPTIONS: dict[str, Any] = {
     "total_timesteps": None,
@@ -89,24 +81,6 @@ _OPTIONS: dict[str, Any] = {
     "select_horizon": 20.0,
 }
 _FIT_BUDGET = {"total_timesteps", "max_episodes", "progress_bar", "tensorboard_log"}
-
-
-def _hyperparameter_names() -> set[str]:
-    from stable_baselines3 import PPO as SB3PPO
-
-    sb3 = set(inspect.signature(SB3PPO.__init__).parameters) - _SB3_RESERVED
-    return sb3 | set(PPO_COMMON) | set(PPO_BASE) | _POLICY_KEYS | {"lr_schedule"}
-
-
-def __getattr__(name: str) -> Any:
-    # ``PPO_SEARCH``: the search records grouped by env id, read from the JSON on each access
-    # (never copied into the code; not in __all__, so a star import reads no file).
-    if name == "PPO_SEARCH":
-        grouped: dict[str, list[dict[str, Any]]] = {}
-        for rec in ppo_search_records():
-            grouped.setdefault(str(rec.get("env_id")), []).append(rec)
-        return grouped
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class RegionReset(gym.Wrapper):
@@ -132,15 +106,6 @@ def _has_time_limit(env: gym.Env) -> bool:
             return True
         e = e.env
     return False
-
-
-def _activation(name: str) -> Any:
-    import torch
-
-    acts = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
-    if name not in acts:
-        raise ValueError(f"activation_fn must be one of {sorted(acts)}, got {name!r}")
-    return acts[name]
 
 
 class PPO:
@@ -207,11 +172,7 @@ class PPO:
     """
 
     def __init__(self, env: Any, seed: int = 0, **options: Any) -> None:
-        unknown = sorted(set(options) - self.option_names())
-        if unknown:
-            raise ValueError(
-                f"unknown PPO option(s) {unknown}; expected some of {sorted(self.option_names())}"
-            )
+        reject_unknown(options, self.option_names(), "PPO option(s)")
         opts = {k: options.pop(k, v) for k, v in _OPTIONS.items()}
         env_kwargs = opts["env_kwargs"]
         if isinstance(env, str):
@@ -224,10 +185,10 @@ class PPO:
             self.env = env
         else:
             raise ValueError(f"env must be a gymnasium env or an env id, got {env!r}")
-        system = getattr(self.env.unwrapped, "system", None)
-        if not isinstance(system, ControlSystem):
-            raise ValueError("PPO needs an ni4c env (env.unwrapped.system)")
-        self.system: ControlSystem = system
+        try:
+            _, self.system = control_env(self.env, need_f=False)
+        except ValueError as exc:
+            raise ValueError(f"PPO: {exc}") from None
         spec = getattr(self.env, "spec", None)
         self.env_id: str | None = env if isinstance(env, str) else getattr(spec, "id", None)
         self.env_kwargs = dict(env_kwargs or {})
@@ -268,7 +229,7 @@ class PPO:
             The run options (``total_timesteps``, ``select_every``, ...) and every
             hyper-parameter name (SB3 PPO keywords and the policy's).
         """
-        return set(_OPTIONS) | _hyperparameter_names()
+        return set(_OPTIONS) | hyperparameter_names()
 
     @property
     def plant_samples(self) -> int:
@@ -287,19 +248,7 @@ class PPO:
     def _build(self, tensorboard_log: str | None = None, verbose: int = 0) -> Any:
         from stable_baselines3 import PPO as SB3PPO
 
-        hp = dict(self.hyperparameters)
-        policy_kwargs = {
-            "net_arch": hp.pop("net_arch"),
-            "activation_fn": _activation(hp.pop("activation_fn")),
-        }
-        for key in list(hp):
-            if key in _POLICY_KEYS:
-                policy_kwargs[key] = hp.pop(key)
-        schedule = hp.pop("lr_schedule", "constant")
-        if schedule == "linear":
-            hp["learning_rate"] = LinearSchedule(float(hp["learning_rate"]), 0.0, 1.0)
-        elif schedule != "constant":
-            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {schedule!r}")
+        policy_kwargs, hp = sb3_arguments(self.hyperparameters)
         return SB3PPO(
             "MlpPolicy",
             self._train_env(),
@@ -334,11 +283,7 @@ class PPO:
         """
         import torch
 
-        unknown = sorted(set(budget) - _FIT_BUDGET)
-        if unknown:
-            raise ValueError(
-                f"unknown PPO.fit budget key(s) {unknown}; expected some of {sorted(_FIT_BUDGET)}"
-            )
+        reject_unknown(budget, _FIT_BUDGET, "PPO.fit budget key(s)")
         if "total_timesteps" in budget:
             total = budget["total_timesteps"]
             if total is not None:

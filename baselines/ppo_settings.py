@@ -1,26 +1,26 @@
-"""PPO's settings: the paper's budget, the fixed network, the per-plant hyper-parameters and
-the search records behind them (`baselines.ppo.PPO` uses them; re-exported there).
+"""PPO's settings: the paper's budget, the fixed network, the per-plant hyper-parameters, and
+their translation into stable-baselines3 keywords (`baselines.ppo.PPO` uses them; re-exported
+there).
 
-The per-plant values (`PPO_DEFAULTS`) are the outcome of ``python -m benchmarks.ppo_search``,
-whose records `ppo_search_records` reads from ``benchmarks/results/ppo_search.json``: the file
-is the evidence, never copied into the code. The default file is this module's
-`SEARCH_FILE` (`baselines.ppo` re-exports the name; point this module's at another file).
+The per-plant values (`PPO_DEFAULTS`) are constants of this module: the library reads no file
+to get them. They were chosen by the one-seed search
+``python -m benchmarks.experiments.ppo_search``, whose records (one per configuration and plant:
+overrides, budget, ROA fraction, rewards) are kept in the repository as
+``benchmarks/results/ppo_search.json``, the evidence behind them; rerunning the search appends
+to that file and changes nothing here.
 """
 
 from __future__ import annotations
 
-import json
-import os
-from pathlib import Path
+import inspect
 from typing import Any
 
-__all__ = ["PAPER_EPISODES", "PAPER_EPISODE_STEPS", "PAPER_TIMESTEPS", "SEARCH_FILE",
-           "PPO_COMMON", "PPO_BASE", "PPO_DEFAULTS", "ppo_settings", "ppo_search_records"]
+__all__ = ["PAPER_EPISODES", "PAPER_EPISODE_STEPS", "PAPER_TIMESTEPS", "PPO_COMMON", "PPO_BASE",
+           "PPO_DEFAULTS", "POLICY_KEYS", "ppo_settings", "hyperparameter_names", "sb3_arguments"]
 
 PAPER_EPISODES = 3000
 PAPER_EPISODE_STEPS = 200
 PAPER_TIMESTEPS = PAPER_EPISODES * PAPER_EPISODE_STEPS
-SEARCH_FILE = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "ppo_search.json"
 
 # Fixed by the paper for every system.
 PPO_COMMON: dict[str, Any] = {
@@ -29,13 +29,13 @@ PPO_COMMON: dict[str, Any] = {
     "activation_fn": "relu",
 }
 
-# Per-system hyper-parameters (SB3 PPO keyword arguments), chosen by the one-seed search of
-# ``python -m benchmarks.ppo_search`` whose records are benchmarks/results/ppo_search.json
-# (`ppo_search_records`). In short: on the 2-link only gamma 0.995 / gae 0.98 ever passed the
-# strict energy test, and only with the checkpoint choice by ROA; CartPole passes with gamma 0.99 /
-# gae 0.95 (the 2-link values drive the cart out of X); the vehicle is best with a narrower initial
-# policy (log_std_init -0.5); on the track nothing passes below the paper budget and gamma 0.99 /
-# gae 0.95 gets closest on the loose test.
+# Per-plant hyper-parameters (SB3 PPO keyword arguments), chosen by the one-seed search
+# ``python -m benchmarks.experiments.ppo_search`` (records: benchmarks/results/ppo_search.json).
+# The 2-link pendulum keeps gamma 0.995 / gae 0.98 (the only values that pass its strict energy
+# test, with the checkpoint choice by ROA); the cart-pole has gamma 0.99 / gae 0.95 (the 2-link
+# values drive the cart out of X); the vehicle a narrower initial policy (log_std_init -0.5); the
+# track gamma 0.99 / gae 0.95 (closest on the loose test; none passes there below the paper
+# budget).
 PPO_BASE: dict[str, Any] = {
     "learning_rate": 3e-4,
     "batch_size": 100,
@@ -56,42 +56,95 @@ PPO_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+# Hyper-parameters that go to SB3's policy (``policy_kwargs``), not to the PPO constructor.
+POLICY_KEYS = frozenset({"log_std_init", "net_arch", "activation_fn", "ortho_init"})
+# SB3 PPO keywords `baselines.ppo.PPO` sets itself (or that cannot be stored as JSON).
+_SB3_RESERVED = {
+    "self", "policy", "env", "tensorboard_log", "policy_kwargs", "verbose", "seed", "device",
+    "_init_setup_model", "rollout_buffer_class", "rollout_buffer_kwargs",
+}
+
+
 def ppo_settings(env_id: str | None, **overrides: Any) -> dict[str, Any]:
-    """The hyper-parameters PPO uses on ``env_id``: common + per-env defaults + ``overrides``."""
+    """The hyper-parameters PPO uses on ``env_id``.
+
+    Parameters
+    ----------
+    env_id : str or None
+        A registered env id; an id without an entry in `PPO_DEFAULTS` (or None) gets `PPO_BASE`.
+    **overrides
+        Hyper-parameters that replace the defaults.
+
+    Returns
+    -------
+    dict
+        `PPO_COMMON`, then the per-plant defaults, then ``overrides``.
+    """
     out = dict(PPO_COMMON)
     out.update(PPO_DEFAULTS.get(env_id or "", PPO_BASE))
     out.update(overrides)
     return out
 
 
-def ppo_search_records(
-    env_id: str | None = None, path: str | os.PathLike | None = None
-) -> list[dict[str, Any]]:
-    """The records of the PPO hyper-parameter search (one per run), read from its JSON file.
-
-    Parameters
-    ----------
-    env_id : str, optional
-        Only the records of this env id.
-    path : path-like, optional
-        The search file (default ``benchmarks/results/ppo_search.json`` of this checkout).
+def hyperparameter_names() -> set[str]:
+    """Every hyper-parameter name PPO accepts.
 
     Returns
     -------
-    list of dict
-        As written by ``python -m benchmarks.ppo_search`` (``config``, ``overrides``,
-        ``timesteps``, ``roa``, ...).
+    set of str
+        SB3 PPO's constructor keywords (less those PPO sets itself), the policy's keywords
+        (`POLICY_KEYS`), the keys of `PPO_COMMON` / `PPO_BASE` and ``lr_schedule``.
+    """
+    from stable_baselines3 import PPO as SB3PPO
+
+    sb3 = set(inspect.signature(SB3PPO.__init__).parameters) - _SB3_RESERVED
+    return sb3 | set(PPO_COMMON) | set(PPO_BASE) | POLICY_KEYS | {"lr_schedule"}
+
+
+def _activation(name: str) -> Any:
+    import torch
+
+    acts = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
+    if name not in acts:
+        raise ValueError(f"activation_fn must be one of {sorted(acts)}, got {name!r}")
+    return acts[name]
+
+
+def sb3_arguments(hyperparameters: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split resolved hyper-parameters (`ppo_settings`) into SB3's arguments.
+
+    Parameters
+    ----------
+    hyperparameters : dict
+        Must hold ``net_arch`` and ``activation_fn`` (a name of ``"relu"``, ``"tanh"``,
+        ``"elu"``); ``lr_schedule`` is ``"constant"`` (default) or ``"linear"`` (SB3's
+        `LinearSchedule` from ``learning_rate`` to 0).
+
+    Returns
+    -------
+    policy_kwargs : dict
+        ``net_arch``, the activation class and the other `POLICY_KEYS` present.
+    ppo_kwargs : dict
+        The remaining SB3 PPO keywords (``learning_rate`` a schedule with ``"linear"``).
 
     Raises
     ------
     ValueError
-        The file is missing or is not a JSON list of records.
+        An unknown activation or learning-rate schedule.
     """
-    p = Path(SEARCH_FILE if path is None else path)
-    try:
-        records = json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"cannot read the PPO search records {p}: {exc}") from exc
-    if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
-        raise ValueError(f"{p}: expected a JSON list of search records")
-    return [r for r in records if env_id is None or r.get("env_id") == env_id]
+    hp = dict(hyperparameters)
+    policy_kwargs = {
+        "net_arch": hp.pop("net_arch"),
+        "activation_fn": _activation(hp.pop("activation_fn")),
+    }
+    for key in list(hp):
+        if key in POLICY_KEYS:
+            policy_kwargs[key] = hp.pop(key)
+    schedule = hp.pop("lr_schedule", "constant")
+    if schedule == "linear":
+        from stable_baselines3.common.utils import LinearSchedule
+
+        hp["learning_rate"] = LinearSchedule(float(hp["learning_rate"]), 0.0, 1.0)
+    elif schedule != "constant":
+        raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {schedule!r}")
+    return policy_kwargs, hp

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import ast
+import builtins
 import inspect
+import io
 import json
 from pathlib import Path
 
@@ -16,9 +19,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 import ni4c_envs  # noqa: F401  (registers the ids)
 from baselines import LQR, PPO, get_method
 from baselines.callbacks import ROACheckpoint
-from baselines.lqr import linearize
 from baselines.ppo import PPO_DEFAULTS, RegionReset, ppo_settings
 from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn.judge.linearize import linearize
 from ni4c_learn.judge.roa import estimate_roa
 
 torch.set_num_threads(1)
@@ -123,7 +126,7 @@ def test_lqr_fixed_r_and_bad_input(pendulum):
         LQR(pendulum, R=[1.0, -1.0])
     with pytest.raises(ValueError, match="r_grid"):
         LQR(pendulum, r_grid=[1.0, -2.0])
-    with pytest.raises(ValueError, match="ni4c gym env"):
+    with pytest.raises(ValueError, match=r"LQR: expected an ni4c ControlEnv \(env.unwrapped"):
         LQR(gym.make("Pendulum-v1"))
     with pytest.raises(RuntimeError, match="fit"):
         LQR(pendulum).policy(np.zeros(4))
@@ -252,6 +255,8 @@ def test_ppo_defaults_and_bad_input():
     assert hp["learning_rate"] == 1e-3 and hp["n_steps"] == 1000
     with pytest.raises(ValueError, match="env"):
         PPO(42)
+    with pytest.raises(ValueError, match=r"PPO: expected an ni4c ControlEnv"):
+        PPO(gym.make("Pendulum-v1"))
     with pytest.raises(ValueError, match="total_timesteps"):
         PPO("NLinkPendulum-v0", total_timesteps=0)
     with pytest.raises(RuntimeError, match="fit"):
@@ -437,18 +442,47 @@ def test_ppo_fit_selects_the_best_checkpoint_on_the_selection_sample():
     assert res.fraction == pytest.approx(max(roas))
 
 
-def test_ppo_search_records_come_from_the_json():
-    import baselines.ppo as ppo_module
+BASELINES = Path(__file__).resolve().parents[1] / "baselines"
 
-    records = json.loads(ppo_module.SEARCH_FILE.read_text())
-    assert ppo_module.ppo_search_records() == records
-    grouped = ppo_module.PPO_SEARCH
-    assert sum(len(v) for v in grouped.values()) == len(records)
-    for env_id, recs in grouped.items():
-        assert recs == ppo_module.ppo_search_records(env_id)
-        assert all(r["env_id"] == env_id for r in recs)
-    # no copy of the records in the code
-    source = Path(ppo_module.__file__).read_text()
-    assert "final_ep_rew_mean" not in source and "selected_at" not in source
-    with pytest.raises(ValueError, match="cannot read the PPO search records"):
-        ppo_module.ppo_search_records(path="/nonexistent/ppo_search.json")
+
+def test_ppo_settings_read_no_file(monkeypatch):
+    envs = {env_id: gym.make(env_id) for env_id in PPO_DEFAULTS}
+
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"PPO's settings read a file: {args[:1]}")
+
+    for owner, name in ((builtins, "open"), (io, "open"), (Path, "open"), (Path, "read_text"),
+                        (Path, "read_bytes")):
+        monkeypatch.setattr(owner, name, refuse)
+    for env_id, env in envs.items():
+        m = PPO(env, seed=0)
+        assert m.hyperparameters == ppo_settings(env_id)
+        assert {k: m.hyperparameters[k] for k in PPO_DEFAULTS[env_id]} == PPO_DEFAULTS[env_id]
+        assert m.option_names() >= set(PPO_DEFAULTS[env_id])
+
+
+def test_no_library_code_names_a_file_under_benchmarks():
+    for path in sorted(BASELINES.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        docstrings = {
+            id(node.body[0].value) for node in ast.walk(tree)
+            if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.body and isinstance(node.body[0], ast.Expr)
+            and isinstance(node.body[0].value, ast.Constant)
+        }
+        literals = [
+            node.value for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str)
+            and id(node) not in docstrings
+        ]
+        assert not [v for v in literals if "benchmarks" in v or "ppo_search" in v], path.name
+
+
+def test_the_ppo_search_records_cover_every_plant_with_defaults():
+    # the evidence behind PPO_DEFAULTS stays in the repository, one or more records per plant
+    records = json.loads(
+        (BASELINES.parent / "benchmarks" / "results" / "ppo_search.json").read_text()
+    )
+    assert {r["env_id"] for r in records} >= set(PPO_DEFAULTS)
+    source = "".join(p.read_text() for p in BASELINES.glob("*.py"))
+    assert "final_ep_rew_mean" not in source and "selected_at" not in source  # no copy in code
