@@ -13,10 +13,12 @@ cells run in the same backend run as the head-to-head ones.
 ``--env`` may be given several times; ``--env-kwargs KEY=VALUE ...`` applies to the ``--env``
 before it (values are Python literals, anything else is a string).
 
-Modules: this one is the command line and the driver; `benchmarks.cells` holds the typed `Task`
-and the pure `run_cell` (train, save, reload, evaluate; returns a `CellOutput`);
-`benchmarks.backends` runs cells (`LocalBackend`: spawned worker processes that die with the
-driver); `benchmarks.store` writes cells atomically, keys them and holds the run lock;
+Modules: this one is the command line; `benchmarks.driver` turns the resolved arguments into
+cells, runs them and writes the tables (`benchmarks.suite` adds the studies to a suite run);
+`benchmarks.cells` holds the typed `Task` and the pure `run_cell` (train, save, reload,
+evaluate; returns a `CellOutput`); `benchmarks.backends` runs cells (`LocalBackend`: spawned
+worker processes that die with the driver); `benchmarks.store` writes cells atomically, keys
+them and holds the run lock;
 `benchmarks.tables` and `benchmarks.figures` write the reports; `benchmarks.budgets` the budgets;
 `benchmarks.cli_args` the argument parser.
 
@@ -51,165 +53,21 @@ lock and cells of another key included), 130 when interrupted.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import platform
-import subprocess
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-from benchmarks import budgets as _budgets
-from benchmarks import scale, store
+from benchmarks import scale, store, suite
 from benchmarks.backends import Backend
-from benchmarks.cells import (
-    CellOutput,
-    EvalSettings,
-    Task,
-    env_tag,
-    key_versions,
-    make_env,
-    paper_slice,
-    pickled,
-    response_start,
-    run_cell,
-    simulate,
-)
+from benchmarks.cells import CellOutput, Task, env_tag, make_env, paper_slice, run_cell, simulate
 from benchmarks.cli_args import DEFAULT_EVAL_SEED, build_parser, default_jobs, parse_args
-from benchmarks.tables import write_env_report
-from ni4c_learn.io import atomic_write_json
+from benchmarks.driver import Refused, make_tasks, run_cells
 
 __all__ = ["cli", "main", "run_bench", "run_cell", "parse_args", "build_parser", "env_tag",
            "paper_slice", "make_tasks", "simulate", "Task", "CellOutput", "DEFAULT_EVAL_SEED",
-           "default_jobs", "make_env"]
+           "default_jobs", "make_env", "Refused"]
 
 INTERRUPTED = "interrupted — rerun the same command to resume"
-
-
-class Refused(Exception):
-    """The run would overwrite another configuration's results (exit 2)."""
-
-
-def versions() -> dict[str, Any]:
-    """Versions of python and the numeric stack, and the ni4c git commit when available."""
-    from importlib import metadata
-
-    out: dict[str, Any] = {"python": platform.python_version(), "platform": platform.platform(),
-                           "cpus": default_jobs()}
-    for dist in ("numpy", "torch", "gymnasium", "stable-baselines3", "control", "scipy", "ni4c"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = None
-    root = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()
-        out["ni4c_git_commit"] = commit or None
-        out["ni4c_git_dirty"] = bool(dirty)
-    except (OSError, subprocess.SubprocessError):
-        out["ni4c_git_commit"] = None
-    return out
-
-
-# ------------------------------------------------------------------------------------ the bench
-def _resolved_config(args: argparse.Namespace) -> dict[str, Any]:
-    return {
-        "argv": list(getattr(args, "argv", []) or []),
-        "suite": getattr(args, "suite", None),
-        "envs": [{"id": s["id"], "kwargs": s["kwargs"], "tag": s["tag"]} for s in args.envs],
-        "methods": args.methods,
-        "sweep": getattr(args, "sweep", None) or {},
-        "seeds": args.seeds,
-        "budget_level": args.budget,
-        "jobs": args.jobs,
-        "n_eval": args.n_eval,
-        "grid": args.grid,
-        "horizon": args.horizon,
-        "eval_seed": args.eval_seed,
-        "response_seconds": args.response_seconds,
-        "figures": not args.no_figures,
-        "out": str(Path(args.out).resolve()),
-        "budgets": {
-            s["tag"]: {m: _budgets.get_budget(m, s["id"], args.budget) for m in args.methods}
-            for s in args.envs
-        },
-    }
-
-
-def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
-    """The run's cells (env-major, then method, then seed)."""
-    import gymnasium as gym
-
-    from baselines import registry
-
-    vers = key_versions()
-    quiet = args.jobs > 1 or not sys.stderr.isatty()
-    factories: dict[str, tuple[bytes | None, bool]] = {}
-    for m in args.methods:
-        if registry.is_builtin(m):
-            factories[m] = (None, False)  # a worker imports it by name
-        else:
-            data = pickled(registry.get_method(m))
-            factories[m] = (data, data is None)
-    tasks = []
-    for spec in args.envs:
-        system = spec["system"]
-        gspec = gym.spec(spec["id"])
-        entry: str | bytes | None = gspec.entry_point
-        env_in_proc = False
-        if entry is not None and not isinstance(entry, str):
-            entry = pickled(entry)
-            env_in_proc = entry is None
-        sl = paper_slice(spec["id"], system)
-        ev = EvalSettings(
-            n=int(args.n_eval), seed=int(args.eval_seed), horizon=float(args.horizon),
-            grid=int(args.grid), slice=sl, response_seconds=float(args.response_seconds),
-            response_x0=tuple(float(v) for v in response_start(system, sl)),
-        )
-        for method in args.methods:
-            budget = _budgets.get_budget(method, spec["id"], args.budget)
-            fpickle, m_in_proc = factories[method]
-            for seed in args.seeds:
-                tasks.append(Task(
-                    env_id=spec["id"], env_kwargs=dict(spec["kwargs"]), env_tag=spec["tag"],
-                    method=method, seed=int(seed), budget_level=args.budget,
-                    options=budget["init"], budget=budget["fit"], eval=ev, versions=vers,
-                    out_dir=str(out), quiet=quiet, entry_point=entry,
-                    max_episode_steps=gspec.max_episode_steps, factory_pickle=fpickle,
-                    in_process=m_in_proc or env_in_proc,
-                ))
-    return scale.expand_tasks(tasks, getattr(args, "sweep", None))
-
-
-def _expected_key(like: Task) -> Callable[[str, int], str | None]:
-    """The key a cell of ``method`` and ``seed`` has in ``like``'s configuration (None for a
-    method that is not registered in this process)."""
-    from baselines import registry
-
-    def key(method: str, seed: int) -> str | None:
-        try:
-            registry.get_method(method)
-        except (ValueError, ImportError):
-            return None
-        budget = _budgets.get_budget(method, like.env_id, like.budget_level)
-        return dataclasses.replace(like, method=method, seed=int(seed), options=budget["init"],
-                                   budget=budget["fit"]).cell_key
-
-    return key
-
-
-def _refusal(conflicts: Sequence[str]) -> str:
-    shown = "\n".join(f"  {c}" for c in conflicts[:10])
-    more = f"\n  ... and {len(conflicts) - 10} more" if len(conflicts) > 10 else ""
-    return ("this --out holds results of another configuration that this run would overwrite:\n"
-            f"{shown}{more}\npass --rerun to replace them, or use another --out")
 
 
 def run_bench(args: argparse.Namespace, backend: Backend | None = None) -> dict[str, Path]:
@@ -229,78 +87,8 @@ def run_bench(args: argparse.Namespace, backend: Backend | None = None) -> dict[
     with store.RunLock(out):
         backend = backend or scale.make_backend(args)
         if getattr(args, "suite", None):
-            from benchmarks import suite
-
             return suite.run_suite(args, out, backend)
-        return _run_locked(args, out, backend)
-
-
-def _run_locked(args: argparse.Namespace, out: Path, backend: Backend,
-                extra_tasks: Sequence[Task] = (),
-                run_only: set[str] | None = None) -> dict[str, Path]:
-    """Run the cells of ``args`` plus ``extra_tasks`` (a suite's study cells, written under
-    their own ``out_dir``) in one backend run; write the head-to-head tables and figures.
-    ``run_only``: cell keys of the head-to-head cells to run (None: all of them)."""
-    from tqdm.auto import tqdm
-
-    head = make_tasks(args, out)
-    tasks = [t for t in head if run_only is None or t.cell_key in run_only] + list(extra_tasks)
-    if not args.rerun:
-        conflicts = store.key_conflicts(tasks)
-        if conflicts:
-            raise Refused(_refusal(conflicts))
-    config = _resolved_config(args)
-    config["versions"] = versions()
-    atomic_write_json(out / "config.json", config, sort_keys=False)
-    env_cfgs = {}
-    for spec in args.envs:
-        env_tasks = [t for t in head if t.env_tag == spec["tag"]]
-        env_cfgs[spec["tag"]] = {
-            **config, "env": {"id": spec["id"], "kwargs": spec["kwargs"], "tag": spec["tag"]},
-            "table_key": env_tasks[0].table_key, "table": env_tasks[0].table_payload(),
-        }
-        atomic_write_json(out / spec["tag"] / "config.json", env_cfgs[spec["tag"]],
-                          sort_keys=False)
-    store.clean_stale_tmp({t.cell_json.parent for t in tasks})
-    todo = [t for t in tasks if args.rerun or not store.finished(t)]
-    todo.sort(key=lambda t: -_budgets.cost_hint(t.method))  # longest first (stable)
-    skipped = len(tasks) - len(todo)
-    with tqdm(total=len(tasks), initial=skipped, desc="ni4c-bench cells", unit="cell",
-              disable=None, file=sys.stderr) as progress:
-        if skipped:
-            progress.write(f"resuming: {skipped} finished cell(s) skipped", file=sys.stderr)
-
-        def on_result(task: Task, output: CellOutput) -> None:
-            rec = store.write_cell(task, output)
-            if rec.get("status") == "ok":
-                frac = (rec.get("roa") or {}).get("fraction")
-                msg = f"{task.env_tag} {task.method} seed {task.seed}: ROA {frac:.3f}"
-            else:
-                err = rec.get("error") or {}
-                msg = (f"{task.env_tag} {task.method} seed {task.seed}: "
-                       f"ERROR {err.get('type')}: {err.get('message')}")
-            progress.update(1)
-            progress.write(msg, file=sys.stderr)
-
-        backend.run(todo, on_result)
-
-    dirs = {}
-    for spec in args.envs:
-        env_dir = out / spec["tag"]
-        env_tasks = [t for t in head if t.env_tag == spec["tag"]]
-        recs = store.table_records(env_tasks, env_dir, _expected_key(env_tasks[0]))
-        table = write_env_report(env_dir, spec, recs, env_cfgs[spec["tag"]])
-        if not args.no_figures:
-            try:
-                from benchmarks import figures
-
-                figures.make_figures(env_dir, spec, recs)
-            except Exception as exc:  # noqa: BLE001 - figures must not lose the tables
-                print(f"warning: figures for {spec['tag']} failed: {type(exc).__name__}: {exc}",
-                      file=sys.stderr)
-        print(table)
-        dirs[spec["tag"]] = env_dir
-    return dirs
+        return run_cells(args, out, backend)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

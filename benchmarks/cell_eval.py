@@ -9,9 +9,10 @@ Every cell is judged on the shared uniform starts of its `benchmarks.cells.EvalS
 * ``roa_exempt[name]``: each rule variant the plant names in ``ControlSystem.roa_exempt`` (the
   cart-pole's ``"pole_only"``: cart position and velocity exempt from the convergence test),
   its V̄ kept during the same run;
-* ``certified``: a sampled-mode certificate `ni4c_learn.judge.certify.certify_roa` of the method's own V
-  (`certify_budget` sizes it per budget level), scored on the shared starts
-  (`ni4c_learn.judge.certify.classify`); its plant queries and its confidence statement are recorded.
+* ``certified``: a sampled-mode certificate `ni4c_learn.judge.certify.certify_roa` of the
+  method's own V (`certify_budget` sizes it per budget level), scored on the shared starts
+  (`ni4c_learn.judge.certify.classify`); its plant queries and its confidence statement are
+  recorded.
   A failing certificate is recorded as ``{"error": ...}`` and never fails the cell.
 
 The map's slice is ``EvalSettings.slice``: `paper_slice` gives the paper's per plant,
@@ -45,8 +46,9 @@ CERTIFY_BUDGETS: dict[str, dict[str, Any]] = {
 }
 
 # The slice where the methods' maps differ most (`select_slice(..., "contrast")`), per plant.
-# 2-link (`python -m benchmarks.slice_contrast`, paper-budget seed-0 LQR and NI4C, 15 x 15 grid
-# per pair, benchmarks/results/slices_2link.json): (θ2, ω2) 99.1% / 99.1% green, 0% disagreement;
+# 2-link (`python -m benchmarks.experiments.slice_contrast`, paper-budget seed-0 LQR and NI4C,
+# 15 x 15 grid per pair, benchmarks/results/slices_2link.json): (θ2, ω2) 99.1% / 99.1% green,
+# 0% disagreement;
 # (θ1, θ2) and (θ1, ω2) all green for both; (θ1, ω1) LQR 96.4%, NI4C 92.9%, 3.6% disagreement
 # (the most); (θ2, ω1) 1.8%.
 # Keyed by (env id, state dimension): the 3-link shares the id and was not checked.
@@ -212,7 +214,8 @@ def grid_from_slice(res: Any, sl: tuple[int, int], values: Any = None
 # ------------------------------------------------------------------------ simulation helpers
 def simulate(system: Any, policy: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
              steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Closed loop from one start ``x0`` with the project's simulator `ni4c_learn.judge.rollout.rollout`.
+    """Closed loop from one start ``x0`` with the project's simulator
+    `ni4c_learn.judge.rollout.rollout`.
 
     Returns states ``(steps + 1, nx)`` and clipped actions ``(steps, nu)``; after the state
     leaves X (or becomes non-finite) the rest is NaN.

@@ -3,6 +3,9 @@
 `parse_args` resolves budgets and evaluation settings, and checks envs, methods, budget options
 (against the method's ``option_names()``), seeds (>= 0) and ``--out``: every problem is a usage
 error (exit status 2).
+
+`parse_kwargs` (``KEY=VALUE`` tokens to a dict of Python literals, `ni4c_learn.cli`'s) is handed
+on from here to every module of `benchmarks` that parses such options.
 """
 
 from __future__ import annotations
@@ -26,12 +29,11 @@ from benchmarks.suite_def import (
 )
 from ni4c_learn.cli import parse_kwargs
 
-__all__ = ["build_parser", "parse_args", "default_jobs", "DEFAULT_EVAL_SEED"]
+__all__ = ["build_parser", "parse_args", "parse_kwargs", "default_jobs", "DEFAULT_EVAL_SEED"]
 
 DEFAULT_EVAL_SEED = 12345
 
 
-# ---------------------------------------------------------------------------------------- helpers
 # ------------------------------------------------------------------------------------ arguments
 class _EnvAction(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):  # noqa: D102

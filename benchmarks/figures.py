@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -319,7 +320,8 @@ def make_figures(
     env_dir: Path, spec: dict[str, Any], recs: Sequence[dict[str, Any]]
 ) -> list[Path]:
     """Draw every figure of one env from its cell records (those of the table, arrays read from
-    ``env_dir/cells``); returns the PNGs written."""
+    ``env_dir/cells``); returns the PNGs written. When a finished method has no arrays on disk
+    (a record kept without them), only the learning curves (from the records) are drawn."""
     env_dir = Path(env_dir)
     system = spec["system"]
     sl = next(((r.get("eval") or {}).get("slice") for r in recs if r.get("eval")), None)
@@ -328,10 +330,16 @@ def make_figures(
     title = spec["id"] + (f" ({kw})" if kw else "")
     reps = _representatives(env_dir, recs)
     written: list[Path | None] = []
-    if sl is not None:
-        written.append(plot_roa_maps(reps, system, sl, title, env_dir / "roa_maps.png"))
-        written.append(plot_phase_portrait(reps, system, sl, title, env_dir / "phase_portrait.png"))
-    written.append(plot_responses(reps, system, sl, title, env_dir / "responses.png"))
+    absent = sorted({str(r.get("method")) for r in recs if r.get("status") == "ok"} - set(reps))
+    if absent:  # a record kept without its arrays: the earlier figures stay as they are
+        print(f"note: {spec['tag']}: no arrays on disk for {', '.join(absent)}; the ROA maps, "
+              "phase portrait and responses are not redrawn", file=sys.stderr)
+    else:
+        if sl is not None:
+            written.append(plot_roa_maps(reps, system, sl, title, env_dir / "roa_maps.png"))
+            written.append(plot_phase_portrait(reps, system, sl, title,
+                                               env_dir / "phase_portrait.png"))
+        written.append(plot_responses(reps, system, sl, title, env_dir / "responses.png"))
     curves: dict[str, list[tuple[int, dict[str, list[float]]]]] = {}
     for rec in recs:
         if rec.get("status") == "ok":

@@ -38,7 +38,7 @@ from typing import Any
 from benchmarks.backends import OnResult
 from benchmarks.cells import CellOutput, Task, error_output, run_cell
 
-__all__ = ["RayBackend", "import_ray", "RAY_MISSING", "ray_cell"]
+__all__ = ["RayBackend", "import_ray", "RAY_MISSING", "ray_cell", "worker_setup"]
 
 RAY_MISSING = ('Ray is not installed: `pip install -e ".[ray]"` (or `pip install "ray[default]"`) '
                "to use --backend ray")
@@ -54,7 +54,7 @@ def import_ray() -> Any:
     return ray
 
 
-def _worker_setup(paths: Sequence[str]) -> None:
+def worker_setup(paths: Sequence[str]) -> None:
     """One thread, the driver's import paths (those present here), no deprecation noise."""
     for p in paths:  # appended: the worker's own environment comes first
         if p and p not in sys.path and os.path.isdir(p):
@@ -72,7 +72,7 @@ def _worker_setup(paths: Sequence[str]) -> None:
 
 def ray_cell(task: Task, paths: Sequence[str] = ()) -> CellOutput:
     """The body of a cell's Ray task: `run_cell` in a one-thread worker."""
-    _worker_setup(paths)
+    worker_setup(paths)
     return run_cell(task)
 
 

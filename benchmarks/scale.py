@@ -87,7 +87,7 @@ def parse_sweep(tokens: Sequence[str], methods: Sequence[str]) -> dict[str, list
     Raises `ValueError` for a malformed token, a field given twice, no values, or a field that
     is no option of any of ``methods``.
     """
-    from baselines import registry
+    from ni4c_learn.judge import methods as registry
 
     sweep: dict[str, list[Any]] = {}
     for tok in tokens:

@@ -12,6 +12,12 @@ Layout under ``OUT``::
 A cell is finished when its JSON exists with ``status == "ok"`` and the task's ``cell_key``; the
 JSON is written last, so an interrupted write leaves an unfinished cell, never a torn one. Only
 the driver writes here (`write_cell`); workers return `benchmarks.cells.CellOutput`.
+
+A finished cell needs only its JSON: the tables are built from the records, and a resume skips a
+cell whose model and arrays are absent (a committed record keeps the JSON alone; the figures
+that draw arrays keep their earlier files then). The paths a record holds are relative to
+``OUT`` (`portable`): ``model_path`` and the TensorBoard ``dir``; ``arrays`` is a file name in
+the cell's own folder.
 """
 
 from __future__ import annotations
@@ -30,12 +36,46 @@ from typing import Any
 import numpy as np
 
 from benchmarks.cells import CellOutput, Task
-from ni4c_learn.io import atomic_write_bytes, atomic_write_json
+from ni4c_learn.io import atomic_write_bytes, atomic_write_text, to_jsonable
 
 __all__ = ["write_cell", "read_record", "finished", "key_conflicts", "table_records",
+           "portable", "portable_argv", "record_text", "write_record",
            "RunLock", "LockHeld", "LOCK_NAME"]
 
 LOCK_NAME = ".ni4c-bench.lock"
+
+
+def record_text(obj: Any) -> str:
+    """A record as JSON text: one line per top-level key (its value compact), so that a record's
+    long number lists take a line, not a line per number."""
+    items = to_jsonable(obj).items()
+    body = ",\n".join(f"  {json.dumps(k, ensure_ascii=False)}: "
+                      f"{json.dumps(v, ensure_ascii=False, allow_nan=False)}" for k, v in items)
+    return "{\n" + body + "\n}\n"
+
+
+def write_record(path: str | os.PathLike[str], obj: dict[str, Any]) -> None:
+    """Write a record (`record_text`) atomically."""
+    atomic_write_text(path, record_text(obj))
+
+
+def portable(path: str | os.PathLike[str], root: str | os.PathLike[str]) -> str:
+    """``path`` as a record stores it: relative to ``root`` (the results folder), in POSIX form,
+    so that a record names no folder of the machine that wrote it."""
+    rel = os.path.relpath(Path(path).resolve(), Path(root).resolve())
+    return Path(rel).as_posix()
+
+
+def portable_argv(argv: Sequence[str], root: str | os.PathLike[str]) -> list[str]:
+    """A command line as a record stores it: every absolute path in it (a token, or the value of
+    a ``--flag=VALUE`` token) made relative to ``root`` (`portable`)."""
+    out = []
+    for tok in argv:
+        flag, eq, value = tok.partition("=") if tok.startswith("-") else ("", "", tok)
+        if os.path.isabs(value):
+            value = portable(value, root)
+        out.append(f"{flag}{eq}{value}")
+    return out
 
 
 def _write_tree(root: Path, files: dict[str, bytes]) -> None:
@@ -50,7 +90,8 @@ def _write_tree(root: Path, files: dict[str, bytes]) -> None:
 def write_cell(task: Task, output: CellOutput) -> dict[str, Any]:
     """Write a cell's model, arrays, TensorBoard files and (last) its JSON record, atomically.
 
-    Returns the record as written (``model_path``, ``arrays`` and ``tensorboard`` added).
+    Returns the record as written (``model_path``, ``arrays`` and ``tensorboard`` added; their
+    paths relative to the task's ``out_dir``).
     """
     rec = dict(output.record)
     cell_json = task.cell_json
@@ -67,7 +108,7 @@ def write_cell(task: Task, output: CellOutput) -> dict[str, Any]:
             os.replace(model_dir, old)
         os.replace(tmp, model_dir)
         shutil.rmtree(old, ignore_errors=True)
-        rec["model_path"] = str(model_dir / "model")
+        rec["model_path"] = portable(model_dir / "model", task.out_dir)
         buf = io.BytesIO()
         np.savez_compressed(buf, **output.arrays)
         atomic_write_bytes(task.cell_npz, buf.getvalue())
@@ -75,13 +116,14 @@ def write_cell(task: Task, output: CellOutput) -> dict[str, Any]:
     shutil.rmtree(task.tb_dir, ignore_errors=True)
     if output.tb_files:
         _write_tree(task.tb_dir, output.tb_files)
-    rec["tensorboard"] = {"dir": str(task.tb_dir), "method_files": len(output.tb_files)}
+    rec["tensorboard"] = {"dir": portable(task.tb_dir, task.out_dir),
+                          "method_files": len(output.tb_files)}
     if output.ok:
         try:
             _log_tensorboard(rec, task.tb_dir, curves=not output.tb_files)
         except Exception as exc:  # noqa: BLE001 - TB is a convenience
             warnings.warn(f"TensorBoard logging failed: {exc}", stacklevel=2)
-    atomic_write_json(cell_json, rec, sort_keys=False)
+    write_record(cell_json, rec)
     return rec
 
 

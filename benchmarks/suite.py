@@ -2,7 +2,7 @@
 
 One suite run (under the bench's lock on ``--out``):
 
-1. The head-to-head cells (`benchmarks.bench.make_tasks` of the suite's plants and methods) and
+1. The head-to-head cells (`benchmarks.driver.make_tasks` of the suite's plants and methods) and
    every study's cells (`benchmarks.studies`: the same `benchmarks.cells.Task`, with other budgets
    or options, under ``OUT/studies/<name>/``) run in **one** backend run (``--jobs``,
    ``--backend``, longest first, one progress bar). A study cell with the key of a head-to-head
@@ -36,6 +36,7 @@ from typing import Any
 from benchmarks import store
 from benchmarks.backends import Backend
 from benchmarks.cells import Task, key_versions
+from benchmarks.driver import make_tasks, run_cells, versions
 from ni4c_learn.io import atomic_write_json, to_jsonable
 
 __all__ = ["run_suite", "study_dir", "StudyContext"]
@@ -116,15 +117,13 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
     dict
         ``{env_tag or "studies/<name>": folder}`` of everything written.
     """
-    from benchmarks.bench import _run_locked, make_tasks, versions
-
     head = make_tasks(args, out)
     ctx = StudyContext(args, out, head)
     chosen = getattr(args, "study", None)
     studies, cells, extra = _plan(ctx, chosen)
     # with --study only the head-to-head cells those studies read are run
     run_only = None if chosen is None else {t.cell_key for ts in cells.values() for t in ts}
-    dirs = _run_locked(args, out, backend, extra_tasks=extra, run_only=run_only)
+    dirs = run_cells(args, out, backend, extra_tasks=extra, run_only=run_only)
     vers = versions()
     index = Path(out) / "studies" / "index.json"
     summary: dict[str, Any] = {}
@@ -155,10 +154,10 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
             continue
         (sdir / "error.json").unlink(missing_ok=True)
         seconds = time.perf_counter() - t0
+        argv = store.portable_argv(getattr(args, "argv", []) or [], out)
         atomic_write_json(sdir / "config.json", {
-            "study": st.name, "key": key, "argv": list(getattr(args, "argv", []) or []),
-            "command": "ni4c-bench " + " ".join(getattr(args, "argv", []) or []),
-            "out": str(Path(out).resolve()), "versions": vers, "resolved": key_payload,
+            "study": st.name, "key": key, "argv": argv,
+            "command": " ".join(["ni4c-bench", *argv]), "versions": vers, "resolved": key_payload,
             "cell_files": [str(t.cell_json.relative_to(out)) for t in cells[st.name]],
             "study_seconds": seconds, **({"info": to_jsonable(info)} if info else {}),
         }, sort_keys=False)

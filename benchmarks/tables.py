@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from benchmarks.cells import SCHEMA
-from ni4c_learn.io import atomic_write_json, atomic_write_text
+from benchmarks.store import write_record
+from ni4c_learn.io import atomic_write_text
 
 __all__ = ["write_env_report", "format_table", "summarise", "row", "CSV_FIELDS",
            "SUMMARY_FIELDS"]
@@ -56,6 +57,9 @@ _METRICS = (
     ("fit_seconds", "fit time [s]"),
 )
 
+# Fields of a cell record kept in its own ``cells/<stem>.json`` only, not repeated in
+# ``results.json``: its per-epoch curves, its fitted extras and its full key.
+CELL_ONLY = ("learning_curves", "extras", "key")
 
 def _plant_samples(rec: dict[str, Any]) -> Any:
     ps = rec.get("plant_samples")
@@ -304,7 +308,7 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
         "config": {k: v for k, v in cfg.items() if k != "versions"},
         "versions": cfg.get("versions"),
         "summary": summary,
-        "cells": recs,
+        "cells": [{k: v for k, v in r.items() if k not in CELL_ONLY} for r in recs],
     }
-    atomic_write_json(env_dir / "results.json", results, sort_keys=False)
+    write_record(env_dir / "results.json", results)
     return table

@@ -1,10 +1,11 @@
-"""`benchmarks.algorithm2_default`: its arguments are checked and its rows written as run."""
+"""`benchmarks.experiments.algorithm2_default`: its arguments are checked and its rows written
+as run."""
 
 import json
 
 import pytest
 
-from benchmarks import algorithm2_default as a2
+from benchmarks.experiments import algorithm2_default as a2
 
 
 @pytest.mark.parametrize("given, says", [

@@ -193,7 +193,7 @@ def test_table_equals_estimate_roa_of_saved_policy(tmp_path):
     env = gym.make(ENV_ID)
     for row in rows:
         cell = json.loads((env_dir / "cells" / f"bgain_seed{row['seed']}.json").read_text())
-        model = get_method("bgain").load(cell["model_path"], env)
+        model = get_method("bgain").load(tmp_path / cell["model_path"], env)
         res = estimate_roa(env, model.policy, n=cfg["n_eval"], seed=cfg["eval_seed"],
                            horizon=cfg["horizon"])
         assert float(row["roa_fraction"]) == res.fraction
@@ -287,7 +287,7 @@ def test_real_methods_end_to_end(tmp_path):
     for r in rows:
         cell = json.loads((env_dir / "cells" / f"{r['method']}_seed0.json").read_text())
         assert cell["evaluated"] == "reloaded model"
-        model = get_method(r["method"]).load(cell["model_path"], env)
+        model = get_method(r["method"]).load(out / cell["model_path"], env)
         res = estimate_roa(env, model.policy, n=cfg["n_eval"], seed=cfg["eval_seed"],
                            horizon=cfg["horizon"])
         assert float(r["roa_fraction"]) == res.fraction, r["method"]
@@ -338,7 +338,7 @@ def test_run_cell_is_pure_and_pickles(tmp_path):
     assert {"x0", "success", "map_success", "resp_x", "resp_u"} <= set(output.arrays)
     assert output.record["plant_samples"] == output.record["samples_used"] + 5
     rec = store.write_cell(task, output)
-    assert store.finished(task) and Path(rec["model_path"] + ".json").is_file()
+    assert store.finished(task) and (tmp_path / (rec["model_path"] + ".json")).is_file()
     # every part of the configuration changes the key
     import dataclasses
 
@@ -364,3 +364,57 @@ def test_simulate_is_the_project_rollout():
     # a start that leaves X: NaN after the failure
     xs, _ = bench.simulate(make_system(a=4.0), ZeroMethod(None).policy, np.array([2.5, 2.5]), 40)
     assert np.isnan(xs[-1]).all() and np.isfinite(xs[0]).all()
+
+
+def _strings(obj):
+    """Every string value in a JSON document (keys are names, not paths)."""
+    if isinstance(obj, dict):
+        for v in obj.values():
+            yield from _strings(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _strings(v)
+    elif isinstance(obj, str):
+        yield obj
+
+
+def test_written_json_names_no_absolute_path(tmp_path):
+    out = tmp_path / "out"
+    env_dir = _run(out, "--no-figures", methods="bgain", jobs="1")
+    written = sorted(out.rglob("*.json"))
+    assert env_dir / "cells" / "bgain_seed0.json" in written and out / "config.json" in written
+    for path in written:
+        text = path.read_text()
+        assert str(tmp_path) not in text, path
+        absolute = [v for v in _strings(json.loads(text)) if os.path.isabs(v)
+                    or any(os.path.isabs(part) for part in v.split())]
+        assert not absolute, (path, absolute)
+    cell = json.loads((env_dir / "cells" / "bgain_seed0.json").read_text())
+    assert cell["model_path"] == f"{ENV_ID}/cells/bgain_seed0_model/model"
+    assert (out / cell["model_path"]).with_suffix(".json").is_file()
+    assert cell["tensorboard"]["dir"] == f"tb/{ENV_ID}/bgain_seed0"
+
+
+def test_a_record_without_its_model_and_arrays_resumes_from_its_json(tmp_path, capsys):
+    """A committed record keeps the cells' JSON only: a resume skips those cells, builds the
+    tables from the JSON and leaves the figures that need the arrays as they were."""
+    import shutil
+
+    env_dir = _run(tmp_path, methods="bzero,bgain")
+    table = (env_dir / "table.csv").read_text()
+    roa_map = (env_dir / "roa_maps.png").read_bytes()
+    for p in list((env_dir / "cells").iterdir()):
+        if p.suffix == ".npz":
+            p.unlink()
+        elif p.is_dir():
+            shutil.rmtree(p)
+    shutil.rmtree(tmp_path / "tb")
+    cells = {p.name: p.stat().st_mtime_ns for p in (env_dir / "cells").glob("*.json")}
+    capsys.readouterr()
+    _run(tmp_path, methods="bzero,bgain")
+    assert "resuming: 4 finished cell(s) skipped" in capsys.readouterr().err
+    assert {p.name: p.stat().st_mtime_ns for p in (env_dir / "cells").glob("*.json")} == cells
+    assert (env_dir / "table.csv").read_text() == table
+    assert (env_dir / "roa_maps.png").read_bytes() == roa_map
+    assert (env_dir / "learning_curves.png").is_file()
+    assert not list((env_dir / "cells").glob("*.npz"))

@@ -1,10 +1,11 @@
-"""`benchmarks.bench_training`'s default path: the shipped learner's fit split into its phases."""
+"""`benchmarks.experiments.bench_training`'s default path: the shipped learner's fit split into
+its phases."""
 
 import json
 
 import pytest
 
-from benchmarks import bench_training
+from benchmarks.experiments import bench_training
 
 
 def test_parse_env_reads_ids_and_typed_kwargs():

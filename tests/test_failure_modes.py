@@ -1,11 +1,12 @@
-"""`benchmarks.failure_modes.excursions` on a plant whose trajectories are known in closed form."""
+"""`benchmarks.experiments.failure_modes.excursions` on a plant whose trajectories are known in
+closed form."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from benchmarks.failure_modes import excursions
+from benchmarks.experiments.failure_modes import excursions
 from ni4c_envs.system import ControlSystem
 
 

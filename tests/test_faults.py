@@ -23,6 +23,7 @@ from benchmarks.store import LOCK_NAME
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "NLinkPendulum-v0"
 TAG = "NLinkPendulum-v0"
+PATIENCE = 600.0  # seconds: the most any wait below lasts before the test fails
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 
@@ -81,7 +82,9 @@ def _workers(pid: int) -> list[int]:
     return out
 
 
-def _wait_for(pred, timeout: float, step: float = 0.05):
+def _wait_for(pred, timeout: float = PATIENCE, step: float = 0.05):
+    """``pred()`` as soon as it is true, polling every ``step`` s; its last value after
+    ``timeout`` s (a generous bound for a busy machine, not a measure of speed)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = pred()
@@ -111,12 +114,12 @@ def test_killed_driver_takes_its_workers_with_it(tmp_path):
     proc = _start(_argv(tmp_path, "0,1,2,3,4", "2"))
     try:
         # two finished cells: both workers are up and running cells from the queue
-        assert _wait_for(lambda: len(_cells(tmp_path)) >= 2, 300), "no cells finished"
+        assert _wait_for(lambda: len(_cells(tmp_path)) >= 2), "no cells finished"
         workers = _workers(proc.pid)
         assert len(workers) == 2, workers
         proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-        assert _wait_for(lambda: _gone(workers), 10.0), f"workers {workers} outlived the driver"
+        proc.wait(PATIENCE)
+        assert _wait_for(lambda: _gone(workers)), f"workers {workers} outlived the driver"
         before = _cells(tmp_path)
         time.sleep(1.0)
         assert _cells(tmp_path) == before  # nobody runs queued cells any more
@@ -134,10 +137,10 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     argv = _argv(tmp_path, "0,1,2,3,4,5,6,7,8,9", "2")  # a queue that outlasts the interrupt
     proc = _start(argv)
     try:
-        assert _wait_for(lambda: _cells(tmp_path), 300), "no cell finished"
+        assert _wait_for(lambda: _cells(tmp_path)), "no cell finished"
         workers = _workers(proc.pid)
         os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too
-        _, err = proc.communicate(timeout=300)
+        _, err = proc.communicate(timeout=PATIENCE)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -145,7 +148,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted — rerun the same command to resume" in err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    assert _wait_for(lambda: _gone(workers), 15.0), f"workers {workers} survived Ctrl-C"
+    assert _wait_for(lambda: _gone(workers)), f"workers {workers} survived Ctrl-C"
     done = _cells(tmp_path)
     assert 1 <= len(done) < 10, "the queue was not cancelled"
     time.sleep(0.5)
@@ -153,7 +156,7 @@ def test_ctrl_c_stops_workers_keeps_finished_cells_and_resumes(tmp_path):
     assert not (tmp_path / LOCK_NAME).exists()
 
     rerun = _start(argv)
-    _, err = rerun.communicate(timeout=300)
+    _, err = rerun.communicate(timeout=PATIENCE)
     assert rerun.returncode == 0, err
     assert f"resuming: {len(done)} finished cell(s) skipped" in err
     after = _cells(tmp_path)
@@ -173,7 +176,7 @@ def test_interrupt_inside_an_exec_string_still_exits_130(tmp_path):
         "bench.cli()\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
     proc = subprocess.run([sys.executable, "-m", "interrupted_bench", str(tmp_path / "out")],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=PATIENCE)
     assert proc.returncode == 130, proc.stderr
     assert "interrupted — rerun the same command to resume" in proc.stderr
 
@@ -181,14 +184,14 @@ def test_interrupt_inside_an_exec_string_still_exits_130(tmp_path):
 def test_second_bench_on_one_out_is_refused(tmp_path, capsys):
     first = _start(_argv(tmp_path, "0,1,2,3,4,5,6,7,8,9"))
     try:
-        assert _wait_for(lambda: (tmp_path / LOCK_NAME).exists(), 300), "no lock file"
+        assert _wait_for(lambda: (tmp_path / LOCK_NAME).exists()), "no lock file"
         assert bench.main(_argv(tmp_path, "0")) == 2
         err = capsys.readouterr().err
         assert str(tmp_path / LOCK_NAME) in err and f"pid {first.pid}" in err, err
         assert first.poll() is None  # the first bench was not disturbed
     finally:
         first.send_signal(signal.SIGINT)
-        first.communicate(timeout=300)
+        first.communicate(timeout=PATIENCE)
     assert first.returncode == 130
     assert not (tmp_path / LOCK_NAME).exists()  # released on Ctrl-C
 

@@ -32,12 +32,26 @@ MARKERS_ENV = "NI4C_TEST_RAY_MARKERS"
 ENV = ["--env", "VehiclePath-v0"]
 TINY = ["--budget", "tiny", "--n-eval", "50", "--grid", "5", "--no-figures"]
 TIMING = {"fit_seconds", "eval_seconds", "certified_seconds"}  # wall times differ run to run
+PATIENCE = 600.0  # seconds: the most any wait below lasts before the test fails
+
+
+def _wait_for(pred, what: str, timeout: float = PATIENCE, step: float = 0.1):
+    """Poll ``pred()`` until it is true and return its value; fail naming ``what`` after
+    ``timeout`` s (a generous bound for a busy machine, not a measure of speed)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            pytest.fail(f"waited {timeout:.0f} s for {what}")
+        time.sleep(step)
 
 
 # ----------------------------------------------------------------------------- a test method
 class SleepMethod:
-    """Follows `ni4c_learn.judge.methods.Method`: u = 0; ``fit`` writes ``<seed>.pid`` (this worker's
-    pid) under ``$NI4C_TEST_RAY_MARKERS`` and, for seed 1, sleeps (the test kills it)."""
+    """Follows `ni4c_learn.judge.methods.Method`: u = 0; ``fit`` writes ``<seed>.pid`` (this
+    worker's pid) under ``$NI4C_TEST_RAY_MARKERS`` and, for seed 1, sleeps (the test kills it)."""
 
     def __init__(self, env, seed=0):
         self.env, self.seed = env, int(seed)
@@ -52,7 +66,7 @@ class SleepMethod:
         marker = Path(os.environ[MARKERS_ENV]) / f"{self.seed}.pid"
         marker.write_text(str(os.getpid()))
         if self.seed == 1:
-            time.sleep(120)
+            time.sleep(PATIENCE)  # until the test kills (or cancels) it
         return self
 
     def policy(self, x):
@@ -146,22 +160,25 @@ def test_killed_ray_worker_gives_an_error_cell_and_the_others_finish(tmp_path, m
         p.unlink()
     victim = markers / "1.pid"
     killed: list[int] = []
+    bench_done = threading.Event()
 
     def kill_when_started() -> None:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not victim.exists():
-            time.sleep(0.1)
-        time.sleep(0.2)
-        if victim.exists():
-            pid = int(victim.read_text())
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+        # the marker is written, then the pid is asleep in fit; stop looking once the bench ends
+        while not (victim.exists() and victim.read_text()):
+            if bench_done.wait(0.1):
+                return
+        pid = int(victim.read_text())
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
 
     killer = threading.Thread(target=kill_when_started, daemon=True)
     killer.start()
-    assert _bench(tmp_path, "--method", "rsleep", "--seeds", "0,1,2", "--jobs", "2",
-                  "--backend", "ray") == 0
-    killer.join(5)
+    try:
+        assert _bench(tmp_path, "--method", "rsleep", "--seeds", "0,1,2", "--jobs", "2",
+                      "--backend", "ray") == 0
+    finally:
+        bench_done.set()
+        killer.join()
     assert killed, "the sleeping cell never started"
     bad = _cell(tmp_path, "rsleep_seed1")
     assert bad["status"] == "error"  # a rerun (max_retries > 0) would have finished "ok"
@@ -182,26 +199,27 @@ def test_interrupt_cancels_outstanding_ray_tasks(tmp_path, markers):
     tasks: list[Task] = bench.make_tasks(args, tmp_path)
     seen: list[int] = []
 
+    marker = markers / "1.pid"
+
     def on_result(task, output):
         seen.append(task.seed)
-        deadline = time.monotonic() + 60
-        while not (markers / "1.pid").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)  # seed 1 is running (asleep in fit)
+        _wait_for(lambda: marker.exists() and marker.read_text(),
+                  f"seed 1's worker to start its fit (its marker {marker})")
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         RayBackend(2).run(tasks, on_result)
     assert seen == [0]
-    pid = int((markers / "1.pid").read_text())
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
+    pid = int(marker.read_text())
+
+    def gone() -> bool:
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
-            break
-        time.sleep(0.2)
-    else:
-        pytest.fail(f"the cancelled cell's worker {pid} is still alive")
+            return True
+        return False
+
+    _wait_for(gone, f"the cancelled cell's worker {pid} to die")
 
 
 def test_backend_ray_without_ray_is_a_usage_error_naming_the_extra(tmp_path, capsys,
@@ -260,7 +278,7 @@ def test_a_swept_option_named_like_a_result_column_does_not_overwrite_it(tmp_pat
 def test_ni4c_preset_search_on_tune_equals_the_local_search(tmp_path):
     """The preset search (and, through the same runner, the PPO search) on Ray Tune: one record
     per preset, appended by the driver, with the same held-out ROA as the sequential search."""
-    from benchmarks import ni4c_search
+    from benchmarks.experiments import ni4c_search
 
     argv = ["--env", "VehiclePath-v0", "--presets", "paper,seeded", "--n-train", "200",
             "--n-val", "50", "--epochs", "1", "--n-eval", "50"]

@@ -1,4 +1,5 @@
-"""`benchmarks.search_budget`: the design search rerun on a saved fit, judged on the true plant."""
+"""`benchmarks.experiments.search_budget`: the design search rerun on a saved fit, judged on the
+true plant."""
 
 import json
 
@@ -7,7 +8,7 @@ import numpy as np
 import torch
 
 import ni4c_envs  # noqa: F401
-from benchmarks import search_budget
+from benchmarks.experiments import search_budget
 from ni4c_learn import NI4C
 
 

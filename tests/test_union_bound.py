@@ -1,4 +1,5 @@
-"""`benchmarks.union_bound`: the union of the recorded controllers' successes per plant."""
+"""`benchmarks.experiments.union_bound`: the union of the recorded controllers' successes per
+plant."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import union_bound
+from benchmarks.experiments import union_bound
 
 
 def _cell(folder, name, success, x0):

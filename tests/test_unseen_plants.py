@@ -1,8 +1,8 @@
-"""`benchmarks.unseen_plants`: its NI4C options are checked before any fit runs."""
+"""`benchmarks.experiments.unseen_plants`: its NI4C options are checked before any fit runs."""
 
 import pytest
 
-from benchmarks import unseen_plants
+from benchmarks.experiments import unseen_plants
 
 
 @pytest.mark.parametrize("given, says", [

@@ -1,4 +1,5 @@
-"""`benchmarks.vehicle_limit`: the starts of VehiclePath-v0 that no steering keeps inside X."""
+"""`benchmarks.experiments.vehicle_limit`: the starts of VehiclePath-v0 that no steering keeps
+inside X."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 import ni4c_envs  # noqa: F401  (registers the ids)
-from benchmarks import vehicle_limit as vl
+from benchmarks.experiments import vehicle_limit as vl
 from ni4c_envs.vehicle import make_vehicle_path_system
 from ni4c_learn.judge.rollout import rollout
 
