@@ -10,8 +10,8 @@ wall-clock times and host names, so no rebuild matches them byte for byte.
 
     python -m benchmarks.experiments.manifest --record benchmarks/results/paper [--check]
 
-Without ``--check`` the manifest is (re)written from the files on disk; a cell whose files are
-absent keeps the entry of the manifest already there. With ``--check`` every listed file found
+Without ``--check`` the manifest is (re)written from the files on disk; a file that is absent
+keeps its entry in the manifest already there. With ``--check`` every listed file found
 on disk is compared with its hash (exit status 1 on a mismatch; absent files are counted).
 """
 
@@ -25,9 +25,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ni4c_learn.io import atomic_write_json
+from ni4c_learn.io import atomic_write_text
 
-__all__ = ["build", "check", "heavy", "main", "MANIFEST"]
+__all__ = ["build", "check", "heavy", "manifest_text", "main", "MANIFEST"]
 
 MANIFEST = "manifest.json"
 HEAVY_SUFFIXES = (".pt", ".pth", ".npz", ".npy", ".pkl", ".zip", ".ckpt", ".onnx", ".h5")
@@ -58,8 +58,8 @@ def _cell_files(cell_json: Path) -> list[Path]:
 
 
 def build(record: Path, earlier: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The manifest of ``record`` from its files on disk; a cell with none of its files on disk
-    keeps its entry from ``earlier`` (a manifest written before the files were removed)."""
+    """The manifest of ``record`` from its files on disk; a file listed in ``earlier`` (a
+    manifest written before the files were removed) and absent now keeps its entry."""
     record = Path(record)
     before = {c["cell"]: c for c in (earlier or {}).get("cells", [])}
     cells, claimed = [], set()
@@ -73,11 +73,11 @@ def build(record: Path, earlier: dict[str, Any] | None = None) -> dict[str, Any]
             continue
         files = _cell_files(cell_json)
         claimed.update(files)
-        entry = before.get(rel.as_posix()) if not files else None
-        cells.append(entry or {
+        listed = dict(before.get(rel.as_posix(), {}).get("files", {}))
+        listed.update(_entry(p, record) for p in files)
+        cells.append({
             "cell": rel.as_posix(), "cell_key": rec.get("cell_key"), "method": rec.get("method"),
-            "seed": rec.get("seed"), "status": rec.get("status"),
-            "files": dict(_entry(p, record) for p in files),
+            "seed": rec.get("seed"), "status": rec.get("status"), "files": listed,
         })
     other = dict((earlier or {}).get("other_files", {}))
     for p in sorted(record.rglob("*")):
@@ -90,6 +90,17 @@ def build(record: Path, earlier: dict[str, Any] | None = None) -> dict[str, Any]
                      "committed; check a rebuild with python -m benchmarks.experiments.manifest "
                      "--record <this folder> --check",
             "cells": cells, "other_files": dict(sorted(other.items()))}
+
+
+def manifest_text(manifest: dict[str, Any]) -> str:
+    """The manifest as JSON text: one line per cell and per other file."""
+    def line(v: Any) -> str:
+        return json.dumps(v, ensure_ascii=False)
+
+    cells = ",\n".join(f"    {line(c)}" for c in manifest["cells"])
+    other = ",\n".join(f"    {line(k)}: {line(v)}" for k, v in manifest["other_files"].items())
+    return (f'{{\n  "about": {line(manifest["about"])},\n  "cells": [\n{cells}\n  ],\n'
+            f'  "other_files": {{\n{other}\n  }}\n}}\n')
 
 
 def check(record: Path, manifest: dict[str, Any]) -> tuple[int, int, list[str]]:
@@ -127,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  differs: {rel}")
         return 1 if bad else 0
     manifest = build(record, earlier)
-    atomic_write_json(path, manifest, sort_keys=False)
+    atomic_write_text(path, manifest_text(manifest))
     n = sum(len(c["files"]) for c in manifest["cells"]) + len(manifest["other_files"])
     print(f"wrote {path}: {len(manifest['cells'])} cells, {n} files")
     return 0
