@@ -257,7 +257,7 @@ class NI4C:
         show = False if quiet else (_stderr_is_terminal() if progress is None else bool(progress))
         with training_context(threads, log_dir) as writer:
             log = TrainingLog(self.learning_curves, writer, self._lr_steps)
-            ckpt = checkpointer(self.model, checkpoint_dir)
+            ckpt = checkpointer(lambda: self.model, checkpoint_dir)
             try:
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(self.seed + 1)
@@ -525,7 +525,7 @@ class NI4C:
         meta, model_cfg, state = persist.load(path, system)
         fitted = meta.get("fitted")
         if fitted is None:  # files that kept the fit's decisions in the model options
-            fitted = {k: model_cfg.get(k) for k in DECIDED}
+            fitted = {k: model_cfg.get(k, getattr(FitRecord(), k)) for k in DECIDED}
             fitted["design_choice"] = meta.get("design_choice")
         # the saved model fields override the preset's; the preset's training options are the
         # defaults of a later refit (training options are never restored)

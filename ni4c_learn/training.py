@@ -217,12 +217,13 @@ def training_context(threads: int | None, log_dir) -> Iterator[Any]:
         torch.set_flush_denormal(flushed_before)
 
 
-def checkpointer(model, checkpoint_dir) -> Callable[[str], None] | None:
-    """``ckpt(stage_name)``: write the model's weights as ``<stage>_best.pt`` in the folder."""
+def checkpointer(current: Callable[[], nn.Module], checkpoint_dir) -> Callable[[str], None] | None:
+    """``ckpt(stage_name)``: write the weights of the module ``current()`` returns (the model as
+    it is at that moment) as ``<stage>_best.pt`` in the folder."""
     if checkpoint_dir is None:
         return None
     Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
-    return lambda name: save_state(model, Path(checkpoint_dir) / f"{name}_best.pt")
+    return lambda name: save_state(current(), Path(checkpoint_dir) / f"{name}_best.pt")
 
 
 def write_hparams(writer, structure, tc,

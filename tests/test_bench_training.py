@@ -49,12 +49,12 @@ def test_default_path_options_are_recorded_and_reach_the_fit(tmp_path):
     out.write_text(json.dumps({"default": {"config": plain, "fits": {"Other-v0": {}}}}))
     assert bench_training.main(["--paths", "default", "--default-envs", "NLinkPendulum-v0:n=1",
                                 "--n-train", "150", "--n-val", "60", "--default-options",
-                                "boundary_steps=6", "--out", str(out)]) == 0
+                                "swing_steps=0", "--out", str(out)]) == 0
     default = json.loads(out.read_text())["default"]
-    assert default["config"] == {**plain, "options": ["boundary_steps=6"]}
+    assert default["config"] == {**plain, "options": ["swing_steps=0"]}
     assert set(default["fits"]) == {"NLinkPendulum-v0:n=1"}  # another config: not merged
     fit = default["fits"]["NLinkPendulum-v0:n=1"]
-    assert "boundary_stage" in fit["phases"]  # the option turned the stage on
+    assert "swing_stage" not in fit["phases"]  # the option turned the stage off
     assert 0.9 * fit["seconds"] <= sum(fit["phases"].values()) <= fit["seconds"] + 1e-6
 
 

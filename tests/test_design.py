@@ -104,8 +104,8 @@ def test_lqr_seeded_policy_has_the_design_gain_as_its_linear_part_after_training
     x = np.array([[0.9, -0.8]])
     assert not np.allclose(agent.policy(x), np.clip(-x @ d.K.T, -10, 10), atol=1e-6)
     # V is the Riccati solution scaled to the system Q's trace; alpha half its LQR decay rate
-    Q = np.asarray(agent.model_config.Q)
+    Q = np.asarray(agent.fitted_.Q)
     sysQ = env.unwrapped.system.Q
     np.testing.assert_allclose(Q, d.S * np.trace(sysQ) / np.trace(d.S), rtol=1e-9)
-    assert agent.model_config.alpha == pytest.approx(0.5 * d.decay_rate, rel=1e-6)
+    assert agent.fitted_.alpha == pytest.approx(0.5 * d.decay_rate, rel=1e-6)
     assert agent.samples_used == 2 * (400 + 100) + d.queries

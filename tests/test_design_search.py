@@ -151,15 +151,13 @@ def test_tracking_policy_holds_the_error_at_zero_along_the_reference(tmp_path):
     np.testing.assert_allclose(back.policy(x), u, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="NI4C.load takes None for the decided fields such a file lacks "
-                          "(safety_filter), which the model config then rejects")
 def test_models_saved_before_the_learned_model_still_load_as_they_were_made():
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "paper_budget"
+    # a tracking-task model written in format 2, before the drift net and the fitted record
+    folder = Path(__file__).resolve().parent / "data" / "track_model_format2"
     env = gym.make("NLinkPendulumTrack-v0")
-    agent = NI4C.load(root / "NLinkPendulumTrack-v0" / "cells" / "ni4c_seed0_model" / "model", env)
+    agent = NI4C.load(folder, env)
     mc = agent.model_config
     assert (mc.gain_choice, mc.feedforward, mc.lyapunov_trained) == ("region", False, False)
     assert agent.model.f0 is None and agent.model.pi.phase_index is None

@@ -69,7 +69,7 @@ def test_trained_v_moves_in_stage2_and_survives_save_load(tmp_path, opts):
     env = gym.make("NLinkPendulum-v0", n=2)
     agent = NI4C(env, seed=0, **opts)
     agent.fit(n_train=300, n_val=150, epochs=2, quiet=True)
-    Q_start = np.asarray(agent.model_config.Q)
+    Q_start = np.asarray(agent.fitted_.Q)
     V = agent.model.fs.V
     assert any(p.requires_grad for p in V.parameters())
     moved = float(np.abs(V.matrix().detach().numpy() - Q_start).max())

@@ -215,7 +215,7 @@ def test_near_eq_box_is_v_balanced_and_inside_the_box():
     assert 0.3 <= inside.mean() < 0.45  # 30% from the small box plus the few uniform ones in it
 
 
-@pytest.mark.parametrize("weighting", ["none", "lyapunov", "distance"])
+@pytest.mark.parametrize("weighting", ["none", "lyapunov"])
 def test_training_losses_match_the_reference_modules(weighting):
     """The losses on precomputed per-sample tensors equal the plain modules' eq. 7 / eq. 11."""
     from ni4c_learn.model import (
@@ -248,7 +248,7 @@ def test_training_losses_match_the_reference_modules(weighting):
             ref2 = r2.mean()
         else:
             c = tc.weight_c
-            ref2 = (r2 * (1 + c) / (m.weight_distance(x, weighting) + c)).mean()
+            ref2 = (r2 * (1 + c) / (m.weight_distance(x) + c)).mean()
         fast2 = stage2_loss(m)(*stage2_tensors(m, data, tc))
     assert float(fast1) == pytest.approx(float(ref1), rel=1e-9)
     assert float(fast2) == pytest.approx(float(ref2), rel=1e-9)

@@ -306,7 +306,7 @@ def test_fit_iterative_with_pluggable_roa():
 
 
 def test_fit_iterative_can_judge_its_rounds_on_the_learned_model():
-    from test_surrogate import _linear_env
+    from test_design_search import _linear_env
 
     env = _linear_env(roa_region=[[-4, -4], [4, 4]])
     agent = NI4C(env, seed=0, swing_steps=0, safety_filter=0.0, select_starts=20,
@@ -318,12 +318,12 @@ def test_fit_iterative_can_judge_its_rounds_on_the_learned_model():
     assert agent.samples_used == 2 * (600 + 200) + agent.design.queries + 2 * 2
     # the check is the ROA rule on the model as it stands: the same starts, the same verdict
     from ni4c_learn.algorithm2 import model_check
-    from ni4c_learn.surrogate import SETTLE, learned_plant, model_roa
+    from ni4c_learn.learned_plant import SETTLE, LearnedPlant
 
     again = model_check(agent)(env, agent.policy, n=40, seed=agent.seed + 1, horizon=10.0)
-    plant = learned_plant(agent.model, agent.system)
-    assert 0.0 < again.fraction == hist[1]["roa_fraction"] == model_roa(
-        plant, agent.policy, 40, 10.0, agent.seed + 1, settle=SETTLE)
+    plant = LearnedPlant(agent.model, agent.system)
+    assert 0.0 < again.fraction == hist[1]["roa_fraction"] == plant.roa(
+        agent.policy, 40, 10.0, agent.seed + 1, settle=SETTLE)
     with pytest.raises(ValueError, match="roa_fn must be a callable, 'model' or None"):
         agent.fit_iterative(rounds=1, roa_fn="plant")
 
@@ -419,7 +419,7 @@ def test_plant_without_alpha_gets_one_from_the_black_box_design_and_keeps_it(tmp
     assert system.alpha is None
     env = ControlEnv(system)
     agent = NI4C(env, seed=0, preset="near-eq").fit(n_train=200, n_val=50, epochs=1, quiet=True)
-    alpha = agent.model_config.alpha
+    alpha = agent.fitted_.alpha
     assert alpha is not None and alpha > 0 and agent.model.fs.alpha == alpha
     # the linearisation's queries are counted: 2 (nx + nu) beyond the data's 2 per sample
     assert agent.samples_used == 2 * (200 + 50) + 2 * (2 + 1)

@@ -22,18 +22,14 @@ def test_reruns_the_fits_own_search_and_scores_every_budget_and_draw(tmp_path):
     out = tmp_path / "budget.json"
     cells = str(tmp_path / "cells")
     record = search_budget.main(["--env", "NLinkPendulum-v0:n=1", "--cells", cells, "--seeds", "0",
-                                 "--budgets", f"{own},{2 * own}", "--races", "0,1", "--draws",
+                                 "--budgets", f"{own},{2 * own}", "--draws",
                                  "2", "--n-eval", "40", "--out", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(record))
     rows = record["rows"]
-    assert [(r["budget"], r["race"], r["draw"]) for r in rows] == [
-        (b, race, d) for b in (own, 2 * own) for race in (0, 1) for d in (0, 1)]
-    # draw 0 at the fit's own budget and race is the fit's search: it must choose the saved design
+    assert [(r["budget"], r["draw"]) for r in rows] == [
+        (b, d) for b in (own, 2 * own) for d in (0, 1)]
+    # draw 0 at the fit's own budget is the fit's search: it must choose the saved design
     assert rows[0]["reproduces_saved"] is True
     assert all("reproduces_saved" not in r for r in rows[1:])
     assert all(0.0 <= r["true_roa"] <= 1.0 and r["search_cpu_seconds"] > 0 for r in rows)
     assert record["summary"][str(own)]["n"] == 2
-    # the race's gain is paired: the same seed and draw without it
-    gain = record["summary"][f"{own}, race 1"]["gain_over_no_race"]
-    diffs = [rows[k + 2]["true_roa"] - rows[k]["true_roa"] for k in (0, 1)]
-    assert gain["mean"] == np.mean(diffs) and gain["min"] == min(diffs)

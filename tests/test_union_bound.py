@@ -22,7 +22,7 @@ def test_union_counts_a_start_once_if_any_controller_brings_it_home(tmp_path):
     _cell(cells, "lqr_seed0", [1, 0, 0, 0], x0)
     _cell(cells, "ni4c_seed0", [1, 1, 0, 0], x0)
     _cell(cells, "ni4c_seed1", [0, 0, 1, 0], x0)
-    _cell(cells, "ni4c@boundary_steps=0_seed0", [1, 1, 1, 1], x0)  # a swept cell: left out
+    _cell(cells, "ni4c@swing_steps=0_seed0", [1, 1, 1, 1], x0)  # a swept cell: left out
     out = tmp_path / "u.json"
     union_bound.main(["--record", str(tmp_path / "rec"), "--out", str(out)])
     row = json.loads(out.read_text())["plants"]["Plant-v0"]

@@ -7,7 +7,7 @@ from benchmarks.experiments import unseen_plants
 
 @pytest.mark.parametrize("given, says", [
     (["foo=1"], "unknown NI4C options ['foo']"),
-    (["boundary_steps"], "--options expects KEY=VALUE"),
+    (["swing_steps"], "--options expects KEY=VALUE"),
 ])
 def test_bad_options_are_a_usage_error_naming_what_was_expected(given, says, capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:

@@ -17,7 +17,7 @@ A fourth path, ``default``, times what a user runs: the shipped default learner
 (``NI4C(env)``, preset ``"seeded"``) fitting at the paper budget (10K / 5K samples it collects
 itself, its own epochs and batches) on each plant of ``--default-envs``, split into data +
 stage 1, the design choice on the learned model, stage 2, the final policy comparison, the
-boundary stage, the swing stage (if on) and the safety filter's choice (`ni4c_learn.shield`); the
+swing stage (if on) and the safety filter's choice (`ni4c_learn.shield`); the
 issue's aim is ≤ 120 s per fit on one core. ``--epochs`` does not apply to it.
 
 Reports wall and process-CPU seconds per seed, µs per optimiser step and the best validation
@@ -29,7 +29,7 @@ Usage::
     python -m benchmarks.experiments.bench_training [--epochs 300] [--n-train 10000] [--n-val 5000]
                                         [--stack 3] [--paths hand-written,autograd,...]
                                         [--default-envs NLinkPendulum-v0:n=2,CartPole-NI4C-v0]
-                                        [--default-options boundary_steps=0 ...]
+                                        [--default-options swing_steps=0 ...]
 """
 
 from __future__ import annotations
@@ -221,15 +221,13 @@ def _fit_default(spec: str, args) -> dict:
     choice = agent.design_choice or {}
     search = float(choice.get("seconds", 0.0))
     final = float((choice.get("final") or {}).get("seconds", 0.0))
-    boundary = float((choice.get("boundary") or {}).get("seconds", 0.0))
     swing = float((choice.get("swing") or {}).get("seconds", 0.0))
     shield = float((choice.get("safety_filter") or {}).get("seconds", 0.0))
     stage1 = ends["stage1"] - t0
     return {**timed, "plant_samples": agent.plant_samples, "phases": {
         "data_and_stage1": stage1 - search, "design_choice": search,
-        "stage2": ends["stage2"] - t0 - stage1 - final - boundary - swing - shield,
+        "stage2": ends["stage2"] - t0 - stage1 - final - swing - shield,
         "final_comparison": final,
-        **({"boundary_stage": boundary} if boundary else {}),
         **({"swing_stage": swing} if swing else {}),
         **({"safety_filter_choice": shield} if shield else {})}}
 
@@ -267,7 +265,7 @@ def main(argv=None) -> int:
     p.add_argument("--default-envs", default=DEFAULT_ENVS,
                    help="plants of the default path: Id[:key=value...], comma-separated")
     p.add_argument("--default-options", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="NI4C options of the default path's fits (e.g. boundary_steps=0)")
+                   help="NI4C options of the default path's fits (e.g. swing_steps=0)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)

@@ -10,7 +10,7 @@ starts (seed 12345). Plant samples are counted as in the bench. Writes
 ``benchmarks/results/unseen_plants.json``.
 
     python -m benchmarks.experiments.unseen_plants [--seeds 0,1,2] [--plants duffing-saddle]
-        [--n-eval 10000] [--options boundary_steps=0 ...] [--jobs 2]
+        [--n-eval 10000] [--options swing_steps=0 ...] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--jobs", type=int, default=1, help="processes, one (plant, seed) each")
     p.add_argument("--options", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="NI4C options for every fit (e.g. boundary_steps=0); default none")
+                   help="NI4C options for every fit (e.g. swing_steps=0); default none")
     args = p.parse_args(argv)
     names = args.plants.split(",")
     unknown = sorted(set(names) - set(PLANTS))
