@@ -51,7 +51,7 @@ import numpy as np
 from baselines.common import SELECT_SEED_OFFSET, reject_unknown, selection_roa
 from baselines.lqr_files import FORMAT_VERSION, read_lqr, write_lqr  # noqa: F401  (re-exported)
 from ni4c_envs.env import control_env
-from ni4c_envs.system import as_batch
+from ni4c_envs.system import as_batch, wrap_to_pi
 from ni4c_learn.judge.linearize import feedforward_table, linearize, lqr, phase_lookup
 
 __all__ = ["LQR", "R_GRID", "SELECT_SEED_OFFSET"]
@@ -328,7 +328,7 @@ class LQR:
         dx = xb - sysm.x_eq
         if sysm.angle_indices:
             idx = list(sysm.angle_indices)
-            dx[:, idx] = (dx[:, idx] + np.pi) % (2.0 * np.pi) - np.pi
+            dx[:, idx] = wrap_to_pi(dx[:, idx])
         u = np.clip(self._u_ref(xb) - dx @ self.K.T, sysm.u_low, sysm.u_high)
         return u[0] if single else u
 

@@ -8,7 +8,6 @@ system description.
 from __future__ import annotations
 
 import math
-
 import numbers
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -419,7 +418,7 @@ class ControlSystem:
         e = e[..., idx]
         ang = [k for k, i in enumerate(self.error_indices) if i in self.angle_indices]
         if ang:
-            e[..., ang] = (e[..., ang] + np.pi) % (2.0 * np.pi) - np.pi
+            e[..., ang] = wrap_to_pi(e[..., ang])
         return e
 
     def lyapunov(self, x: np.ndarray) -> np.ndarray:

@@ -98,8 +98,9 @@ class ModelConfig:
     (`ni4c_learn.refine`)."""
     feedforward: bool = True
     """With ``policy="lqr"`` on a plant with a reference phase (one exogenous angle, a tracking
-    task): a phase feed-forward table from the black box (`ni4c_learn.judge.linearize.feedforward_table`)
-    replaces ``u_eq`` in π, so π holds the error at zero along the whole reference."""
+    task): a phase feed-forward table from the black box
+    (`ni4c_learn.judge.linearize.feedforward_table`) replaces ``u_eq`` in π, so π holds the error
+    at zero along the whole reference."""
     gain_r: float | None = None
     """The chosen input weight (set by the fit and saved, so a resumed or reloaded model keeps
     its design); given by hand it overrides ``gain_choice``."""

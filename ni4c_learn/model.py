@@ -203,7 +203,7 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
         e = m.emap.error(x)
         v, grad = fs.V.value_grad(e)  # a trained V recomputes both in the loss
         v, grad = v.detach(), grad.detach()
-        g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
+        g2 = fs.guarded_norm2(grad)
         if tc.weighting == "none":
             w = torch.ones(len(x), dtype=dt)
         else:
@@ -214,8 +214,7 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
         g.h.eval()
         h0 = g.h(torch.cat([xn, u0], -1)).index_select(-1, err)
         g.h.train(was)
-        first = g.h.hidden[0]  # frozen: its state part is a constant per sample
-        hx = xn @ first.weight[:, : xn.shape[1]].T + first.bias
+        hx = g.state_part(xn)  # frozen: a constant per sample
     return [xn, e, grad, v, g2, w, f0e / m.res_scale, h0, hx]
 
 
@@ -229,36 +228,21 @@ def stage2_loss(
 ) -> Callable[..., torch.Tensor]:
     """Eq. 11 (weighted, row-normalised): ``reduce(r, w)`` of the residual
     ``r = (f0 + ĝ(x, π(x)) − f_s(x)) / res_scale`` (``reduce`` is `squared_residual` unless a
-    study passes its own, see `NI4C.fit`'s ``stage2_loss``)."""
+    study passes its own, see `NI4C.fit`'s ``stage2_loss``), with the modules' own ĝ, P and f_s
+    on the per-sample constants of `stage2_tensors`."""
     pi, g, p, fs = m.pi, m.g, m.p, m.fs
     err = m.emap.err_idx
     g_fac = (g.out_scale.index_select(-1, err) / m.res_scale).detach()
     inv_r = (1.0 / m.res_scale).detach()
-    ne, rank, alpha = p.ne, p.rank, fs.alpha
     trained_v = fs.trained_v
-    nx = m.emap.x_eq.shape[0]
-    h_rest = list(g.h.hidden)[1:]
-    w_out = g.h.out.weight.index_select(0, err).detach()
-    b_out = g.h.out.bias.index_select(0, err).detach()
 
     def loss(xn, e, grad, v, g2, w, f0r, h0, hx):
-        b = xn.shape[0]
         if trained_v:
             v, grad = fs.V.value_grad(e)
-            g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), fs.g2_min)
+            g2 = fs.guarded_norm2(grad)
         un = (pi.action(pi.logits(xn, e), xn) - g.u_center) / g.u_scale
-        # frozen ĝ: first layer = precomputed state part + input part, only the error rows out
-        hid = torch.relu(torch.addmm(hx, un, g.h.hidden[0].weight[:, nx:].T))
-        for layer in h_rest:
-            hid = torch.relu(layer(hid))
-        gerr = (torch.addmm(b_out, hid, w_out.T) - h0) * g_fac
-        out = p.mlp(xn)
-        a = out[:, : rank * ne].reshape(b, rank, ne)
-        bb = out[:, rank * ne :].reshape(b, ne, ne)
-        core = a.transpose(1, 2) @ a + bb - bb.transpose(1, 2)
-        pg = p.d * (core @ (p.d * grad).unsqueeze(-1)).squeeze(-1)
-        wv = (grad * pg).sum(-1, keepdim=True)
-        f_s = -pg - torch.relu(alpha * v - wv) / g2 * grad
+        gerr = (g.rows_given_state_part(hx, un, err) - h0) * g_fac  # frozen ĝ
+        f_s = fs.combine(p.times(p.core(xn), grad), v, grad, g2)
         return reduce(f0r + gerr - f_s * inv_r, w)
 
     return loss

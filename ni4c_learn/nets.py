@@ -16,6 +16,8 @@ import math
 import torch
 from torch import nn
 
+from ni4c_envs.system import wrap_to_pi
+
 __all__ = [
     "MLP",
     "InputEffectNet",
@@ -110,7 +112,7 @@ class ErrorMap(nn.Module):
         e = (x - self.x_eq).index_select(-1, self.err_idx)
         if self.err_ang.numel():
             ea = e.index_select(-1, self.err_ang)
-            ea = torch.remainder(ea + math.pi, 2.0 * math.pi) - math.pi
+            ea = wrap_to_pi(ea)
             e = e.index_copy(-1, self.err_ang, ea)
         return e
 
@@ -155,6 +157,24 @@ class InputEffectNet(nn.Module):
         diff = out[:b] - out[b:]
         zero_u = (u == 0).all(-1, keepdim=True)
         return torch.where(zero_u, torch.zeros_like(diff), diff)
+
+    def state_part(self, xn: torch.Tensor) -> torch.Tensor:
+        """The state part ``W_x x̃ + b`` of h's first layer (a constant per sample while ĝ is
+        frozen: stage 2 computes it once)."""
+        first = self.h.hidden[0]
+        return xn @ first.weight[:, : xn.shape[1]].T + first.bias
+
+    def rows_given_state_part(self, hx: torch.Tensor, un: torch.Tensor,
+                              rows: torch.Tensor) -> torch.Tensor:
+        """``h(x̃, ũ)`` on output ``rows`` from the first layer's state part ``hx``
+        (`state_part`) and the normalised input ``un``; h in evaluation mode (no dropout)."""
+        first = self.h.hidden[0]
+        hid = torch.relu(torch.addmm(hx, un, first.weight[:, -un.shape[1]:].T))
+        for layer in list(self.h.hidden)[1:]:
+            hid = torch.relu(layer(hid))
+        out = self.h.out
+        return torch.addmm(out.bias.index_select(0, rows), hid,
+                           out.weight.index_select(0, rows).T)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.normalised(x, u) * self.out_scale
@@ -215,13 +235,21 @@ class PNet(nn.Module):
             raise ValueError(f"P preconditioner must be {self.ne} positive numbers")
         self.register_buffer("d", d.clone())
 
-    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
-        out = self.mlp(self.emap.normalise(x), masks)
+    def core(self, xn: torch.Tensor, masks=None) -> torch.Tensor:
+        """``ÃᵀÃ + B̃ − B̃ᵀ`` at normalised states ``xn`` (P without the preconditioner)."""
+        out = self.mlp(xn, masks)
         lead = out.shape[:-1]
         a = out[..., : self.rank * self.ne].reshape(*lead, self.rank, self.ne)
         b = out[..., self.rank * self.ne :].reshape(*lead, self.ne, self.ne)
-        core = a.transpose(-1, -2) @ a + b - b.transpose(-1, -2)
-        return self.d.unsqueeze(-1) * core * self.d
+        return a.transpose(-1, -2) @ a + b - b.transpose(-1, -2)
+
+    def times(self, core: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``P v = D core D v`` for a `core` and vectors ``v`` (…, ne)."""
+        return self.d * (core @ (self.d * v).unsqueeze(-1)).squeeze(-1)
+
+    def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
+        """The matrix ``P(x)`` (…, ne, ne)."""
+        return self.d.unsqueeze(-1) * self.core(self.emap.normalise(x), masks) * self.d
 
 
 class StableHypothesis(nn.Module):
@@ -259,14 +287,21 @@ class StableHypothesis(nn.Module):
     def lyapunov(self, e: torch.Tensor) -> torch.Tensor:
         return self.V(e)
 
+    def guarded_norm2(self, grad: torch.Tensor) -> torch.Tensor:
+        """``max(‖∇V‖², ε')`` (…, 1)."""
+        return torch.maximum((grad * grad).sum(-1, keepdim=True), self.g2_min)
+
+    def combine(self, pg: torch.Tensor, v: torch.Tensor, grad: torch.Tensor,
+                g2: torch.Tensor) -> torch.Tensor:
+        """Theorem 1's f_s from ``P∇V``, V, ∇V and the guarded ``‖∇V‖²``: the one formula."""
+        w = (grad * pg).sum(-1, keepdim=True)
+        return -pg - torch.relu(self.alpha * v - w) / g2 * grad
+
     def forward(self, x: torch.Tensor, masks=None) -> torch.Tensor:
         e = self.emap.error(x)
         v, grad = self.V.value_grad(e)
-        p = self.pnet(x, masks)
-        pg = (p @ grad.unsqueeze(-1)).squeeze(-1)
-        w = (grad * pg).sum(-1, keepdim=True)
-        g2 = torch.maximum((grad * grad).sum(-1, keepdim=True), self.g2_min)
-        return -pg - torch.relu(self.alpha * v - w) / g2 * grad
+        pg = self.pnet.times(self.pnet.core(self.emap.normalise(x), masks), grad)
+        return self.combine(pg, v, grad, self.guarded_norm2(grad))
 
 
 class BoundedPolicy(nn.Module):
@@ -285,9 +320,9 @@ class BoundedPolicy(nn.Module):
     training starts from the saturated linear law.
 
     With a reference phase (``phase_index``, seeded only) ``u_eq`` becomes the feed-forward
-    ``u_ff(φ)`` of a table (buffer ``ff_table``, `ni4c_learn.judge.linearize.feedforward_table`) and x_eq
-    the reference point ``x_ref(x)`` (x_eq with x's phase): b, σ'(b), ρ and ``m(x̃_ref)`` are taken
-    there, so π holds the error at zero along the whole reference.
+    ``u_ff(φ)`` of a table (buffer ``ff_table``, `ni4c_learn.judge.linearize.feedforward_table`)
+    and x_eq the reference point ``x_ref(x)`` (x_eq with x's phase): b, σ'(b), ρ and
+    ``m(x̃_ref)`` are taken there, so π holds the error at zero along the whole reference.
     """
 
     def __init__(self, emap, nx, nu, u_low, u_high, u_eq, hidden=64, depth=3, dropout=0.0,

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from ni4c_envs.system import wrap_to_pi
+
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "failure_modes.json"
 SWUNG_THROUGH = 2.8  # rad: an angle error this large has passed the position opposite x_eq
 AT_BOUND = 0.01  # an input within 1% of the input range of a bound counts as at the bound
@@ -41,7 +43,7 @@ def excursions(system, policy: Callable, x0: np.ndarray, n_steps: int) -> dict[s
     last[~np.isfinite(last).all(axis=1)] = np.nan
     d = np.concatenate([res.states, last[None]], axis=0) - system.x_eq
     for i in system.angle_indices:
-        d[..., i] = np.remainder(d[..., i] + np.pi, 2.0 * np.pi) - np.pi
+        d[..., i] = wrap_to_pi(d[..., i])
     seen = np.isfinite(d).all(axis=2).any(axis=0)  # rows with at least one finite state
     peak = np.nanmax(np.abs(d[:, seen]), axis=0)  # (rows seen, nx)
     near = AT_BOUND * (system.u_high - system.u_low)  # a smooth saturation never reaches it

@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _seed_law(variants, gain):
     """The seeded π with gain ``gain`` (1, nu, ne) and its learned part off."""
-    off = torch.zeros(1)
+    off = gain.new_zeros(1)
     return lambda x: variants(x, gain=gain.expand(len(x), -1, -1), learned=off)
 
 

@@ -30,9 +30,9 @@ fitted to its closed loop's linearisation), then
 Every true-plant evaluation (``system.f`` calls, 4 per RK4 step) is counted in
 ``Certificate.plant_queries``.
 
-This module holds the public API and the mode logic; `ni4c_learn.judge.certify_checks` evaluates V and
-the decrease condition (and the grid mode's cells), `ni4c_learn.judge.certify_levels` does steps 1 to 4
-on V's sublevel sets.
+This module holds the public API and the mode logic; `ni4c_learn.judge.certify_checks` evaluates
+V and the decrease condition, `ni4c_learn.judge.certify_levels` does steps 1 to 4 on V's sublevel
+sets (and the grid mode's cells).
 """
 
 from __future__ import annotations
@@ -46,8 +46,14 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 
-from ni4c_learn.judge.certify_checks import Checker, CountedPlant, VFun, fd_jacobian, grid_check
-from ni4c_learn.judge.certify_levels import Level, Search, containment_level, local_ball
+from ni4c_learn.judge.certify_checks import Checker, CountedPlant, VFun, fd_jacobian
+from ni4c_learn.judge.certify_levels import (
+    Level,
+    Search,
+    containment_level,
+    grid_check,
+    local_ball,
+)
 from ni4c_learn.judge.linearize import closed_loop_jacobian
 from ni4c_learn.judge.roa import get_system, wilson_interval
 

@@ -9,19 +9,13 @@ map at one state; `grid_check` the grid mode's deterministic cell check.
 
 from __future__ import annotations
 
-import math
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ni4c_envs.system import wrap_angles
+from ni4c_learn.judge.linearize import central_difference, central_points
 from ni4c_learn.judge.roa import get_system
 
-if TYPE_CHECKING:
-    from ni4c_learn.judge.certify_levels import Level
-
-__all__ = ["BIG", "VFun", "CountedPlant", "Checker", "central_points", "fd_jacobian",
-           "grid_check"]
+__all__ = ["BIG", "VFun", "CountedPlant", "Checker", "fd_jacobian"]
 
 BIG = 1e30  # violation of a step that leaves X or is non-finite
 
@@ -64,14 +58,10 @@ class VFun:
             self.fn(xt).sum().backward()
             return xt.grad.detach().numpy().astype(np.float64)
         except Exception:  # central differences
-            n, g = x.shape[1], np.empty_like(x)
-            for i in range(n):
-                h = 1e-6 * max(1.0, float(np.abs(x[:, i]).max()))
-                xp, xm = x.copy(), x.copy()
-                xp[:, i] += h
-                xm[:, i] -= h
-                g[:, i] = (self(xp) - self(xm)) / (2 * h)
-            return g
+            n = x.shape[1]
+            h = 1e-6 * np.maximum(1.0, np.abs(x).max(axis=0))
+            out = self(central_points(x, range(n), h).reshape(-1, n)).reshape(len(x), 2 * n, 1)
+            return central_difference(out, h)[:, 0, :]
 
 
 # ---------------------------------------------------------------------------- the closed loop
@@ -161,61 +151,8 @@ class Checker:
 
 
 # ---------------------------------------------------------------------------- differences
-def central_points(x: np.ndarray, cols: list, h: np.ndarray) -> np.ndarray:
-    """The central-difference stencil of every row of x (B, nx): (B, 2k, nx), rows ``2j`` and
-    ``2j + 1`` of a block are ``x + h_j e_i`` and ``x - h_j e_i`` for ``i = cols[j]``."""
-    pts = np.repeat(x[:, None, :], 2 * len(cols), axis=1)
-    for k, i in enumerate(cols):
-        pts[:, 2 * k, i] += h[k]
-        pts[:, 2 * k + 1, i] -= h[k]
-    return pts
-
-
 def fd_jacobian(F, x: np.ndarray, cols: list, h: float = 1e-4) -> np.ndarray:
     """Central-difference Jacobian (m, k) of a batched map ``F: (B, nx) -> (B, m)`` at the state
     x (nx,) over the columns ``cols`` (absolute step h: float32 policies resolve ~1e-7)."""
     hs = np.full(len(cols), h)
-    out = F(central_points(x[None, :], cols, hs)[0])
-    return ((out[0::2] - out[1::2]) / (2 * hs[:, None])).T
-
-
-# ---------------------------------------------------------------------------- step 5, grid mode
-def grid_check(lv: Level, rho_in: float, c_hi: float, L: float, spacing: float,
-                max_cells: int) -> tuple[float, int, np.ndarray]:
-    """Deterministic cell check: returns (c, cells checked, failing centres)."""
-    ck, V, s = lv.ck, lv.V, lv.ck.sys
-    if V.S is not None:
-        half = np.minimum(lv.scale(c_hi), np.minimum(-lv.dom[0], lv.dom[1]))
-        lo_e, hi_e = -half, half
-    else:
-        lo_e, hi_e = lv.dom
-    lo = np.concatenate([lo_e, s.roa_region[0, ck.exo]])
-    hi = np.concatenate([hi_e, s.roa_region[1, ck.exo]])
-    n = len(lo)
-    counts = np.maximum(1, np.ceil((hi - lo) / spacing).astype(np.int64))
-    if float(np.prod(counts.astype(float))) > max_cells:
-        raise ValueError(f"grid of {counts.tolist()} cells exceeds max_cells={max_cells}: "
-                         "use a coarser spacing or mode='sampled'")
-    axes = [lo[k] + spacing * (np.arange(counts[k]) + 0.5) for k in range(n)]
-    hrad = spacing * math.sqrt(n) / 2.0
-    lam = float(np.linalg.eigvalsh(V.S).max()) if V.S is not None else 0.0
-    c, checked, fails = c_hi, 0, []
-    total = int(np.prod(counts))
-    for start in range(0, total, 200_000):
-        flat = np.arange(start, min(total, start + 200_000))
-        idx = np.unravel_index(flat, tuple(counts))
-        pts = np.stack([axes[k][idx[k]] for k in range(n)], axis=1)
-        x = ck.embed(pts[:, : lv.ne], pts[:, lv.ne:])
-        v = V(x)
-        gn = np.linalg.norm(V.grad(x)[:, ck.err], axis=1)
-        vmin, vmax = v - gn * hrad, v + gn * hrad + lam * hrad**2
-        rel = (vmin <= c_hi) & (vmax >= rho_in)
-        if not rel.any():
-            continue
-        checked += int(rel.sum())
-        g = ck.violation(x[rel], V)
-        bad = -g <= L * hrad
-        if bad.any():
-            fails.append(x[rel][bad])
-            c = min(c, float(vmin[rel][bad].min()) * (1.0 - 1e-9))
-    return max(c, 0.0), checked, (np.concatenate(fails) if fails else np.zeros((0, s.state_dim)))
+    return central_difference(F(central_points(x[None, :], cols, hs)[0]), hs)

@@ -1,4 +1,4 @@
-"""Sublevel sets ``{V <= c}`` of `ni4c_learn.judge.certify` (internal): steps 1 to 4 of its docstring.
+"""Sublevel sets ``{V <= c}`` of `ni4c_learn.judge.certify`: steps 1 to 4 of its docstring.
 
 `error_domain` is the half-box of error coordinates V's level set must stay in; `Level` samples,
 projects and casts rays in the level sets (and bisects each ray to its first violation);
@@ -13,9 +13,10 @@ import math
 import numpy as np
 from scipy import linalg
 
-from ni4c_learn.judge.certify_checks import BIG, Checker, VFun, central_points, fd_jacobian
+from ni4c_learn.judge.certify_checks import BIG, Checker, VFun, fd_jacobian
+from ni4c_learn.judge.linearize import central_difference, central_points
 
-__all__ = ["error_domain", "Level", "containment_level", "local_ball", "Search"]
+__all__ = ["error_domain", "Level", "containment_level", "local_ball", "Search", "grid_check"]
 
 
 def error_domain(s) -> np.ndarray:
@@ -150,7 +151,8 @@ def containment_level(lv: Level, notes: list, n_face: int = 2000) -> float:
 
 
 def local_ball(lv: Level, n_shell: int, n_exo: int, notes: list) -> dict:
-    """Step 2: the inner-ball argument on the closed loop's linearisation (`ni4c_learn.judge.certify`)."""
+    """Step 2: the inner-ball argument on the closed loop's linearisation
+    (`ni4c_learn.judge.certify`)."""
     ck, V, s = lv.ck, lv.V, lv.ck.sys
     ne, disc = lv.ne, ck.condition == "discrete"
     exo = ck.exo_sample(lv.rng, n_exo if ck.exo else 1)
@@ -307,7 +309,7 @@ class Search:
             hs = 1e-4 * sc
             pts = central_points(x, ck.err, hs)
             gp = ck.violation(pts.reshape(-1, x.shape[1]), V).reshape(len(x), 2 * ne)
-            grad = np.clip((gp[:, 0::2] - gp[:, 1::2]) / (2 * hs), -BIG, BIG)
+            grad = np.clip(central_difference(gp[..., None], hs)[:, 0, :], -BIG, BIG)
             d = grad * sc
             d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-300
             step = 0.1 * (1.0 - it / steps) + 0.01
@@ -328,3 +330,45 @@ class Search:
             e = e + sig * sc * lv.rng.standard_normal(e.shape)
             x = lv.ck.embed(e, np.repeat(best[:, lv.ck.exo], per, axis=0))
             self.add(lv.project(x, self.rho_in, self.c))
+
+
+# ---------------------------------------------------------------------------- step 5, grid mode
+def grid_check(lv: Level, rho_in: float, c_hi: float, L: float, spacing: float,
+                max_cells: int) -> tuple[float, int, np.ndarray]:
+    """Deterministic cell check: returns (c, cells checked, failing centres)."""
+    ck, V, s = lv.ck, lv.V, lv.ck.sys
+    if V.S is not None:
+        half = np.minimum(lv.scale(c_hi), np.minimum(-lv.dom[0], lv.dom[1]))
+        lo_e, hi_e = -half, half
+    else:
+        lo_e, hi_e = lv.dom
+    lo = np.concatenate([lo_e, s.roa_region[0, ck.exo]])
+    hi = np.concatenate([hi_e, s.roa_region[1, ck.exo]])
+    n = len(lo)
+    counts = np.maximum(1, np.ceil((hi - lo) / spacing).astype(np.int64))
+    if float(np.prod(counts.astype(float))) > max_cells:
+        raise ValueError(f"grid of {counts.tolist()} cells exceeds max_cells={max_cells}: "
+                         "use a coarser spacing or mode='sampled'")
+    axes = [lo[k] + spacing * (np.arange(counts[k]) + 0.5) for k in range(n)]
+    hrad = spacing * math.sqrt(n) / 2.0
+    lam = float(np.linalg.eigvalsh(V.S).max()) if V.S is not None else 0.0
+    c, checked, fails = c_hi, 0, []
+    total = int(np.prod(counts))
+    for start in range(0, total, 200_000):
+        flat = np.arange(start, min(total, start + 200_000))
+        idx = np.unravel_index(flat, tuple(counts))
+        pts = np.stack([axes[k][idx[k]] for k in range(n)], axis=1)
+        x = ck.embed(pts[:, : lv.ne], pts[:, lv.ne:])
+        v = V(x)
+        gn = np.linalg.norm(V.grad(x)[:, ck.err], axis=1)
+        vmin, vmax = v - gn * hrad, v + gn * hrad + lam * hrad**2
+        rel = (vmin <= c_hi) & (vmax >= rho_in)
+        if not rel.any():
+            continue
+        checked += int(rel.sum())
+        g = ck.violation(x[rel], V)
+        bad = -g <= L * hrad
+        if bad.any():
+            fails.append(x[rel][bad])
+            c = min(c, float(vmin[rel][bad].min()) * (1.0 - 1e-9))
+    return max(c, 0.0), checked, (np.concatenate(fails) if fails else np.zeros((0, s.state_dim)))

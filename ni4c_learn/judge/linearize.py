@@ -10,15 +10,33 @@ and the LQR baseline both use them. Queries through ``env.unwrapped.f`` count in
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from ni4c_envs.env import control_env
 
-__all__ = ["linearize", "closed_loop_jacobian", "lqr", "phase_coordinate", "feedforward_table",
-           "phase_lookup"]
+__all__ = ["linearize", "closed_loop_jacobian", "central_points", "central_difference", "lqr",
+           "phase_coordinate", "feedforward_table", "phase_lookup"]
+
+
+def central_points(x: np.ndarray, cols: Sequence[int], h: np.ndarray) -> np.ndarray:
+    """The central-difference stencil of every row of ``x`` (B, n): (B, 2k, n), rows ``2j`` and
+    ``2j + 1`` of a block are ``x + h_j e_i`` and ``x − h_j e_i`` for ``i = cols[j]``."""
+    pts = np.repeat(np.asarray(x, dtype=np.float64)[:, None, :], 2 * len(cols), axis=1)
+    for k, i in enumerate(cols):
+        pts[:, 2 * k, i] += h[k]
+        pts[:, 2 * k + 1, i] -= h[k]
+    return pts
+
+
+def central_difference(out: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The Jacobian from a map's outputs on a `central_points` stencil: ``out`` (…, 2k, m) gives
+    (…, m, k), ``(out(x + h_j e_j) − out(x − h_j e_j)) / (2 h_j)`` (the one finite-difference
+    kernel of the project)."""
+    h = np.asarray(h, dtype=np.float64)
+    return np.swapaxes((out[..., 0::2, :] - out[..., 1::2, :]) / (2.0 * h[:, None]), -1, -2)
 
 
 def linearize(
@@ -47,14 +65,11 @@ def linearize(
     nx, nu = x_eq.size, u_eq.size
     z = np.concatenate([x_eq, u_eq])
     h = float(fd_step) * np.maximum(1.0, np.abs(z))
-    pts = np.repeat(z[None, :], 2 * (nx + nu), axis=0)
-    for i in range(nx + nu):
-        pts[2 * i, i] += h[i]
-        pts[2 * i + 1, i] -= h[i]
+    pts = central_points(z[None, :], range(nx + nu), h)[0]
     out = np.asarray(f(pts[:, :nx], pts[:, nx:]), dtype=np.float64)
     if out.shape != (2 * (nx + nu), nx):
         raise ValueError(f"f returned shape {out.shape}, expected {(2 * (nx + nu), nx)}")
-    jac = ((out[0::2] - out[1::2]) / (2.0 * h[:, None])).T  # (nx, nx + nu)
+    jac = central_difference(out, h)  # (nx, nx + nu)
     return jac[:, :nx].copy(), jac[:, nx:].copy(), pts.shape[0]
 
 
@@ -67,13 +82,11 @@ def closed_loop_jacobian(env: Any, policy: Callable, x: Any = None, h: float = 1
     base, system = control_env(env)
     x = system.x_eq.copy() if x is None else np.asarray(x, dtype=np.float64).reshape(-1)
     err = list(system.error_indices)
-    pts = np.repeat(x[None, :], 2 * len(err), axis=0)
-    for k, i in enumerate(err):
-        pts[2 * k, i] += h
-        pts[2 * k + 1, i] -= h
+    hs = np.full(len(err), float(h))
+    pts = central_points(x[None, :], err, hs)[0]
     u = system.clip_action(np.asarray(policy(pts), dtype=np.float64).reshape(len(pts), -1))
     out = np.asarray(base.f(pts, u), dtype=np.float64)[:, err]
-    return ((out[0::2] - out[1::2]) / (2.0 * h)).T
+    return central_difference(out, hs)
 
 
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray,
@@ -130,12 +143,10 @@ def feedforward_table(f, system, n_phase: int = 128, fd_step: float = 1e-5
                 "turns it off)")
         if np.abs(F).max() < 1e-9:
             break
-        Bk = np.empty((len(phases), len(e), nu))
-        for k in range(nu):
-            d = np.zeros(nu)
-            d[k] = h[k]
-            Bk[:, :, k] = (f(X, u + d)[:, e] - f(X, u - d)[:, e]) / (2.0 * h[k])
-            n_q += 2 * len(phases)
+        pts = central_points(u, range(nu), h)  # (P, 2 nu, nu)
+        out = np.asarray(f(np.repeat(X, 2 * nu, axis=0), pts.reshape(-1, nu)))
+        Bk = central_difference(out[:, e].reshape(len(phases), 2 * nu, len(e)), h)
+        n_q += 2 * nu * len(phases)
         u = u - np.einsum("pij,pj->pi", np.linalg.pinv(Bk), F)
     return j, np.clip(u, system.u_low, system.u_high), n_q
 

@@ -2,7 +2,8 @@
 
 ``rollout(system, policy, x0, n_steps)`` advances all starts at once with `ControlSystem.step`
 (classical RK4 over ``system.dt``, the policy's action clipped to the bound and held over the
-step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.judge.roa` documents the rule):
+step, angles wrapped) and applies the ROA rule's bookkeeping (`ni4c_learn.judge.roa` documents
+the rule):
 
 * a row **fails** the step its state leaves X (``"left_X"``) or becomes NaN/inf
   (``"non_finite"``), or when the policy returns a NaN/inf action for it
