@@ -16,38 +16,37 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from ni4c_envs.env import control_env
-from ni4c_learn import algorithm2, persist
-from ni4c_learn.config import ModelConfig, TrainConfig, option_names, resolve_config, split_options
-from ni4c_learn.data import Dataset, collect
-from ni4c_learn.design import decay_alpha, design_weight, linear_design, redesign
+from ni4c_learn import algorithm2
+from ni4c_learn.config import (
+    DECIDED,
+    FitRecord,
+    TrainConfig,
+    option_names,
+    resolve_config,
+    split_options,
+)
+from ni4c_learn.data import Dataset, collect, env_meta, sampling_options
+from ni4c_learn.design import decide_design
 from ni4c_learn.design_search import choose_design
-from ni4c_learn.io import to_jsonable
+from ni4c_learn.fitted import FittedNI4C
 from ni4c_learn.learned_plant import LearnedPlant
-from ni4c_learn.lyapunov import numpy_lyapunov
 from ni4c_learn.model import (
     NI4CModel,
     compute_scales,
-    lyapunov_weight,
+    frozen_input_effect,
     squared_residual,
-    stage1_loss,
-    stage1_tensors,
-    stage2_loss,
-    stage2_tensors,
+    stage1,
+    stage2,
 )
 from ni4c_learn.policy import PolicyFunction
-from ni4c_learn.refine import refine
-from ni4c_learn.shield import SafetyFilter
-from ni4c_learn.swing import SwingStage
+from ni4c_learn.refine import refine, refinements
 from ni4c_learn.training import (
-    Stage,
     TrainingLog,
     checkpointer,
     run_stage,
@@ -55,27 +54,9 @@ from ni4c_learn.training import (
     write_hparams,
 )
 
-__all__ = ["NI4C", "PaperNI4C", "FitRecord"]
+__all__ = ["NI4C", "PaperNI4C"]
 
-# the fields of ModelConfig that a fit decides (given by hand, the fit keeps them)
-DECIDED = ("Q", "alpha", "gain_r", "gain_q", "safety_filter")
-
-
-@dataclass
-class FitRecord:
-    """What a fit decided (`NI4C.fitted_`): the values of `DECIDED` the model is built with,
-    and ``design_choice``, the record of every comparison the fit made on the learned plant."""
-
-    Q: list | None = None
-    alpha: float | None = None
-    gain_r: float | None = None
-    gain_q: list | None = None
-    safety_filter: float = 0.0
-    design_choice: dict[str, Any] | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
-class NI4C:
+class NI4C(FittedNI4C):
     """Neural Identification for Control (Saha & Mukhopadhyay), on any ni4c ``ControlEnv``.
 
     Parameters
@@ -137,46 +118,19 @@ class NI4C:
             self.model = NI4CModel(self.system, self.structure)
         self.model.eval()
 
-    @property
-    def structure(self) -> ModelConfig:
-        """The model's structural config: the input `model_config` with what the fit decided."""
-        return dataclasses.replace(self.model_config,
-                                   **{k: getattr(self.fitted_, k) for k in DECIDED})
-
-    @property
-    def design_choice(self) -> dict[str, Any] | None:
-        """``fitted_.design_choice``: the fit's comparisons on the learned plant."""
-        return self.fitted_.design_choice
-
     @classmethod
     def option_names(cls) -> set[str]:
         """The options ``NI4C(env, **options)`` accepts (fields of ModelConfig and TrainConfig)."""
         return option_names() | {"preset"}
-
-    @property
-    def plant_samples(self) -> int:
-        return int(self.samples_used)
 
     # ------------------------------------------------------------------ data
     def collect_data(self, n: int, seed: int, tc: TrainConfig | None = None, **kw: Any) -> Dataset:
         """Collect ``n`` samples with this agent's sampling options (source, region, near-x_eq
         fraction); counted in ``samples_used``."""
         tc = tc or self.train_config
-        spec = getattr(getattr(self.env, "unwrapped", self.env), "spec", None)
-        meta = {
-            "env_id": getattr(spec, "id", None) if spec else None,
-            "env_kwargs": dict(getattr(spec, "kwargs", {}) or {}) if spec else {},
-            "system": self.system.name,
-        }
-        kw.setdefault("region", self.model_config.region)
-        kw.setdefault("near_eq_fraction", tc.near_eq_fraction)
-        kw.setdefault("near_eq_scale", tc.near_eq_scale)
-        kw.setdefault("near_eq_shape", tc.near_eq_shape)
-        kw.setdefault("roa_box_fraction", tc.roa_box_fraction)
-        kw.setdefault("x_box_fraction", tc.x_box_fraction)
-        kw.setdefault("Q", self.fitted_.Q)
+        kw = {**sampling_options(tc, self.model_config.region, self.fitted_.Q), **kw}
         data = collect(self.env, n, seed=seed, source=tc.data, obs_noise=tc.obs_noise,
-                       meta=to_jsonable(meta), **kw)
+                       meta=env_meta(self.env, self.system), **kw)
         self.samples_used += int(data.meta.get("queries", 0)) + int(data.meta.get("env_steps", 0))
         return data
     # ------------------------------------------------------------------ Algorithm 1
@@ -220,9 +174,8 @@ class NI4C:
         progress : bool, optional
             tqdm bars; None = only when stderr is a terminal.
         threads : int or None
-            ``torch.set_num_threads`` while training (restored afterwards); None leaves it.
-            Default 1: batch-32 steps are overhead-bound and intra-op threads only add
-            synchronisation (30x slower on a busy 2-core machine).
+            ``torch.set_num_threads`` while training (restored afterwards); None leaves it
+            (small batches are overhead-bound: more threads only add synchronisation).
         checkpoint_dir : path, optional
             Where the best weights so far are written during training (``stage1_best.pt``,
             ``stage2_best.pt``).
@@ -285,14 +238,9 @@ class NI4C:
         learned plant (``gain_choice="model"``)."""
         scales = compute_scales(self.system, data, self.structure, tc)
         self._build_model(scales, data, tc)
-        m = self.model
-        params = [*m.g.parameters(), *([] if m.f0 is None else m.f0.parameters())]
-        stage = Stage("stage1", params, stage1_loss(m), stage1_tensors(m, data),
-                      stage1_tensors(m, val), [m.g] if m.f0 is None else [m.g, m.f0],
-                      tc.epochs, tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr),
-                      tc.weight_decay)
-        run_stage(stage, torch.Generator().manual_seed(self.seed + 2), log, ckpt, show)
-        if m.f0 is not None and self.model_config.gain_r is None:
+        run_stage(stage1(self.model, data, val, tc), torch.Generator().manual_seed(self.seed + 2),
+                  log, ckpt, show)
+        if self.model.f0 is not None and self.model_config.gain_r is None:
             self._choose_design(scales, data, tc)
 
     def _train_stage2(self, data: Dataset, val: Dataset, tc: TrainConfig, loss, log, ckpt,
@@ -300,18 +248,9 @@ class NI4C:
         """Stage 2 (eq. 11): NN_P, π (and a trained V) with ĝ frozen."""
         torch.manual_seed(self.seed + 3)  # stage 2 starts alike after a resume
         m = self.model
-        m.g.eval()  # frozen ĝ: no dropout in stage 2
-        m.g.requires_grad_(False)
-        params = [*m.p.parameters(), *m.pi.parameters(), *m.fs.V.parameters()]
-        reduce = loss or squared_residual
-        stage = Stage("stage2", params, stage2_loss(m, reduce), stage2_tensors(m, data, tc),
-                      stage2_tensors(m, val, tc), [m.p, m.pi, m.fs.V],
-                      tc.epochs_stage2 or tc.epochs, tc.batch_size, tc.lr, tc.lr_decay,
-                      min(tc.lr_min, tc.lr))
-        try:
-            run_stage(stage, torch.Generator().manual_seed(self.seed + 4), log, ckpt, show)
-        finally:
-            m.g.requires_grad_(True)
+        with frozen_input_effect(m):
+            run_stage(stage2(m, data, val, tc, loss or squared_residual),
+                      torch.Generator().manual_seed(self.seed + 4), log, ckpt, show)
 
     def _refine(self, tc: TrainConfig, n_data: int, log) -> None:
         """Refine and select on the learned plant (`ni4c_learn.refine`): the trained π against
@@ -321,11 +260,7 @@ class NI4C:
         if self.model.f0 is None or not self.model.pi.seeded:
             self.fitted_.safety_filter = 0.0
             return
-        steps = []
-        if tc.swing_for(n_data):
-            steps.append(SwingStage(tc.swing_for(n_data)))
-        if self.model_config.safety_filter > 0:
-            steps.append(SafetyFilter(self.model_config.safety_filter))
+        steps = refinements(tc.swing_for(n_data), self.model_config.safety_filter)
         plant = LearnedPlant(self.model, self.system)
         kept, record = refine(plant, self.model.pi, self.seed, steps,
                               2 * tc.starts_for(n_data), tc.select_horizon, log)
@@ -338,28 +273,10 @@ class NI4C:
         for it: a Riccati V (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``),
         or an α for a plant that gives none. The design uses ``fitted_``'s r and q once chosen;
         its Q, α, r and q go into `fitted_`. `fit` calls it; so does `restore_stage1`."""
-        given, sys_, fitted = self.model_config, self.system, self.fitted_
-        fitted_v = given.lyapunov in ("riccati", "neural")
-        riccati = fitted_v and given.Q is None
-        auto_alpha = given.alpha is None and (sys_.alpha is None or fitted_v)
-        if not (riccati or auto_alpha or given.policy == "lqr"):
-            return
-        if self.design is None:
-            tc = self.train_config
-            self.design = linear_design(self.env, region=given.region, source=tc.data,
-                                        obs_noise=tc.obs_noise,
-                                        feedforward=given.feedforward and given.policy == "lqr")
-            self.samples_used += self.design.queries
-        if fitted.gain_r is not None and (fitted.gain_r != self.design.r or fitted.gain_q):
-            self.design = redesign(self.design, sys_, float(fitted.gain_r),
-                                   Q=design_weight(sys_, fitted.gain_q))
-        fitted.gain_r = float(self.design.r)
-        if riccati:
-            S = self.design.S
-            fitted.Q = (S * np.trace(sys_.Q) / np.trace(S)).tolist()
-        if auto_alpha:
-            Q = lyapunov_weight(sys_, dataclasses.replace(given, Q=fitted.Q))
-            fitted.alpha = decay_alpha(self.design, Q)
+        tc = self.train_config
+        self.design, queries = decide_design(self.env, self.system, self.model_config,
+                                             self.fitted_, self.design, tc.data, tc.obs_noise)
+        self.samples_used += queries
 
     def _fit_config(self, **overrides: Any) -> TrainConfig:
         """This fit's TrainConfig: the agent's with ``overrides`` (None values ignored)."""
@@ -431,121 +348,42 @@ class NI4C:
             torch.manual_seed(self.seed + 1)  # as `fit` builds it
             self.model = NI4CModel(self.system, self.structure, scales)
         self.model.load_state_dict(state, strict=True)
-        if record:
-            self.learning_curves = {k: list(v)
-                                    for k, v in record.get("learning_curves", {}).items()}
-            self.samples_used = int(record.get("samples_used", self.samples_used))
-            self._lr_steps = len(self.learning_curves.get("stage1/val_loss", []))
+        curves = record.get("learning_curves", {})
+        self.learning_curves = {k: list(v) for k, v in curves.items()} or self.learning_curves
+        self.samples_used = int(record.get("samples_used", self.samples_used))
+        self._lr_steps = len(self.learning_curves.get("stage1/val_loss", []))
 
     # ------------------------------------------------------------------ Algorithm 2
-    def fit_iterative(self, rounds: int = 3, **options: Any) -> list[dict[str, Any]]:
-        """Algorithm 2 (paper sec. IV-C): grow the data from a small safe region along the ROA;
-        see `ni4c_learn.algorithm2.fit_iterative` for the arguments. Returns the per-round
-        history (also in ``self.history``)."""
-        return algorithm2.fit_iterative(self, rounds=rounds, **options)
+    def fit_iterative(self, rounds: int = 3, n_per_round: int = 5_000, n_val: int = 2_000,
+                      epochs: int = 100, initial_scale: float = 0.3, explore: float = 0.3,
+                      roa_fn: Callable | str | None = None, roa_n: int = 1_000,
+                      roa_horizon: float = 10.0, roa_kwargs: dict | None = None,
+                      **fit_options: Any) -> list[dict[str, Any]]:
+        """Algorithm 2 (paper sec. IV-C; `ni4c_learn.algorithm2.fit_iterative` documents the
+        arguments): ``roa_fn`` None checks each round with `estimate_roa` on the plant (its steps
+        counted as plant samples), ``"model"`` on the learned plant (no plant samples).
+        ``fit_options`` go to every round's `fit`. Returns the history (``self.history``)."""
+        t0 = time.perf_counter()
+        tc = self._fit_config(epochs=epochs, **{k: v for k, v in fit_options.items()
+                                                if k in option_names()})
+        run = {k: v for k, v in fit_options.items() if k not in option_names()}
 
-    # ------------------------------------------------------------------ policy
-    @property
-    def policy_function(self) -> PolicyFunction:
-        """The deployed policy (`ni4c_learn.policy.PolicyFunction`): π with the filter the fit
-        kept, on the learned plant (made once per model and filter setting)."""
-        filt = self.fitted_.safety_filter if self.model.f0 is not None else 0.0
-        key = (id(self.model), filt)
-        if getattr(self, "_policy", (None,))[0] != key:
-            plant = LearnedPlant(self.model, self.system) if filt > 0 else None
-            self._policy = (key, PolicyFunction(self.model.pi, self.system, filt, plant))
-        return self._policy[1]
+        def spend(steps: int) -> int:
+            self.samples_used += int(steps)
+            return self.samples_used
 
-    def policy(self, x: Any, gain=None, learned=None, safety: bool = True) -> np.ndarray:
-        """``π(x)`` in physical units: (B, nx) -> (B, nu) (or (nx,) -> (nu,)), inside the bound.
-
-        Exactly ``u_eq`` at ``x_eq`` (the feed-forward's input there on a tracking task); finite
-        for every finite ``x`` (states beyond 1000 box half-widths are clamped there: the policy
-        is bounded by construction). ``gain``/``learned``: per-row variants of a seeded π
-        (`ni4c_learn.nets.BoundedPolicy.logits`), never filtered. With a safety filter kept by
-        the fit (`ni4c_learn.shield`) π's actions pass through it unless ``safety=False``.
-        """
-        return self.policy_function(x, gain=gain, learned=learned, safety=safety)
-
-    __call__ = policy
-
-    def policy_samples(self, x: Any, n_mc: int = 50, seed: int | None = None) -> np.ndarray:
-        """MC-dropout samples of π: (n_mc, B, nu); sample k uses one fixed dropout mask for the
-        whole batch (a sampled policy). Needs ``dropout > 0``."""
-        _, xt, single = self.policy_function.as_tensor(x)
-        masks = self.sample_policy_masks(n_mc, seed)
-        u = self.policy_with_masks(xt.unsqueeze(0).expand(int(n_mc), -1, -1), masks)
-        return u[:, 0] if single else u
-
-    def sample_policy_masks(self, n_mc: int, seed: int | None = None) -> list[torch.Tensor]:
-        """``n_mc`` fixed dropout masks of the policy net (see `policy_samples`)."""
-        if self.model_config.dropout <= 0:
-            raise ValueError(
-                "MC dropout needs a model trained with dropout > 0 (NI4C(env, dropout=0.2))"
-            )
-        if int(n_mc) < 1:
-            raise ValueError(f"n_mc must be >= 1, got {n_mc}")
-        gen = torch.Generator().manual_seed(self.seed + 7 if seed is None else int(seed))
-        return self.model.pi.m.sample_masks(int(n_mc), gen)
-
-    def policy_with_masks(self, xt: torch.Tensor, masks: list[torch.Tensor]) -> np.ndarray:
-        """π with the given dropout masks (each broadcastable to its layer's output), clipped."""
-        return PolicyFunction(self.model.pi, self.system).with_masks(xt, masks)
-
-    def lyapunov_function(self) -> Callable[[np.ndarray], np.ndarray]:
-        """The learner's own V (`ni4c_learn.lyapunov`: ``eᵀQe`` with the system's, the Riccati
-        or the trained Q, or the convex neural V) as a batched numpy callable
-        ``(B, nx) -> (B,)``; for a quadratic V its attribute ``S`` is Q (what
-        `ni4c_learn.judge.certify` certifies sublevel sets of)."""
-        return numpy_lyapunov(self.model.fs.V, self.system)
-
-    # ------------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write ``path/model.pt`` (a state dict of tensors) and ``path/config.json``; atomic."""
-        fitted = dataclasses.asdict(self.fitted_)
-        return persist.save(path, self.model.state_dict(), {
-            "seed": self.seed,
-            "preset": self.preset,
-            "model": dataclasses.asdict(self.model_config),
-            "fitted": fitted,
-            "train": self.last_fit.get("train", dataclasses.asdict(self.train_config)),
-            "fit": {k: v for k, v in self.last_fit.items() if k != "train"},
-            "system": persist.system_signature(self.system),
-            "samples_used": int(self.samples_used),
-            "fit_seconds": float(self.fit_seconds),
-            "learning_curves": self.learning_curves,
-            "history": self.history,
-        })
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, env) -> NI4C:
-        """Load a model written by `save` for ``env`` (weights-only loading: no code runs);
-        corrupt or mismatched files raise ValueError."""
-        _, system = control_env(env)
-        meta, model_cfg, state = persist.load(path, system)
-        fitted = meta.get("fitted")
-        if fitted is None:  # files that kept the fit's decisions in the model options
-            fitted = {k: model_cfg.get(k, getattr(FitRecord(), k)) for k in DECIDED}
-            fitted["design_choice"] = meta.get("design_choice")
-        # the saved model fields override the preset's; the preset's training options are the
-        # defaults of a later refit (training options are never restored)
-        try:
-            agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"),
-                        **model_cfg)
-            agent.fitted_ = FitRecord(**fitted)
-            agent.model = NI4CModel(agent.system, agent.structure)
-            agent.model.load_state_dict(state, strict=True)
-        except (RuntimeError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: weights do not match the config ({exc})") from exc
-        agent.model.eval()
-        agent.samples_used = int(meta.get("samples_used", 0))
-        agent.fit_seconds = float(meta.get("fit_seconds", 0.0))
-        agent.learning_curves = {k: list(v) for k, v in meta.get("learning_curves", {}).items()}
-        agent.history = list(meta.get("history", []))
-        curves = agent.learning_curves
-        agent._lr_steps = sum(len(v) for k, v in curves.items() if k.endswith("val_loss"))
-        return agent
-
+        learner = algorithm2.Learner(
+            fit=lambda d, v: self.fit(dataset=d, val_dataset=v, **dataclasses.asdict(tc), **run),
+            collect=lambda x, u, seed: self.collect_data(len(x), seed, tc, x=x, u=u),
+            policy=self.policy,
+            check=algorithm2.roa_check(roa_fn, self.env, self.policy, roa_horizon, roa_kwargs,
+                                       lambda: LearnedPlant(self.model, self.system)),
+            spend=spend)
+        self.history, self.dataset, self.val_dataset = algorithm2.fit_iterative(
+            learner, self.system, self.model_config.region, self.seed, rounds, n_per_round,
+            n_val, initial_scale, explore, roa_n, roa_horizon)
+        self.fit_seconds = time.perf_counter() - t0
+        return self.history
 
 def _stderr_is_terminal() -> bool:
     return bool(getattr(sys.stderr, "isatty", lambda: False)())

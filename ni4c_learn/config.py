@@ -44,7 +44,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ModelConfig", "TrainConfig", "PRESETS", "DEFAULT_PRESET", "resolve_config"]
+__all__ = ["ModelConfig", "TrainConfig", "FitRecord", "DECIDED", "PRESETS", "DEFAULT_PRESET",
+           "resolve_config"]
 
 
 @dataclass
@@ -86,7 +87,7 @@ class ModelConfig:
     policy: str = "mlp"
     """"mlp" (π = bounded MLP, the paper) or "lqr" (π's linear part fixed to the black-box LQR
     gain, a gated MLP adding the nonlinear part: the true closed loop's Jacobian at x_eq is the
-    LQR loop's, Hurwitz whenever the linearisation is; see `ni4c_learn.nets.BoundedPolicy`)."""
+    LQR loop's, Hurwitz whenever the linearisation is; see `ni4c_learn.policy.BoundedPolicy`)."""
     gain_choice: str = "region"
     """How the black-box LQR design picks its input weight r: "region" (largest
     saturation-free Riccati ellipsoid inside the training box, from the linearisation alone) or
@@ -281,6 +282,23 @@ class TrainConfig:
             raise ValueError(f"select_horizon must be > 0, got {self.select_horizon}")
         if self.obs_noise < 0:
             raise ValueError(f"obs_noise must be >= 0, got {self.obs_noise}")
+
+
+# the fields of ModelConfig that a fit decides (given by hand, the fit keeps them)
+DECIDED = ("Q", "alpha", "gain_r", "gain_q", "safety_filter")
+
+
+@dataclass
+class FitRecord:
+    """What a fit decided (`NI4C.fitted_`): the values of `DECIDED` the model is built with,
+    and ``design_choice``, the record of every comparison the fit made on the learned plant."""
+
+    Q: list | None = None
+    alpha: float | None = None
+    gain_r: float | None = None
+    gain_q: list | None = None
+    safety_filter: float = 0.0
+    design_choice: dict[str, Any] | None = None
 
 
 _NEAR_EQ = {

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from ni4c_envs.env import control_env
 from ni4c_envs.system import wrap_angles
-from ni4c_learn.io import atomic_write_bytes, atomic_write_json
+from ni4c_learn.io import atomic_write_bytes, atomic_write_json, to_jsonable
 
 __all__ = [
     "Dataset",
@@ -307,10 +308,7 @@ def collect(
 
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n}")
-    base = env.unwrapped
-    if not hasattr(base, "system") or not hasattr(base, "f"):
-        raise ValueError("env must be an ni4c ControlEnv (env.unwrapped.system and .f)")
-    system = base.system
+    base, system = control_env(env)
     rng = np.random.default_rng(seed)
     if x is None:
         x = sample_states(system, rng, n, region, near_eq_fraction, near_eq_scale, near_eq_shape, Q,
@@ -356,3 +354,22 @@ def collect(
         raise ValueError(f"source must be 'derivatives' or 'transitions', got {source!r}")
     info.update(meta or {})
     return Dataset(x, u, np.asarray(fu, dtype=np.float64), np.asarray(f0, dtype=np.float64), info)
+
+
+def sampling_options(tc, region: str, Q) -> dict[str, Any]:
+    """The `collect` options of a `TrainConfig` ``tc``: where states are drawn (``region``, the
+    near-x_eq, ROA-box and whole-X fractions) and the V weight ``Q`` of the near-x_eq box."""
+    return {"region": region, "near_eq_fraction": tc.near_eq_fraction,
+            "near_eq_scale": tc.near_eq_scale, "near_eq_shape": tc.near_eq_shape,
+            "roa_box_fraction": tc.roa_box_fraction, "x_box_fraction": tc.x_box_fraction,
+            "Q": Q}
+
+
+def env_meta(env, system) -> dict[str, Any]:
+    """A dataset's record of its plant: the env's registered id and kwargs and the system name."""
+    spec = getattr(getattr(env, "unwrapped", env), "spec", None)
+    return to_jsonable({
+        "env_id": getattr(spec, "id", None) if spec else None,
+        "env_kwargs": dict(getattr(spec, "kwargs", {}) or {}) if spec else {},
+        "system": system.name,
+    })

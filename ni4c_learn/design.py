@@ -38,6 +38,7 @@ __all__ = [
     "design_weight",
     "held_input_radius",
     "decay_alpha",
+    "decide_design",
     "linear_region_level",
     "R_SCALES",
 ]
@@ -248,3 +249,36 @@ def decay_alpha(design: LinearDesign, Q) -> float:
     if lam > 0:
         return 0.5 * lam
     return float(-np.max(design.closed_loop_eigenvalues.real))
+
+
+def decide_design(env, system, given, fitted, design: LinearDesign | None, source: str,
+                  obs_noise: float) -> tuple[LinearDesign | None, int]:
+    """The black-box linear design where the options ``given`` (a `ModelConfig`) ask for it —
+    a Riccati V (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for
+    a plant that gives none — and what it decides, written into ``fitted`` (a `FitRecord`):
+    r (and q) of the design, V's Q (the Riccati solution scaled to the system Q's trace) and
+    α (`decay_alpha`). ``design``: the design made before (None: linearise now, ``2(nx + nu)``
+    counted queries plus a tracking task's feed-forward table); ``fitted.gain_r`` /
+    ``gain_q`` once chosen select its gain. Returns ``(design, queries spent)``."""
+    from ni4c_learn.model import lyapunov_weight
+
+    fitted_v = given.lyapunov in ("riccati", "neural")
+    riccati = fitted_v and given.Q is None
+    auto_alpha = given.alpha is None and (system.alpha is None or fitted_v)
+    if not (riccati or auto_alpha or given.policy == "lqr"):
+        return design, 0
+    queries = 0
+    if design is None:
+        design = linear_design(env, region=given.region, source=source, obs_noise=obs_noise,
+                               feedforward=given.feedforward and given.policy == "lqr")
+        queries = design.queries
+    if fitted.gain_r is not None and (fitted.gain_r != design.r or fitted.gain_q):
+        design = redesign(design, system, float(fitted.gain_r),
+                          Q=design_weight(system, fitted.gain_q))
+    fitted.gain_r = float(design.r)
+    if riccati:
+        fitted.Q = (design.S * np.trace(system.Q) / np.trace(design.S)).tolist()
+    if auto_alpha:
+        Q = lyapunov_weight(system, dataclasses.replace(given, Q=fitted.Q))
+        fitted.alpha = decay_alpha(design, Q)
+    return design, queries

@@ -10,7 +10,8 @@ that the loss on the precomputed tensors equals it).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -22,13 +23,14 @@ from ni4c_learn.data import Dataset
 from ni4c_learn.judge.linearize import phase_coordinate
 from ni4c_learn.lyapunov import make_lyapunov
 from ni4c_learn.nets import (
-    BoundedPolicy,
     DriftNet,
     ErrorMap,
     InputEffectNet,
     PNet,
     StableHypothesis,
 )
+from ni4c_learn.policy import BoundedPolicy
+from ni4c_learn.training import Stage
 
 __all__ = [
     "NI4CModel",
@@ -39,6 +41,9 @@ __all__ = [
     "stage2_tensors",
     "stage2_loss",
     "squared_residual",
+    "stage1",
+    "stage2",
+    "frozen_input_effect",
 ]
 
 ResidualLoss = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -246,3 +251,32 @@ def stage2_loss(
         return reduce(f0r + gerr - f_s * inv_r, w)
 
     return loss
+
+
+# ----------------------------------------------------------------------------- the two stages
+def stage1(m: NI4CModel, data: Dataset, val: Dataset, tc: TrainConfig) -> Stage:
+    """Stage 1 (eq. 7): ĝ and, with a drift net, f̂₀ on the data."""
+    params = [*m.g.parameters(), *([] if m.f0 is None else m.f0.parameters())]
+    return Stage("stage1", params, stage1_loss(m), stage1_tensors(m, data),
+                 stage1_tensors(m, val), [m.g] if m.f0 is None else [m.g, m.f0], tc.epochs,
+                 tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr), tc.weight_decay)
+
+
+def stage2(m: NI4CModel, data: Dataset, val: Dataset, tc: TrainConfig,
+           reduce: ResidualLoss = squared_residual) -> Stage:
+    """Stage 2 (eq. 11): NN_P, π and a trained V; run it inside `frozen_input_effect`."""
+    params = [*m.p.parameters(), *m.pi.parameters(), *m.fs.V.parameters()]
+    return Stage("stage2", params, stage2_loss(m, reduce), stage2_tensors(m, data, tc),
+                 stage2_tensors(m, val, tc), [m.p, m.pi, m.fs.V], tc.epochs_stage2 or tc.epochs,
+                 tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr))
+
+
+@contextlib.contextmanager
+def frozen_input_effect(m: NI4CModel) -> Iterator[None]:
+    """ĝ in evaluation mode (no dropout) and without gradients within the block (stage 2)."""
+    m.g.eval()
+    m.g.requires_grad_(False)
+    try:
+        yield
+    finally:
+        m.g.requires_grad_(True)

@@ -22,8 +22,10 @@ from typing import Any, Protocol
 import torch
 
 from ni4c_learn.policy import PolicyFunction
+from ni4c_learn.shield import SafetyFilter
+from ni4c_learn.swing import SwingStage
 
-__all__ = ["Refinement", "Candidate", "select", "refine"]
+__all__ = ["Refinement", "Candidate", "select", "refine", "refinements"]
 
 
 class Refinement(Protocol):
@@ -63,6 +65,17 @@ def select(candidates: Sequence[Candidate],
         if c.score > best.score:
             best = c
     return best
+
+
+def refinements(swing_steps: int, safety_filter: float) -> list[Refinement]:
+    """The config's refinements, in order: the swing stage (``swing_steps`` > 0), then the
+    safety filter (``safety_filter`` > 0 seconds)."""
+    steps: list[Refinement] = []
+    if swing_steps:
+        steps.append(SwingStage(swing_steps))
+    if safety_filter > 0:
+        steps.append(SafetyFilter(safety_filter))
+    return steps
 
 
 def refine(plant, pi, seed: int, refinements: Sequence[Refinement], n: int, horizon: float,

@@ -6,7 +6,7 @@ while letting the pole swing through the hanging position and catching it on the
 brings nearly every start home (PPO does). Such a policy must be optimised over whole
 trajectories. `train_swing` does it on the learned model ``f̂₀ + ĝ``, for no plant samples:
 
-* π's learned part (`ni4c_learn.nets.BoundedPolicy`) is widened to X with whole turns of the
+* π's learned part (`ni4c_learn.policy.BoundedPolicy`) is widened to X with whole turns of the
   angles (`ni4c_learn.data.full_state_box`) and trained alone, from `BATCH` uniform ROA-box
   starts a step, by backpropagation through `HORIZON` seconds of the model (the project's RK4
   with steps of `SUBSTEPS` plant dt, the input held over each), the gradient truncated every
@@ -112,7 +112,7 @@ def frozen(module: torch.nn.Module) -> Iterator[None]:
 
 
 def widen_reach(pi, box: Any) -> None:
-    """Widen the reach of π's learned part (`ni4c_learn.nets.BoundedPolicy`) to the corners of
+    """Widen the reach of π's learned part (`ni4c_learn.policy.BoundedPolicy`) to the corners of
     ``box`` (a ``(2, nx)`` box of states), so it acts over the whole box."""
     emap = pi.emap
     with torch.no_grad():

@@ -9,7 +9,7 @@ import pytest
 import torch
 from test_ni4c_plants import double_integrator, inverted_pendulum, tracking_integrator
 
-from ni4c_learn import NI4C, TrainingDivergedError, failure_probability
+from ni4c_learn import NI4C, TrainingDivergedError
 from ni4c_learn.data import Dataset, collect
 from ni4c_learn.judge.linearize import closed_loop_jacobian
 from ni4c_learn.judge.roa import estimate_roa
@@ -320,8 +320,8 @@ def test_fit_iterative_can_judge_its_rounds_on_the_learned_model():
     from ni4c_learn.algorithm2 import model_check
     from ni4c_learn.learned_plant import SETTLE, LearnedPlant
 
-    again = model_check(agent)(env, agent.policy, n=40, seed=agent.seed + 1, horizon=10.0)
     plant = LearnedPlant(agent.model, agent.system)
+    again = model_check(plant)(env, agent.policy, n=40, seed=agent.seed + 1, horizon=10.0)
     assert 0.0 < again.fraction == hist[1]["roa_fraction"] == plant.roa(
         agent.policy, 40, 10.0, agent.seed + 1, settle=SETTLE)
     with pytest.raises(ValueError, match="roa_fn must be a callable, 'model' or None"):
@@ -377,10 +377,10 @@ def test_mc_dropout_samples_and_failure_probability():
     assert s.std(axis=0).max() > 0  # samples differ
     assert np.all(s >= -2.0) and np.all(s <= 2.0)
     assert np.array_equal(s, agent.policy_samples(x, n_mc=20))  # seeded
-    p = failure_probability(agent, x, n_mc=10, horizon=2.0)
+    p = agent.failure_probability(x, n_mc=10, horizon=2.0)
     assert p.shape == (7,) and np.all((p >= 0) & (p <= 1))
     far = np.array([[4.9, 0.0]])  # e' = 0.5 e + u with |u| <= 2 cannot recover from 4.9
-    assert failure_probability(agent, far, n_mc=5, horizon=3.0)[0] == 1.0
+    assert agent.failure_probability(far, n_mc=5, horizon=3.0)[0] == 1.0
     with pytest.raises(ValueError, match="dropout"):
         NI4C(env, seed=0).policy_samples(x)
 

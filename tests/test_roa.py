@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from ni4c_envs import ControlEnv, ControlSystem
-from ni4c_learn.judge.roa import estimate_roa, get_system, wilson_interval
+from ni4c_envs.env import control_env
+from ni4c_learn.judge.roa import estimate_roa, wilson_interval
 
 
 def _linear_system(a: float, nx: int = 2, **kw) -> ControlSystem:
@@ -153,7 +154,7 @@ def test_seeded_reproducibility_and_env_equals_system():
     np.testing.assert_array_equal(a.success, b.success)
     np.testing.assert_array_equal(a.steps_to_fail, b.steps_to_fail)
     assert not np.array_equal(a.x0, c.x0)
-    assert get_system(ControlEnv(sysm)) is sysm
+    assert control_env(ControlEnv(sysm), need_f=False)[1] is sysm
 
 
 def test_batched_equals_one_start_at_a_time():

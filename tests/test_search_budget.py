@@ -4,7 +4,6 @@ true plant."""
 import json
 
 import gymnasium as gym
-import numpy as np
 import torch
 
 import ni4c_envs  # noqa: F401

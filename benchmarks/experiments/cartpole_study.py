@@ -141,7 +141,7 @@ def blackbox_lqr_Q(env, h: float = 1e-5) -> np.ndarray:
     """Q = Riccati solution of a finite-difference linearisation of the black-box f at x_eq
     (LQR with identity state and input costs), normalised to max eig 1. V = eᵀQe is
     then a Lyapunov function of the LQR loop. Uses only f queries. (Changes the system's Q!)"""
-    from scipy.linalg import solve_continuous_are
+    from ni4c_learn.judge.linearize import lqr
 
     sys_ = env.unwrapped.system
     nx, nu = sys_.state_dim, sys_.action_dim
@@ -152,18 +152,17 @@ def blackbox_lqr_Q(env, h: float = 1e-5) -> np.ndarray:
     # prescribed degree of stability beta > alpha/2: (A + beta I - BK)ᵀP + P(...) < 0 gives
     # V̇ <= -2 beta V under the LQR loop, so Theorem 1's decay alpha is attainable
     beta = float(sys_.alpha)
-    P = solve_continuous_are(A + beta * np.eye(nx), B, np.eye(nx), R)
+    P = lqr(A + beta * np.eye(nx), B, np.eye(nx), R)[1]
     return P / np.linalg.eigvalsh(P).max()
 
 
 def blackbox_lqr_gain(env, h: float = 1e-5) -> np.ndarray:
     """LQR gain (u = u_eq + K e, identity costs) of the black-box finite-difference
     linearisation at x_eq (f queries only)."""
-    from scipy.linalg import solve_continuous_are
+    from ni4c_learn.judge.linearize import lqr
 
     A, B = blackbox_linearisation(env, h)
-    P = solve_continuous_are(A, B, np.eye(len(A)), np.eye(B.shape[1]))
-    return -B.T @ P
+    return -lqr(A, B, np.eye(len(A)), np.eye(B.shape[1]))[0]
 
 
 def blackbox_linearisation(env, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:

@@ -135,7 +135,6 @@ class MCDropout(Study):
 
     def run(self, ctx: Any, folder: Path, records: list) -> dict:
         from ni4c_learn.judge.methods import get_method
-        from ni4c_learn.studies import failure_probability
 
         s = self.settings(ctx)
         args = ctx.args
@@ -164,7 +163,7 @@ class MCDropout(Study):
             samples = int(agent.plant_samples)
             atomic_write_json(work / "stamp.json", {**stamp, "plant_samples": samples})
         x, gi, gj = _slice_starts(system, sl, int(s["grid"]))
-        p = failure_probability(agent, x, n_mc=int(s["n_mc"]), horizon=float(args.horizon),
+        p = agent.failure_probability(x, n_mc=int(s["n_mc"]), horizon=float(args.horizon),
                                 seed=ctx.seed)
         grid = p.reshape(len(gj), len(gi))
         tr = system.train_region

@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import linalg
 
-from ni4c_learn.judge.certify_checks import Checker, CountedPlant, VFun, fd_jacobian
+from ni4c_envs.env import control_env
+from ni4c_learn.judge.certify_checks import Checker
 from ni4c_learn.judge.certify_levels import (
     Level,
     Search,
@@ -54,8 +54,8 @@ from ni4c_learn.judge.certify_levels import (
     grid_check,
     local_ball,
 )
-from ni4c_learn.judge.linearize import closed_loop_jacobian
-from ni4c_learn.judge.roa import get_system, wilson_interval
+from ni4c_learn.judge.certify_v import choose_V, lqr_riccati, policy_of
+from ni4c_learn.judge.roa_result import wilson_interval
 
 __all__ = ["Certificate", "certify_roa", "classify", "certified_summary", "certificate_summary",
            "lqr_riccati"]
@@ -148,72 +148,6 @@ class Certificate:
         }
 
 
-def lqr_riccati(lqr: Any) -> np.ndarray:
-    """The Riccati matrix S of a fitted `baselines.LQR` on its error block (``e^T S e``)."""
-    S = getattr(lqr, "S", None)
-    if S is not None:
-        return np.asarray(S, dtype=np.float64)
-    sysm = lqr.system
-    e = list(sysm.error_indices)
-    Ae, Be = lqr.A[np.ix_(e, e)], lqr.B[e]
-    return linalg.solve_continuous_are(Ae, Be, sysm.Q, np.asarray(lqr.R, dtype=np.float64))
-
-
-def _policy_of(obj: Any) -> Callable:
-    pol = getattr(obj, "policy", None)
-    if callable(pol):
-        return pol
-    if callable(obj):
-        return obj
-    raise ValueError("method_or_policy must be a fitted method (with .policy) or a callable")
-
-
-# ---------------------------------------------------------------------------- entry points
-def _choose_V(env, obj, V, grad_V, ck: Checker, notes: list):
-    s = ck.sys
-    if V is not None:
-        arr = None if callable(V) else np.asarray(V, dtype=np.float64)
-        if arr is not None:
-            return VFun(s, S=arr, source="user quadratic e^T S e")
-        return VFun(s, fn=V, grad=grad_V, source="user callable")
-    lf = getattr(obj, "lyapunov_function", None)
-    if lf is not None:
-        try:  # a method returning V, or V itself as an attribute
-            fn = lf()
-        except TypeError:
-            fn = lf
-        S = getattr(fn, "S", None)
-        if S is not None:
-            return VFun(s, S=S, source="method's lyapunov_function() (quadratic)")
-        return VFun(s, fn=fn, source="method's lyapunov_function()")
-    if all(hasattr(obj, a) for a in ("A", "B", "K", "R")) and getattr(obj, "K", None) is not None:
-        return VFun(s, S=lqr_riccati(obj), source="LQR Riccati e^T S e")
-    if type(obj).__name__ == "NI4C":
-        notes.append("NI4C exposes no lyapunov_function(): V falls back to the system's e^T Q e")
-        return VFun(s, S=s.Q, source="system e^T Q e (NI4C fallback)")
-    # any other policy: a quadratic fitted to its closed loop
-    if ck.condition == "continuous":
-        base = ck.base
-        if not hasattr(base, "system"):  # a bare ControlSystem
-            base = CountedPlant(s)
-        q0 = int(getattr(base, "query_count", 0))
-        A = closed_loop_jacobian(base, ck.policy)
-        ck.queries += int(getattr(base, "query_count", q0)) - q0
-        eig, fit = np.linalg.eigvals(A), "continuous"
-        ok = bool(np.all(eig.real < 0))
-        P = linalg.solve_continuous_lyapunov(A.T, -s.Q) if ok else None
-    else:
-        J = fd_jacobian(ck.loop, s.x_eq, ck.err)  # of the one-step map x -> step(x, pi(x))
-        eig, fit = np.linalg.eigvals(J), "discrete"
-        ok = bool(np.all(np.abs(eig) < 1))
-        P = linalg.solve_discrete_lyapunov(J.T, s.Q * s.dt) if ok else None
-    if not ok or np.linalg.eigvalsh(0.5 * (P + P.T)).min() <= 0:
-        notes.append(f"closed-loop linearisation not stable ({fit}, eigenvalues "
-                     f"{np.round(eig, 4).tolist()}): certifies nothing")
-        return VFun(s, S=s.Q, source=f"fitted quadratic ({fit} Lyapunov): unstable, none")
-    return VFun(s, S=P, source=f"quadratic fitted to the closed loop ({fit} Lyapunov eq.)")
-
-
 def certify_roa(
     env: Any,
     method_or_policy: Any,
@@ -280,11 +214,11 @@ def certify_roa(
         raise ValueError("mode='grid' needs lipschitz (of the decrease) and grid_spacing")
     if not 0 < beta < 1:
         raise ValueError(f"beta must lie in (0, 1), got {beta}")
-    s = get_system(env)
+    s = control_env(env, need_f=False)[1]
     rng = np.random.default_rng(seed)
     notes: list[str] = []
-    ck = Checker(env, _policy_of(method_or_policy), condition, gamma, avoid_saturation)
-    Vf = _choose_V(env, method_or_policy, V, grad_V, ck, notes)
+    ck = Checker(env, policy_of(method_or_policy), condition, gamma, avoid_saturation)
+    Vf = choose_V(env, method_or_policy, V, grad_V, ck, notes)
     lv = Level(ck, Vf, rng)
     settings = {"n": int(n), "beta": float(beta), "gamma": float(gamma), "seed": int(seed),
                 "lipschitz": lipschitz, "grid_spacing": grid_spacing, "n_search": int(n_search),

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ni4c_envs.env import control_env
 from ni4c_envs.system import wrap_angles
 from ni4c_learn.judge.linearize import central_difference, central_points
-from ni4c_learn.judge.roa import get_system
 
 __all__ = ["BIG", "VFun", "CountedPlant", "Checker", "fd_jacobian"]
 
@@ -81,7 +81,7 @@ class Checker:
     `ControlSystem.step` (or the vector field), true-plant evaluations counted in ``queries``."""
 
     def __init__(self, env, policy, condition, gamma, avoid_saturation):
-        self.env, self.sys = env, get_system(env)
+        self.env, self.sys = env, control_env(env, need_f=False)[1]
         self.base = getattr(env, "unwrapped", env)
         self.policy, self.condition, self.gamma = policy, condition, float(gamma)
         self.avoid_sat = bool(avoid_saturation)
