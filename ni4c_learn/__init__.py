@@ -14,8 +14,7 @@ from typing import Any
 
 __all__ = [
     "NI4C",
-    "ModelConfig",
-    "TrainConfig",
+    "NI4CConfig",
     "PRESETS",
     "Dataset",
     "collect",
@@ -25,8 +24,7 @@ __all__ = [
 
 _WHERE = {
     "NI4C": "ni4c_learn.agent",
-    "ModelConfig": "ni4c_learn.config",
-    "TrainConfig": "ni4c_learn.config",
+    "NI4CConfig": "ni4c_learn.config",
     "PRESETS": "ni4c_learn.config",
     "Dataset": "ni4c_learn.data",
     "collect": "ni4c_learn.data",

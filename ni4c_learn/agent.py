@@ -11,7 +11,6 @@ changed. Only ``env.unwrapped.system`` facts and black-box queries (``env.unwrap
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -23,14 +22,7 @@ import torch
 
 from ni4c_envs.env import control_env
 from ni4c_learn import algorithm2
-from ni4c_learn.config import (
-    DECIDED,
-    FitRecord,
-    TrainConfig,
-    option_names,
-    resolve_config,
-    split_options,
-)
+from ni4c_learn.config import DECIDED, STRUCTURAL, FitRecord, NI4CConfig, option_names
 from ni4c_learn.data import Dataset, collect, env_meta, sampling_options
 from ni4c_learn.design import decide_design
 from ni4c_learn.design_search import choose_design
@@ -69,7 +61,8 @@ class NI4C(FittedNI4C):
         A named set of options (`ni4c_learn.config.PRESETS`; default ``"seeded"``;
         ``"paper"`` is Algorithm 1 exactly as published).
     **options
-        Any `ModelConfig` or `TrainConfig` field (``Q``, ``alpha``, ``hidden``, ``dropout``,
+        Any option of `ni4c_learn.config.NI4CConfig` by its flat name (``Q``, ``alpha``,
+        ``hidden``, ``dropout``,
         ``weighting``, ``epochs``, ...); they override the preset's.
 
     Attributes
@@ -101,7 +94,7 @@ class NI4C(FittedNI4C):
         self.env = env
         self.seed = int(seed)
         self.preset = preset
-        self.model_config, self.train_config = resolve_config(preset, **options)
+        self.config = NI4CConfig.from_options(preset, **options)
         self.samples_used = 0
         self.learning_curves: dict[str, list[float]] = {}
         self.fit_seconds = 0.0
@@ -110,8 +103,8 @@ class NI4C(FittedNI4C):
         self.history: list[dict[str, Any]] = []
         self.last_fit: dict[str, Any] = {}
         self.design = None  # the black-box linear design, once an option needs it
-        mc = self.model_config
-        self.fitted_ = FitRecord(**{k: getattr(mc, k) for k in DECIDED})
+        given = self.config.flat()
+        self.fitted_ = FitRecord(**{k: given[k] for k in DECIDED})
         self._lr_steps = 0
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
@@ -120,16 +113,17 @@ class NI4C(FittedNI4C):
 
     @classmethod
     def option_names(cls) -> set[str]:
-        """The options ``NI4C(env, **options)`` accepts (fields of ModelConfig and TrainConfig)."""
+        """The options ``NI4C(env, **options)`` accepts (`NI4CConfig`'s, by flat name)."""
         return option_names() | {"preset"}
 
     # ------------------------------------------------------------------ data
-    def collect_data(self, n: int, seed: int, tc: TrainConfig | None = None, **kw: Any) -> Dataset:
+    def collect_data(self, n: int, seed: int, cfg: NI4CConfig | None = None,
+                     **kw: Any) -> Dataset:
         """Collect ``n`` samples with this agent's sampling options (source, region, near-x_eq
         fraction); counted in ``samples_used``."""
-        tc = tc or self.train_config
-        kw = {**sampling_options(tc, self.model_config.region, self.fitted_.Q), **kw}
-        data = collect(self.env, n, seed=seed, source=tc.data, obs_noise=tc.obs_noise,
+        d = (cfg or self.config).data
+        kw = {**sampling_options(d, self.fitted_.Q), **kw}
+        data = collect(self.env, n, seed=seed, source=d.data, obs_noise=d.obs_noise,
                        meta=env_meta(self.env, self.system), **kw)
         self.samples_used += int(data.meta.get("queries", 0)) + int(data.meta.get("env_steps", 0))
         return data
@@ -162,7 +156,7 @@ class NI4C(FittedNI4C):
         n_train, n_val : int
             Training / validation samples (paper: 10K / 5K). Ignored for a given ``dataset``.
         epochs, batch_size, lr, lr_decay : optional
-            `TrainConfig` fields for this fit (paper: 300, 32, 1e-3, 0.99).
+            Options for this fit (paper: 300, 32, 1e-3, 0.99).
         dataset, val_dataset : Dataset, optional
             Use these instead of collecting (``samples_used`` is then not increased).
         skip_stage1 : bool
@@ -186,7 +180,7 @@ class NI4C(FittedNI4C):
             ``on_stage_end(stage_name, agent)`` after each stage (``ni4c-train`` marks
             stage 1 as done for ``--resume`` this way).
         **train_options
-            Other `TrainConfig` fields, for this fit only (the agent's own options stay).
+            Other non-structural options, for this fit only (the agent's own stay).
 
         Returns
         -------
@@ -194,15 +188,15 @@ class NI4C(FittedNI4C):
             ``self``.
         """
         t0 = time.perf_counter()
-        tc = self._fit_config(epochs=epochs, batch_size=batch_size, lr=lr, lr_decay=lr_decay,
+        cfg = self._fit_config(epochs=epochs, batch_size=batch_size, lr=lr, lr_decay=lr_decay,
                               **train_options)
         # collect
         if dataset is None:
             if int(n_train) < 1 or int(n_val) < 1:
                 raise ValueError(f"n_train and n_val must be >= 1, got {n_train}, {n_val}")
             ss = np.random.SeedSequence(self.seed).spawn(2)
-            dataset = self.collect_data(int(n_train), int(ss[0].generate_state(1)[0]), tc)
-            val_dataset = self.collect_data(int(n_val), int(ss[1].generate_state(1)[0]), tc)
+            dataset = self.collect_data(int(n_train), int(ss[0].generate_state(1)[0]), cfg)
+            val_dataset = self.collect_data(int(n_val), int(ss[1].generate_state(1)[0]), cfg)
         elif val_dataset is None:
             raise ValueError("pass val_dataset together with dataset")
         self.dataset, self.val_dataset = dataset, val_dataset
@@ -215,44 +209,44 @@ class NI4C(FittedNI4C):
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(self.seed + 1)
                     if not skip_stage1:
-                        self._identify(dataset, val_dataset, tc, log, ckpt, show)
+                        self._identify(dataset, val_dataset, cfg, log, ckpt, show)
                         if on_stage_end is not None:
                             on_stage_end("stage1", self)
-                    self._train_stage2(dataset, val_dataset, tc, stage2_loss, log, ckpt, show)
-                    self._refine(tc, len(dataset), log)
+                    self._train_stage2(dataset, val_dataset, cfg, stage2_loss, log, ckpt, show)
+                    self._refine(cfg, len(dataset), log)
                     if on_stage_end is not None:
                         on_stage_end("stage2", self)
             finally:
                 self._lr_steps = log.lr_steps
-            self.last_fit = {"train": dataclasses.asdict(tc), "n_train": len(dataset),
+            self.last_fit = {"options": cfg.flat(), "n_train": len(dataset),
                              "n_val": len(val_dataset), "skip_stage1": bool(skip_stage1)}
             if writer is not None:
-                write_hparams(writer, self.structure, tc, self.learning_curves)
+                write_hparams(writer, self._with_fit(cfg), self.learning_curves)
         self.model.eval()
         self.fit_seconds = time.perf_counter() - t0
         return self
 
     # the stages of `fit`, in order -------------------------------------------------------
-    def _identify(self, data: Dataset, val: Dataset, tc: TrainConfig, log, ckpt, show) -> None:
+    def _identify(self, data: Dataset, val: Dataset, cfg: NI4CConfig, log, ckpt, show) -> None:
         """Stage 1 (eq. 7): ĝ and, with a drift net, f̂₀; then the design search on the
         learned plant (``gain_choice="model"``)."""
-        scales = compute_scales(self.system, data, self.structure, tc)
-        self._build_model(scales, data, tc)
-        run_stage(stage1(self.model, data, val, tc), torch.Generator().manual_seed(self.seed + 2),
-                  log, ckpt, show)
-        if self.model.f0 is not None and self.model_config.gain_r is None:
-            self._choose_design(scales, data, tc)
+        scales = compute_scales(self.system, data, self._with_fit(cfg))
+        self._build_model(scales, data, cfg)
+        run_stage(stage1(self.model, data, val, cfg),
+                  torch.Generator().manual_seed(self.seed + 2), log, ckpt, show)
+        if self.model.f0 is not None and self.config.design.gain_r is None:
+            self._choose_design(scales, data, cfg)
 
-    def _train_stage2(self, data: Dataset, val: Dataset, tc: TrainConfig, loss, log, ckpt,
+    def _train_stage2(self, data: Dataset, val: Dataset, cfg: NI4CConfig, loss, log, ckpt,
                       show) -> None:
         """Stage 2 (eq. 11): NN_P, π (and a trained V) with ĝ frozen."""
         torch.manual_seed(self.seed + 3)  # stage 2 starts alike after a resume
         m = self.model
         with frozen_input_effect(m):
-            run_stage(stage2(m, data, val, tc, loss or squared_residual),
+            run_stage(stage2(m, data, val, self._with_fit(cfg), loss or squared_residual),
                       torch.Generator().manual_seed(self.seed + 4), log, ckpt, show)
 
-    def _refine(self, tc: TrainConfig, n_data: int, log) -> None:
+    def _refine(self, cfg: NI4CConfig, n_data: int, log) -> None:
         """Refine and select on the learned plant (`ni4c_learn.refine`): the trained π against
         its seed law, then the swing stage and the safety filter, each kept only where the
         model scores it strictly higher. Without a learned plant there is nothing to judge on
@@ -260,10 +254,10 @@ class NI4C(FittedNI4C):
         if self.model.f0 is None or not self.model.pi.seeded:
             self.fitted_.safety_filter = 0.0
             return
-        steps = refinements(tc.swing_for(n_data), self.model_config.safety_filter)
+        steps = refinements(cfg.swing_for(n_data), cfg.refine.safety_filter)
         plant = LearnedPlant(self.model, self.system)
         kept, record = refine(plant, self.model.pi, self.seed, steps,
-                              2 * tc.starts_for(n_data), tc.select_horizon, log)
+                              2 * cfg.starts_for(n_data), cfg.design.select_horizon, log)
         self.fitted_.safety_filter = float(kept.safety_filter)
         self.fitted_.design_choice = {**(self.fitted_.design_choice or {}), **record}
 
@@ -273,21 +267,28 @@ class NI4C(FittedNI4C):
         for it: a Riccati V (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``),
         or an α for a plant that gives none. The design uses ``fitted_``'s r and q once chosen;
         its Q, α, r and q go into `fitted_`. `fit` calls it; so does `restore_stage1`."""
-        tc = self.train_config
-        self.design, queries = decide_design(self.env, self.system, self.model_config,
-                                             self.fitted_, self.design, tc.data, tc.obs_noise)
+        self.design, queries = decide_design(self.env, self.system, self.config, self.fitted_,
+                                             self.design)
         self.samples_used += queries
 
-    def _fit_config(self, **overrides: Any) -> TrainConfig:
-        """This fit's TrainConfig: the agent's with ``overrides`` (None values ignored)."""
+    def _fit_config(self, **overrides: Any) -> NI4CConfig:
+        """This fit's config: the agent's with ``overrides`` (None values ignored; structural
+        options must stay as the agent has them)."""
         overrides = {k: v for k, v in overrides.items() if v is not None}
-        structural, train = split_options(overrides)
-        changed = sorted(k for k, v in structural.items() if v != getattr(self.model_config, k))
+        given = self.config.flat()
+        unknown = sorted(set(overrides) - set(given))
+        if unknown:
+            raise ValueError(f"unknown NI4C options {unknown}")
+        changed = sorted(k for k, v in overrides.items() if k in STRUCTURAL and v != given[k])
         if changed:
             raise ValueError(f"{changed} fix the network structure; pass them to NI4C(...)")
-        return dataclasses.replace(self.train_config, **train)
+        return self.config.replace(**overrides)
 
-    def _build_model(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig,
+    def _with_fit(self, cfg: NI4CConfig) -> NI4CConfig:
+        """``cfg`` with the values the fit decided (`fitted_`): what the model is built with."""
+        return cfg.replace(**{k: getattr(self.fitted_, k) for k in DECIDED})
+
+    def _build_model(self, scales: dict[str, Any], data: Dataset, cfg: NI4CConfig,
                      identified: dict[str, torch.Tensor] | None = None) -> None:
         """A fresh model for this config and data: the LQR seed in π, f̂₀'s anchor ``f(x_eq, 0)``
         (one sample from the data's source: two counted queries) or, given ``identified``, ĝ and
@@ -297,29 +298,29 @@ class NI4C(FittedNI4C):
             m.load_state_dict({**m.state_dict(), **identified})
         elif m.f0 is not None:
             sys_ = self.system
-            at_eq = self.collect_data(1, self.seed, tc, x=sys_.x_eq[None],
+            at_eq = self.collect_data(1, self.seed, cfg, x=sys_.x_eq[None],
                                       u=np.zeros((1, sys_.action_dim)))
             m.f0.f_eq.copy_(torch.as_tensor(at_eq.f0[0], dtype=torch.float32))
-        if self.model_config.policy == "lqr":
+        if self.config.design.policy == "lqr":
             m.pi.gain.copy_(torch.as_tensor(self.design.K))
             if m.pi.phase_index is not None:
                 m.pi.ff_table.copy_(torch.as_tensor(self.design.ff_table))
             xn = m.emap.normalise(torch.as_tensor(data.x, dtype=torch.float32))
             m.pi.reach.copy_((xn - m.emap.normalise(m.emap.x_eq)).abs().amax(0))
 
-    def _choose_design(self, scales: dict[str, Any], data: Dataset, tc: TrainConfig) -> None:
+    def _choose_design(self, scales: dict[str, Any], data: Dataset, cfg: NI4CConfig) -> None:
         """``gain_choice="model"``: pick the design on the learned plant
         (`ni4c_learn.design_search.choose_design`), then rebuild P, f_s and π for it around the
         trained ĝ and f̂₀."""
-        starts = tc.starts_for(len(data))
+        starts = cfg.starts_for(len(data))
         t0 = time.perf_counter()
-        search = tc.search_for(len(data), len(self.system.error_indices))
+        search = cfg.search_for(len(data), len(self.system.error_indices))
         plant = LearnedPlant(self.model, self.system)
         variants = PolicyFunction(self.model.pi, self.system)
         r, q, record = choose_design(self.design, plant, variants, self.seed, starts,
-                                     tc.select_horizon, search)
+                                     cfg.design.select_horizon, search)
         self.fitted_.design_choice = {"r": r, "q": q, **record, "starts": starts,
-                                      "horizon": float(tc.select_horizon),
+                                      "horizon": float(cfg.design.select_horizon),
                                       "region_choice": float(self.design.r),
                                       "seconds": time.perf_counter() - t0}
         if r == self.design.r and q is None:
@@ -329,8 +330,8 @@ class NI4C(FittedNI4C):
         self.fitted_.gain_r, self.fitted_.gain_q = r, q
         self.prepare_design()
         # V's mean over the data for the new Q (ĝ's and f̂₀'s scales do not depend on it)
-        scales = compute_scales(self.system, data, self.structure, tc)
-        self._build_model(scales, data, tc, identified)
+        scales = compute_scales(self.system, data, self._with_fit(cfg))
+        self._build_model(scales, data, cfg, identified)
 
     def restore_stage1(self, data: Dataset, state: dict[str, torch.Tensor],
                        record: dict[str, Any]) -> None:
@@ -343,7 +344,7 @@ class NI4C(FittedNI4C):
             self.fitted_.gain_q = record.get("gain_q")
             self.fitted_.design_choice = record.get("design_choice")
         self.prepare_design()  # the same V, alpha and gain choices as the interrupted run
-        scales = compute_scales(self.system, data, self.structure, self.train_config)
+        scales = compute_scales(self.system, data, self.structure)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed + 1)  # as `fit` builds it
             self.model = NI4CModel(self.system, self.structure, scales)
@@ -364,7 +365,7 @@ class NI4C(FittedNI4C):
         counted as plant samples), ``"model"`` on the learned plant (no plant samples).
         ``fit_options`` go to every round's `fit`. Returns the history (``self.history``)."""
         t0 = time.perf_counter()
-        tc = self._fit_config(epochs=epochs, **{k: v for k, v in fit_options.items()
+        cfg = self._fit_config(epochs=epochs, **{k: v for k, v in fit_options.items()
                                                 if k in option_names()})
         run = {k: v for k, v in fit_options.items() if k not in option_names()}
 
@@ -373,17 +374,21 @@ class NI4C(FittedNI4C):
             return self.samples_used
 
         learner = algorithm2.Learner(
-            fit=lambda d, v: self.fit(dataset=d, val_dataset=v, **dataclasses.asdict(tc), **run),
-            collect=lambda x, u, seed: self.collect_data(len(x), seed, tc, x=x, u=u),
+            fit=lambda d, v: self.fit(dataset=d, val_dataset=v, **_non_structural(cfg), **run),
+            collect=lambda x, u, seed: self.collect_data(len(x), seed, cfg, x=x, u=u),
             policy=self.policy,
             check=algorithm2.roa_check(roa_fn, self.env, self.policy, roa_horizon, roa_kwargs,
                                        lambda: LearnedPlant(self.model, self.system)),
             spend=spend)
         self.history, self.dataset, self.val_dataset = algorithm2.fit_iterative(
-            learner, self.system, self.model_config.region, self.seed, rounds, n_per_round,
+            learner, self.system, self.config.data.region, self.seed, rounds, n_per_round,
             n_val, initial_scale, explore, roa_n, roa_horizon)
         self.fit_seconds = time.perf_counter() - t0
         return self.history
+
+def _non_structural(cfg: NI4CConfig) -> dict[str, Any]:
+    return {k: v for k, v in cfg.flat().items() if k not in STRUCTURAL}
+
 
 def _stderr_is_terminal() -> bool:
     return bool(getattr(sys.stderr, "isatty", lambda: False)())

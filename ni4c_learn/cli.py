@@ -186,8 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(out / "config.json", {
         "resolved": resolved,
         **resolved,
-        "model": to_jsonable(vars(agent.model_config)),
-        "train": to_jsonable(vars(agent.train_config)),
+        "options": to_jsonable(agent.config.flat()),
     })
 
     def mark(stage: str, ag: NI4C) -> None:

@@ -356,12 +356,12 @@ def collect(
     return Dataset(x, u, np.asarray(fu, dtype=np.float64), np.asarray(f0, dtype=np.float64), info)
 
 
-def sampling_options(tc, region: str, Q) -> dict[str, Any]:
-    """The `collect` options of a `TrainConfig` ``tc``: where states are drawn (``region``, the
+def sampling_options(d, Q) -> dict[str, Any]:
+    """The `collect` options of `DataOptions` ``d``: where states are drawn (the region, the
     near-x_eq, ROA-box and whole-X fractions) and the V weight ``Q`` of the near-x_eq box."""
-    return {"region": region, "near_eq_fraction": tc.near_eq_fraction,
-            "near_eq_scale": tc.near_eq_scale, "near_eq_shape": tc.near_eq_shape,
-            "roa_box_fraction": tc.roa_box_fraction, "x_box_fraction": tc.x_box_fraction,
+    return {"region": d.region, "near_eq_fraction": d.near_eq_fraction,
+            "near_eq_scale": d.near_eq_scale, "near_eq_shape": d.near_eq_shape,
+            "roa_box_fraction": d.roa_box_fraction, "x_box_fraction": d.x_box_fraction,
             "Q": Q}
 
 

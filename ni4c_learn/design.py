@@ -251,9 +251,9 @@ def decay_alpha(design: LinearDesign, Q) -> float:
     return float(-np.max(design.closed_loop_eigenvalues.real))
 
 
-def decide_design(env, system, given, fitted, design: LinearDesign | None, source: str,
-                  obs_noise: float) -> tuple[LinearDesign | None, int]:
-    """The black-box linear design where the options ``given`` (a `ModelConfig`) ask for it —
+def decide_design(env, system, given, fitted, design: LinearDesign | None
+                  ) -> tuple[LinearDesign | None, int]:
+    """The black-box linear design where the options ``given`` (an `NI4CConfig`) ask for it —
     a Riccati V (``lyapunov="riccati"``), an LQR-seeded policy (``policy="lqr"``), or an α for
     a plant that gives none — and what it decides, written into ``fitted`` (a `FitRecord`):
     r (and q) of the design, V's Q (the Riccati solution scaled to the system Q's trace) and
@@ -262,15 +262,17 @@ def decide_design(env, system, given, fitted, design: LinearDesign | None, sourc
     ``gain_q`` once chosen select its gain. Returns ``(design, queries spent)``."""
     from ni4c_learn.model import lyapunov_weight
 
-    fitted_v = given.lyapunov in ("riccati", "neural")
-    riccati = fitted_v and given.Q is None
-    auto_alpha = given.alpha is None and (system.alpha is None or fitted_v)
-    if not (riccati or auto_alpha or given.policy == "lqr"):
+    lyap, dopt = given.lyapunov, given.design
+    fitted_v = lyap.lyapunov in ("riccati", "neural")
+    riccati = fitted_v and lyap.Q is None
+    auto_alpha = lyap.alpha is None and (system.alpha is None or fitted_v)
+    if not (riccati or auto_alpha or dopt.policy == "lqr"):
         return design, 0
     queries = 0
     if design is None:
-        design = linear_design(env, region=given.region, source=source, obs_noise=obs_noise,
-                               feedforward=given.feedforward and given.policy == "lqr")
+        design = linear_design(env, region=given.data.region, source=given.data.data,
+                               obs_noise=given.data.obs_noise,
+                               feedforward=dopt.feedforward and dopt.policy == "lqr")
         queries = design.queries
     if fitted.gain_r is not None and (fitted.gain_r != design.r or fitted.gain_q):
         design = redesign(design, system, float(fitted.gain_r),
@@ -279,6 +281,6 @@ def decide_design(env, system, given, fitted, design: LinearDesign | None, sourc
     if riccati:
         fitted.Q = (design.S * np.trace(system.Q) / np.trace(design.S)).tolist()
     if auto_alpha:
-        Q = lyapunov_weight(system, dataclasses.replace(given, Q=fitted.Q))
+        Q = lyapunov_weight(system, given.replace(Q=fitted.Q))
         fitted.alpha = decay_alpha(design, Q)
     return design, queries

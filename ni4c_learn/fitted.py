@@ -19,7 +19,7 @@ import torch
 
 from ni4c_envs.env import control_env
 from ni4c_learn import persist, studies
-from ni4c_learn.config import DECIDED, FitRecord, ModelConfig
+from ni4c_learn.config import DECIDED, FitRecord, NI4CConfig
 from ni4c_learn.learned_plant import LearnedPlant
 from ni4c_learn.lyapunov import numpy_lyapunov
 from ni4c_learn.model import NI4CModel
@@ -32,9 +32,9 @@ class FittedNI4C:
     """The deployed policy, its MC-dropout samples, V and the model files of a fitted NI4C."""
 
     @property
-    def structure(self) -> ModelConfig:
-        """The model's structural config: the input `model_config` with what the fit decided."""
-        return dataclasses.replace(self.model_config,
+    def structure(self) -> NI4CConfig:
+        """What the model is built with: the input `config` with what the fit decided."""
+        return self.config.replace(
                                    **{k: getattr(self.fitted_, k) for k in DECIDED})
 
     @property
@@ -80,7 +80,7 @@ class FittedNI4C:
 
     def sample_policy_masks(self, n_mc: int, seed: int | None = None) -> list[torch.Tensor]:
         """``n_mc`` fixed dropout masks of the policy net (see `policy_samples`)."""
-        if self.model_config.dropout <= 0:
+        if self.config.networks.dropout <= 0:
             raise ValueError(
                 "MC dropout needs a model trained with dropout > 0 (NI4C(env, dropout=0.2))"
             )
@@ -118,10 +118,9 @@ class FittedNI4C:
         return persist.save(path, self.model.state_dict(), {
             "seed": self.seed,
             "preset": self.preset,
-            "model": dataclasses.asdict(self.model_config),
+            "options": self.config.flat(),
             "fitted": fitted,
-            "train": self.last_fit.get("train", dataclasses.asdict(self.train_config)),
-            "fit": {k: v for k, v in self.last_fit.items() if k != "train"},
+            "fit": self.last_fit,
             "system": persist.system_signature(self.system),
             "samples_used": int(self.samples_used),
             "fit_seconds": float(self.fit_seconds),
@@ -139,8 +138,8 @@ class FittedNI4C:
         if fitted is None:  # files that kept the fit's decisions in the model options
             fitted = {k: model_cfg.get(k, getattr(FitRecord(), k)) for k in DECIDED}
             fitted["design_choice"] = meta.get("design_choice")
-        # the saved model fields override the preset's; the preset's training options are the
-        # defaults of a later refit (training options are never restored)
+        # the saved options override the preset's (files that saved only the structural ones
+        # take the preset's other options)
         try:
             agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"),
                         **model_cfg)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ni4c_learn.config import ModelConfig, TrainConfig
+from ni4c_learn.config import NI4CConfig
 from ni4c_learn.data import Dataset
 from ni4c_learn.judge.linearize import phase_coordinate
 from ni4c_learn.lyapunov import make_lyapunov
@@ -49,10 +49,11 @@ __all__ = [
 ResidualLoss = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def lyapunov_weight(system, cfg: ModelConfig) -> np.ndarray:
-    """The learner's Q: ``cfg.Q`` (a matrix or its diagonal) or the system's; validated."""
+def lyapunov_weight(system, cfg: NI4CConfig) -> np.ndarray:
+    """The learner's Q: ``cfg.lyapunov.Q`` (a matrix or its diagonal) or the system's;
+    validated."""
     ne = len(system.error_indices)
-    Q = system.Q if cfg.Q is None else np.asarray(cfg.Q, dtype=np.float64)
+    Q = system.Q if cfg.lyapunov.Q is None else np.asarray(cfg.lyapunov.Q, dtype=np.float64)
     if Q.ndim == 1:
         Q = np.diag(Q)
     if Q.shape != (ne, ne) or not np.allclose(Q, Q.T) or np.linalg.eigvalsh(Q).min() <= 0:
@@ -73,45 +74,47 @@ class NI4CModel(nn.Module):
     ----------
     system : ControlSystem
         Plant description (facts only).
-    cfg : ModelConfig
+    cfg : NI4CConfig
+        The structural options (with what the fit decided).
     scales : dict of arrays, optional
         ``g_scale`` (nx,), ``res_scale`` (ne,), ``v_mean``, ``d_mean`` from the data
         (`compute_scales`); unit defaults.
     """
 
-    def __init__(self, system, cfg: ModelConfig, scales: dict[str, Any] | None = None):
+    def __init__(self, system, cfg: NI4CConfig, scales: dict[str, Any] | None = None):
         super().__init__()
         nx, nu = system.state_dim, system.action_dim
         ne = len(system.error_indices)
-        center, half = _half_widths(system, cfg.region)
+        center, half = _half_widths(system, cfg.data.region)
         self.emap = ErrorMap(system.x_eq, center, half, system.error_indices, system.angle_indices)
         uc = 0.5 * (system.u_low + system.u_high)
         us = 0.5 * (system.u_high - system.u_low)
         scales = scales or {}
-        kw = dict(hidden=cfg.hidden, depth=cfg.depth, dropout=cfg.dropout)
+        net, lyap, des = cfg.networks, cfg.lyapunov, cfg.design
+        kw = dict(hidden=net.hidden, depth=net.depth, dropout=net.dropout)
         self.g = InputEffectNet(self.emap, nx, nu, uc, us, scales.get("g_scale", np.ones(nx)), **kw)
         Q = lyapunov_weight(system, cfg)
         d = None
-        if cfg.p_precondition == "balanced":
+        if net.p_precondition == "balanced":
             # D_i = sqrt(s_i / (2 Q_ii h_i)): −P∇V of order s_i (the row's spread) for e_i ~ h_i
             s_res = np.asarray(scales.get("res_scale", np.ones(ne)), dtype=np.float64)
             d = np.sqrt(s_res / (2.0 * np.diag(Q) * half[list(system.error_indices)]))
-        self.p = PNet(self.emap, nx, ne, cfg.p_rank, d=d, **kw)
-        alpha = cfg.alpha if cfg.alpha is not None else system.alpha
+        self.p = PNet(self.emap, nx, ne, net.p_rank, d=d, **kw)
+        alpha = lyap.alpha if lyap.alpha is not None else system.alpha
         # a plant without α and no choice made yet (an unfitted agent): a placeholder that
         # `NI4C.fit` replaces by its black-box choice before training
         alpha = 1.0 if alpha is None else float(alpha)
         err_half = half[list(system.error_indices)]
-        V = make_lyapunov(cfg.lyapunov, Q, cfg.lyapunov_trained, err_half, cfg.hidden)
-        self.fs = StableHypothesis(self.p, V, alpha, cfg.eps)
+        V = make_lyapunov(lyap.lyapunov, Q, lyap.lyapunov_trained, err_half, net.hidden)
+        self.fs = StableHypothesis(self.p, V, alpha, net.eps)
         self.pi = BoundedPolicy(self.emap, nx, nu, system.u_low, system.u_high, system.u_eq, **kw,
-                                seeded=cfg.policy == "lqr", ne=ne,
-                                phase_index=phase_coordinate(system) if cfg.feedforward else None)
+                                seeded=des.policy == "lqr", ne=ne,
+                                phase_index=phase_coordinate(system) if des.feedforward else None)
         # the learned drift f̂₀, only where a design is judged on the learned model
         self.f0 = None
-        if cfg.gain_choice == "model" and cfg.policy == "lqr":
-            self.f0 = DriftNet(self.emap, nx, scales.get("f0_scale", np.ones(nx)), cfg.hidden,
-                               cfg.depth)
+        if des.gain_choice == "model" and des.policy == "lqr":
+            self.f0 = DriftNet(self.emap, nx, scales.get("f0_scale", np.ones(nx)), net.hidden,
+                               net.depth)
         res_scale = torch.as_tensor(scales.get("res_scale", np.ones(ne)), dtype=torch.float32)
         self.register_buffer("res_scale", res_scale)
         self.register_buffer("v_mean", torch.as_tensor(float(scales.get("v_mean", 1.0))))
@@ -134,22 +137,22 @@ def _row_scale(*arrays: np.ndarray, floor: float) -> np.ndarray:
     return np.maximum(s, floor * top)
 
 
-def compute_scales(system, data: Dataset, cfg: ModelConfig, tc: TrainConfig) -> dict[str, Any]:
-    """Per-row output scales and the mean V of the data (see `TrainConfig.scale_floor`)."""
+def compute_scales(system, data: Dataset, cfg: NI4CConfig) -> dict[str, Any]:
+    """Per-row output scales and the mean V of the data (see `StageOptions.scale_floor`)."""
     g = data.fu - data.f0
     err = list(system.error_indices)
-    g_scale = _row_scale(g, floor=tc.scale_floor)
-    if tc.normalise_residual:
-        res_scale = _row_scale(data.f0[:, err], g[:, err], floor=tc.scale_floor)
+    g_scale = _row_scale(g, floor=cfg.stages.scale_floor)
+    if cfg.stages.normalise_residual:
+        res_scale = _row_scale(data.f0[:, err], g[:, err], floor=cfg.stages.scale_floor)
     else:
         res_scale = np.ones(len(err))
     Q = lyapunov_weight(system, cfg)
     e = system.error(data.x)
     v_mean = float(np.einsum("bi,ij,bj->b", e, Q, e).mean())
-    half = _half_widths(system, cfg.region)[1][err]
+    half = _half_widths(system, cfg.data.region)[1][err]
     d_mean = float(((e / half) ** 2).sum(axis=1).mean())
     return {
-        "f0_scale": _row_scale(data.f0, floor=tc.scale_floor),
+        "f0_scale": _row_scale(data.f0, floor=cfg.stages.scale_floor),
         "g_scale": g_scale,
         "res_scale": res_scale,
         "v_mean": max(v_mean, 1e-12),
@@ -195,7 +198,7 @@ def stage1_loss(m: NI4CModel) -> Callable[..., torch.Tensor]:
 
 
 # ---------------------------------------------------------------------------- stage 2 (eq. 11)
-def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.Tensor]:
+def stage2_tensors(m: NI4CModel, data: Dataset, cfg: NI4CConfig) -> list[torch.Tensor]:
     """[x̃, e, ∇V, V, ‖∇V‖² (guarded), loss weight, f(x,0)_err / r, h(x̃, 0̃)_err, ĝ's
     first-layer state part] per sample: everything of eq. 11 the trained weights do not change."""
     g, fs = m.g, m.fs
@@ -209,10 +212,10 @@ def stage2_tensors(m: NI4CModel, data: Dataset, tc: TrainConfig) -> list[torch.T
         v, grad = fs.V.value_grad(e)  # a trained V recomputes both in the loss
         v, grad = v.detach(), grad.detach()
         g2 = fs.guarded_norm2(grad)
-        if tc.weighting == "none":
+        if cfg.stages.weighting == "none":
             w = torch.ones(len(x), dtype=dt)
         else:
-            c = float(tc.weight_c)
+            c = float(cfg.stages.weight_c)
             w = (1.0 + c) / (m.weight_distance(x) + c)
         u0 = (-g.u_center / g.u_scale).expand(len(x), -1)
         was = g.h.training
@@ -254,21 +257,24 @@ def stage2_loss(
 
 
 # ----------------------------------------------------------------------------- the two stages
-def stage1(m: NI4CModel, data: Dataset, val: Dataset, tc: TrainConfig) -> Stage:
+def stage1(m: NI4CModel, data: Dataset, val: Dataset, cfg: NI4CConfig) -> Stage:
     """Stage 1 (eq. 7): ĝ and, with a drift net, f̂₀ on the data."""
     params = [*m.g.parameters(), *([] if m.f0 is None else m.f0.parameters())]
+    o = cfg.optim
     return Stage("stage1", params, stage1_loss(m), stage1_tensors(m, data),
-                 stage1_tensors(m, val), [m.g] if m.f0 is None else [m.g, m.f0], tc.epochs,
-                 tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr), tc.weight_decay)
+                 stage1_tensors(m, val), [m.g] if m.f0 is None else [m.g, m.f0],
+                 cfg.stages.epochs, o.batch_size, o.lr, o.lr_decay, min(o.lr_min, o.lr),
+                 o.weight_decay)
 
 
-def stage2(m: NI4CModel, data: Dataset, val: Dataset, tc: TrainConfig,
+def stage2(m: NI4CModel, data: Dataset, val: Dataset, cfg: NI4CConfig,
            reduce: ResidualLoss = squared_residual) -> Stage:
     """Stage 2 (eq. 11): NN_P, π and a trained V; run it inside `frozen_input_effect`."""
     params = [*m.p.parameters(), *m.pi.parameters(), *m.fs.V.parameters()]
-    return Stage("stage2", params, stage2_loss(m, reduce), stage2_tensors(m, data, tc),
-                 stage2_tensors(m, val, tc), [m.p, m.pi, m.fs.V], tc.epochs_stage2 or tc.epochs,
-                 tc.batch_size, tc.lr, tc.lr_decay, min(tc.lr_min, tc.lr))
+    o = cfg.optim
+    return Stage("stage2", params, stage2_loss(m, reduce), stage2_tensors(m, data, cfg),
+                 stage2_tensors(m, val, cfg), [m.p, m.pi, m.fs.V], cfg.stage2_epochs(),
+                 o.batch_size, o.lr, o.lr_decay, min(o.lr_min, o.lr))
 
 
 @contextlib.contextmanager

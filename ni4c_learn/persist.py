@@ -1,8 +1,9 @@
 """NI4C model files: ``model.pt`` (a state dict of tensors) and ``config.json``.
 
 Loading uses ``torch.load(..., weights_only=True)``, so a file cannot run code. The JSON holds
-the structural `ModelConfig` as given (restored), what the fit decided (``fitted``, restored),
-the last fit's `TrainConfig` (a record, not restored), counts, curves and the plant's signature:
+the options as given (``options``, restored; files of format 2 held the structural ones only,
+``model``), what the fit decided (``fitted``, restored), the last fit's own options (``fit``, a
+record), counts, curves and the plant's signature:
 a model is refused for a plant with other dimensions, indices, equilibrium or bounds, and loaded
 with a warning when only the plant's constants, dt, regions, Q or α differ.
 """
@@ -75,7 +76,7 @@ def save(path: str | os.PathLike, state: dict[str, torch.Tensor], meta: dict[str
     return path
 
 
-# ModelConfig fields newer than some saved files, with the behaviour those files were made with
+# options newer than some saved files, with the behaviour those files were made with
 _BEFORE_FIELDS = {"gain_choice": "region", "lyapunov_trained": False}
 # options no longer offered, with the value that kept them off (a file made with that loads)
 _REMOVED_FIELDS = {"boundary_steps": 0, "boundary_horizon": None, "boundary_weight": None,
@@ -92,7 +93,7 @@ def load(path: str | os.PathLike, system) -> tuple[dict[str, Any], dict[str, Any
         raise FileNotFoundError(f"{path}: expected {CONFIG_FILE} and {MODEL_FILE}")
     try:
         meta = json.loads(cfg_path.read_text())
-        model_cfg = dict(meta["model"])
+        model_cfg = dict(meta["options"] if "options" in meta else meta["model"])
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f"{cfg_path}: corrupt NI4C config ({exc})") from exc
     if meta.get("method") != "ni4c" or meta.get("format_version") not in (2, FORMAT_VERSION):

@@ -33,7 +33,7 @@ def failure_probability(policy, masks: list[torch.Tensor], system, x0: np.ndarra
     def sampled(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
         which = torch.as_tensor(rows // n)
         per_row = [m[which, 0] for m in masks]  # (B, H): the mask of each row's sample
-        return policy.with_masks(torch.as_tensor(x, dtype=torch.float32), per_row)
+        return policy.with_masks(torch.tensor(x, dtype=torch.float32), per_row)
 
     res = rollout(system, sampled, np.tile(x0, (k, 1)), int(round(horizon / system.dt)),
                   v_threshold=v_threshold, rows_arg=True)

@@ -10,7 +10,6 @@ the stage and epoch when a loss turns NaN/inf.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import math
 from collections.abc import Callable, Iterator, Sequence
@@ -226,9 +225,10 @@ def checkpointer(current: Callable[[], nn.Module], checkpoint_dir) -> Callable[[
     return lambda name: save_state(current(), Path(checkpoint_dir) / f"{name}_best.pt")
 
 
-def write_hparams(writer, structure, tc,
-                   curves: dict[str, list[float]]) -> None:
+def write_hparams(writer, cfg, curves: dict[str, list[float]]) -> None:
+    """The fit's options (an `NI4CConfig`, flat) and best validation losses as TensorBoard
+    hparams."""
     hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
-          for k, v in {**dataclasses.asdict(structure), **dataclasses.asdict(tc)}.items()}
+          for k, v in cfg.flat().items()}
     final = {f"hparam/{k}": min(c) for k, c in curves.items() if k.endswith("val_loss") and c}
     writer.add_hparams(hp, final, run_name="hparams")

@@ -69,7 +69,7 @@ def test_design_choice_ranks_like_the_true_plant(linear_agent):
     with pytest.raises(AttributeError):
         agent.design_choice = {}  # read-only: the fit's record lives in fitted_
     assert choice["r"] == agent.fitted_.gain_r == agent.design.r
-    assert agent.model_config.gain_r is None  # the input config is never changed by a fit
+    assert agent.config.design.gain_r is None  # the input config is never changed by a fit
     # every score is the model's ROA of the seeded policy of that r; recompute on the plant
     plant = LearnedPlant(agent.model, system)
     true = {}
@@ -138,13 +138,13 @@ def test_tracking_policy_holds_the_error_at_zero_along_the_reference(tmp_path):
     # and it is kept: from e = 0 the loop stays near the reference for 2 s
     res = rollout(system, agent.policy, x, 200, v_threshold=1e-4)
     assert res.success.all()
-    # a file written before ModelConfig.feedforward existed: its weights say it had the table
+    # a file written before the feedforward option existed: its weights say it had the table
     import json
 
     agent.save(tmp_path / "m")
     cfg_file = tmp_path / "m" / "config.json"
     meta = json.loads(cfg_file.read_text())
-    del meta["model"]["feedforward"]
+    del meta["options"]["feedforward"]
     cfg_file.write_text(json.dumps(meta))
     back = NI4C.load(tmp_path / "m", env)
     assert back.fitted_.safety_filter == agent.fitted_.safety_filter
@@ -158,8 +158,9 @@ def test_models_saved_before_the_learned_model_still_load_as_they_were_made():
     folder = Path(__file__).resolve().parent / "data" / "track_model_format2"
     env = gym.make("NLinkPendulumTrack-v0")
     agent = NI4C.load(folder, env)
-    mc = agent.model_config
-    assert (mc.gain_choice, mc.feedforward, mc.lyapunov_trained) == ("region", False, False)
+    cfg = agent.config
+    assert (cfg.design.gain_choice, cfg.design.feedforward,
+            cfg.lyapunov.lyapunov_trained) == ("region", False, False)
     assert agent.model.f0 is None and agent.model.pi.phase_index is None
     x = env.unwrapped.system.x_eq[None]
     np.testing.assert_allclose(agent.policy(x), env.unwrapped.system.u_eq[None])
@@ -170,7 +171,7 @@ def test_an_mlp_policy_under_the_default_preset_has_no_model_choice():
     agent = NI4C(env, seed=0, policy="mlp").fit(n_train=200, n_val=50, epochs=1, quiet=True)
     assert agent.model.f0 is None and agent.design_choice is None
     # no learned plant to judge the filter on: the fit turns it off, the input keeps it
-    assert agent.fitted_.safety_filter == 0.0 and agent.model_config.safety_filter == 0.1
+    assert agent.fitted_.safety_filter == 0.0 and agent.config.refine.safety_filter == 0.1
 
 
 def test_search_designs_draws_in_its_ranges_and_around_its_elites():
@@ -214,7 +215,7 @@ def test_a_given_state_cost_gives_python_controls_lqr_gain():
     K, S, _ = control.lqr(A_TRUE, B_TRUE, Qd, 0.1 * np.diag([1.0 / 9.0]))
     np.testing.assert_allclose(agent.design.K, K, rtol=1e-3)  # A, B from the black box
     assert agent.design.r == 0.1
-    assert agent.fitted_.gain_q == agent.model_config.gain_q == [4.0, 0.25]
+    assert agent.fitted_.gain_q == agent.config.design.gain_q == [4.0, 0.25]
     assert agent.fitted_.gain_r == 0.1
 
 
@@ -226,7 +227,7 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     search = choice["search"]
     # 40 drawn (one per 50 samples): ROUND over the family, then rounds of ROUND around the
     # ELITES best; a design unstable with the input held over dt is replaced
-    assert agent.train_config.search_for(2000) == 40 and len(search) == 40
+    assert agent.config.search_for(2000) == 40 and len(search) == 40
     assert [c["round"] for c in search] == [0] * ROUND + [1] * ROUND + [2] * (40 - 2 * ROUND)
     for c in search:
         Kc = redesign(agent.design, system, c["r"], Q=design_weight(system, c["q"])).K
@@ -247,8 +248,9 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     # the policy's gain is the chosen design's, and the fit records it (not in the input config)
     fitted = agent.fitted_
     assert (fitted.gain_r, fitted.gain_q) == (choice["r"], choice["q"])
-    assert (agent.model_config.gain_r, agent.model_config.gain_q) == (None, None)
-    assert (agent.structure.gain_r, agent.structure.gain_q) == (choice["r"], choice["q"])
+    assert (agent.config.design.gain_r, agent.config.design.gain_q) == (None, None)
+    built = agent.structure.design
+    assert (built.gain_r, built.gain_q) == (choice["r"], choice["q"])
     K = redesign(agent.design, system, choice["r"], Q=design_weight(system, choice["q"])).K
     np.testing.assert_allclose(agent.model.pi.gain.numpy(), K, rtol=1e-5, atol=1e-6)
     # every searched design's model score is its true-plant score, up to the model's error
@@ -262,7 +264,7 @@ def test_design_search_keeps_its_best_design_and_the_model_is_built_for_it(linea
     back = NI4C.load(tmp_path / "m", env)
     assert (back.fitted_.gain_r, back.fitted_.gain_q) == (fitted.gain_r, fitted.gain_q)
     assert back.design_choice["finalists"] == choice["finalists"]
-    assert back.model_config.gain_q is None
+    assert back.config.design.gain_q is None
     x = np.random.default_rng(2).uniform(-2, 2, size=(16, 2))
     np.testing.assert_allclose(back.policy(x), agent.policy(x), atol=1e-6)
 
@@ -297,15 +299,16 @@ def test_a_search_screens_on_a_share_of_the_starts_and_rescores_its_finalists(li
 
 
 def test_design_search_budget_grows_with_the_square_of_the_designs_parameters():
-    from ni4c_learn.config import TrainConfig
+    from ni4c_learn.config import NI4CConfig
 
-    tc = TrainConfig(design_search=None)
+    tc = NI4CConfig().replace(design_search="auto")
     # d = ne + 1 parameters (r, one weight per error coordinate): (d/5)² times the base of one
     # per 50 samples (at most 192) once d > 5; fewer coordinates keep the base
     assert [tc.search_for(10_000, ne) for ne in (1, 2, 4)] == [192, 192, 192]
     assert tc.search_for(10_000, 6) == round(192 * (7 / 5) ** 2) == 376
     assert tc.search_for(2_000) == 40 and tc.search_for(2_000, 6) == round(40 * 1.96)
-    assert TrainConfig(design_search=7).search_for(10_000, 6) == 7  # given: taken as it is
+    assert NI4CConfig().replace(design_search=7).search_for(10_000, 6) == 7  # taken as given
+    assert NI4CConfig().replace(design_search=None).design.design_search == "auto"
 
 
 def test_a_fit_on_a_six_coordinate_plant_searches_the_larger_budget():
@@ -322,6 +325,6 @@ def test_a_fit_on_a_six_coordinate_plant_searches_the_larger_budget():
                  safety_filter=0.0)
     agent.fit(n_train=600, n_val=100, epochs=2, quiet=True)
     search = agent.design_choice["search"]
-    assert len(search) == agent.train_config.search_for(600, 6) == 24
-    assert agent.train_config.search_for(600, 4) == 12 < len(search)
+    assert len(search) == agent.config.search_for(600, 6) == 24
+    assert agent.config.search_for(600, 4) == 12 < len(search)
     assert all(len(c["q"]) == 6 for c in search)

@@ -165,14 +165,14 @@ def test_normalisation_survives_identically_zero_row():
     agent = NI4C(env, seed=0)
     data = collect(env, 500, seed=0)
     assert np.all(data.f0[:, 1] == 0.0)  # heading rate without steering
-    sc = compute_scales(env.unwrapped.system, data, agent.model_config, agent.train_config)
+    sc = compute_scales(env.unwrapped.system, data, agent.config)
     assert np.all(np.isfinite(sc["res_scale"])) and np.all(np.isfinite(sc["g_scale"]))
     # the zero row is scaled by the spread of its input effect, not by ~0
     assert sc["res_scale"][1] > 0.1 * sc["res_scale"].max()
     # a row that is zero everywhere (f0 and g) is floored, never divided by zero
     data.fu[:, 1] = data.f0[:, 1]
-    sc = compute_scales(env.unwrapped.system, data, agent.model_config, agent.train_config)
-    floor = agent.train_config.scale_floor
+    sc = compute_scales(env.unwrapped.system, data, agent.config)
+    floor = agent.config.stages.scale_floor
     assert sc["res_scale"][1] == pytest.approx(floor * sc["res_scale"].max())
     agent.fit(n_train=300, n_val=100, epochs=2, progress=False)
     assert all(np.isfinite(c).all() for c in agent.learning_curves.values())
@@ -185,8 +185,8 @@ def test_theorem1_holds_with_preconditioned_P_after_scales():
     env = _four_state_env((0.5, 0.35, 1e-3, 1e-3))
     sys_ = env.unwrapped.system
     agent = NI4C(env, seed=0)
-    sc = compute_scales(sys_, collect(env, 500, seed=0), agent.model_config, agent.train_config)
-    m = NI4CModel(sys_, agent.model_config, sc).double()
+    sc = compute_scales(sys_, collect(env, 500, seed=0), agent.config)
+    m = NI4CModel(sys_, agent.config, sc).double()
     assert float(m.p.d.max() / m.p.d.min()) > 5  # Q 1e-3 coordinates get a larger D
     x = torch.as_tensor(sys_.sample(np.random.default_rng(1), 10_000, "X"))
     with torch.no_grad():
@@ -229,9 +229,9 @@ def test_training_losses_match_the_reference_modules(weighting):
     env = tracking_integrator()
     sys_ = env.unwrapped.system
     agent = NI4C(env, seed=0, weighting=weighting)
-    tc = agent.train_config
+    tc = agent.config.stages
     data = collect(env, 256, seed=0)
-    m = NI4CModel(sys_, agent.model_config, compute_scales(sys_, data, agent.model_config, tc))
+    m = NI4CModel(sys_, agent.config, compute_scales(sys_, data, agent.config))
     m = m.double()
     m.eval()
     x, u = torch.as_tensor(data.x), torch.as_tensor(data.u)
@@ -249,6 +249,6 @@ def test_training_losses_match_the_reference_modules(weighting):
         else:
             c = tc.weight_c
             ref2 = (r2 * (1 + c) / (m.weight_distance(x) + c)).mean()
-        fast2 = stage2_loss(m)(*stage2_tensors(m, data, tc))
+        fast2 = stage2_loss(m)(*stage2_tensors(m, data, agent.config))
     assert float(fast1) == pytest.approx(float(ref1), rel=1e-9)
     assert float(fast2) == pytest.approx(float(ref2), rel=1e-9)

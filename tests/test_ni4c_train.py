@@ -71,7 +71,7 @@ def test_same_seed_same_weights_and_save_load_round_trip(di_agent, tmp_path):
     assert loaded.samples_used == di_agent.samples_used
     assert loaded.learning_curves == di_agent.learning_curves
     cfg = json.loads((tmp_path / "m" / "config.json").read_text())
-    assert cfg["train"]["epochs"] == 8 and cfg["method"] == "ni4c"
+    assert cfg["fit"]["options"]["epochs"] == 8 and cfg["method"] == "ni4c"
 
 
 def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
@@ -192,7 +192,7 @@ def test_cli_smoke(tmp_path, capsys):
     ):
         assert (out / rel).exists(), rel
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["env_kwargs"] == {"n": 2} and cfg["seed"] == 3 and cfg["train"]["epochs"] == 1
+    assert cfg["env_kwargs"] == {"n": 2} and cfg["seed"] == 3 and cfg["options"]["epochs"] == 1
     assert main(argv + ["--resume"]) == 0
     assert "resumed stage 1" in capsys.readouterr().out
 
@@ -223,7 +223,7 @@ def test_cli_resume_equals_an_uninterrupted_run_and_keeps_counts_and_curves(tmp_
     ma, mb = (json.loads((d / "model" / "config.json").read_text()) for d in (full, cut))
     # data, the linear design's 2 (nx + nu) and the learned model's anchor f(x_eq, 0)
     assert mb["samples_used"] == ma["samples_used"] == 2 * (200 + 50) + 2 * (4 + 2) + 2
-    assert mb["model"]["gain_r"] == ma["model"]["gain_r"]  # the choice made in stage 1 kept
+    assert mb["fitted"]["gain_r"] == ma["fitted"]["gain_r"]  # the choice made in stage 1 kept
     assert mb["learning_curves"] == ma["learning_curves"]
     assert f"samples used {ma['samples_used']}" in text
 
@@ -302,7 +302,7 @@ def test_fit_iterative_with_pluggable_roa():
     assert agent.samples_used > hist[0]["samples_used"]
     assert hist[0]["roa_steps"] > 0  # the ROA simulations count as samples spent learning
     assert len(agent.val_dataset) == 200  # validation grows with the data (100 per round)
-    assert agent.train_config.epochs == NI4C(env).train_config.epochs != 3  # that fit's only
+    assert agent.config.stages.epochs == NI4C(env).config.stages.epochs != 3  # that fit's only
 
 
 def test_fit_iterative_can_judge_its_rounds_on_the_learned_model():
@@ -473,4 +473,4 @@ def test_refit_of_a_loaded_agent_leaves_the_original_run_alone(tmp_path):
     assert after == before  # run-time folders are fit() arguments, never restored
     # curves continue after the loaded ones instead of restarting at step 0
     assert len(loaded.learning_curves["stage1/val_loss"]) == 3
-    assert loaded.train_config.epochs == NI4C(env).train_config.epochs != 1  # that fit's only
+    assert loaded.config.stages.epochs == NI4C(env).config.stages.epochs != 1  # that fit's only

@@ -224,6 +224,6 @@ def test_the_fit_ends_with_the_better_of_the_trained_policy_and_its_seed(fitted)
     kept_score = final["seed"] if zeroed else final["trained"]
     assert final["starts"] == 2 * 40
     again = _model_roa(plant, agent.model.pi, agent.seed + 13, final["starts"],
-                       agent.train_config.select_horizon)
+                       agent.config.design.select_horizon)
     assert again == kept_score  # the policy kept is the one that scored
     assert agent.fitted_.safety_filter == 0.0

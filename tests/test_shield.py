@@ -41,10 +41,10 @@ def test_filter_options_are_checked():
     region = NI4C(_env(), seed=0, gain_choice="region")
     region.fit(n_train=200, n_val=50, epochs=2, quiet=True)
     assert region.model.f0 is None and region.fitted_.safety_filter == 0.0
-    assert region.model_config.safety_filter == 0.1
+    assert region.config.refine.safety_filter == 0.1
     assert region.policy_function.safety_filter == 0.0
-    assert NI4C(_env()).model_config.safety_filter == 0.1  # the default preset's
-    assert NI4C(_env(), preset="paper").model_config.safety_filter == 0.0
+    assert NI4C(_env()).config.refine.safety_filter == 0.1  # the default preset's
+    assert NI4C(_env(), preset="paper").config.refine.safety_filter == 0.0
     with pytest.raises(ValueError, match="needs the learned plant"):
         PolicyFunction(region.model.pi, region.system, 0.1)
 
@@ -120,7 +120,7 @@ def test_the_keep_rule_records_its_choice_and_a_saved_model_keeps_the_filter(fit
     # nothing is trained: the proposal is the setting alone
     assert SafetyFilter(0.25).propose(plant, pi, 0) == {"safety_filter": 0.25}
     loaded = NI4C.load(fitted.save(tmp_path / "m"), _env())
-    assert loaded.fitted_.safety_filter == 0.1 and loaded.model_config.safety_filter == 0.0
+    assert loaded.fitted_.safety_filter == 0.1 and loaded.config.refine.safety_filter == 0.0
     x = np.array([[0.5, 3.9], [-3.9, 0.2], [3.0, -3.5]])
     np.testing.assert_array_equal(loaded.policy(x), fitted.policy(x))
 
@@ -139,7 +139,7 @@ def test_where_no_state_nears_a_bound_the_filter_does_nothing_and_the_fit_drops_
     agent.fit(n_train=1000, n_val=200, epochs=4, quiet=True)
     choice = agent.design_choice["safety_filter"]
     assert choice["with"] == choice["without"] and not choice["kept"]
-    assert agent.fitted_.safety_filter == 0.0 and agent.model_config.safety_filter == 0.1
+    assert agent.fitted_.safety_filter == 0.0 and agent.config.refine.safety_filter == 0.1
     assert agent.policy_function.safety_filter == 0.0
     loaded = NI4C.load(agent.save(tmp_path / "m"), env)
     assert loaded.fitted_.safety_filter == 0.0

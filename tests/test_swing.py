@@ -58,7 +58,7 @@ def test_swing_options_are_checked(fitted):
     _, plant = fitted
     with pytest.raises(ValueError, match="x_box_fraction must be in"):
         NI4C(_env(), roa_box_fraction=0.4, x_box_fraction=0.5)  # 0.2 near x_eq: 0.4 is left
-    with pytest.raises(ValueError, match="swing_steps must be >= 0"):
+    with pytest.raises(ValueError, match="swing_steps must be an integer >= 0"):
         NI4C(_env(), swing_steps=-1)
     unseeded = NI4C(_env(), preset="paper").model.pi
     with pytest.raises(ValueError, match="policy='lqr'"):
@@ -139,14 +139,14 @@ def test_a_fit_with_the_stage_records_it_and_keeps_what_the_model_favours():
     assert kept in ("trained", "seed", "before")
     zero = bool(torch.all(agent.model.pi.m.out.weight == 0))
     assert zero == (kept == "seed" and choice["final"]["kept"] == "seed")
-    assert NI4C(_env(), preset="paper").train_config.swing_steps == 0
+    assert NI4C(_env(), preset="paper").config.refine.swing_steps == 0
 
 
 def test_the_default_step_count_grows_with_the_data_up_to_120():
-    tc = NI4C(_env()).train_config
-    assert tc.swing_steps is None and tc.x_box_fraction == 0.3
-    assert [tc.swing_for(n) for n in (10, 1000, 3000, 10_000)] == [0, 40, 120, 120]
-    assert NI4C(_env(), swing_steps=7).train_config.swing_for(10_000) == 7
+    cfg = NI4C(_env()).config
+    assert cfg.refine.swing_steps == "auto" and cfg.data.x_box_fraction == 0.3
+    assert [cfg.swing_for(n) for n in (10, 1000, 3000, 10_000)] == [0, 40, 120, 120]
+    assert NI4C(_env(), swing_steps=7).config.swing_for(10_000) == 7
 
 
 def test_a_perfect_score_ends_the_stage_before_it_trains(fitted):

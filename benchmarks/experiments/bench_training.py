@@ -132,9 +132,10 @@ def run_stacked(args) -> dict:
     for s in range(k):
         env, data, val = _data(args.n_train, args.n_val, 2 * s)
         agent = NI4C(env, seed=s, **SAME_AS_LEGACY)
-        mc, tc = agent.model_config, agent.train_config
+        cfg = agent.config
+        opt_cfg = cfg.optim
         torch.manual_seed(s + 1)
-        models.append(NI4CModel(agent.system, mc, compute_scales(agent.system, data, mc, tc)))
+        models.append(NI4CModel(agent.system, cfg, compute_scales(agent.system, data, cfg)))
         datas.append((data, val))
     best = {}
 
@@ -150,12 +151,12 @@ def run_stacked(args) -> dict:
         tr = [torch.stack(t) for t in zip(*[tensors(m, d) for m, (d, _) in pairs], strict=True)]
         va = [torch.stack(t) for t in zip(*[tensors(m, v) for m, (_, v) in pairs], strict=True)]
         vloss = vmap(lambda st, *batch: functional_call(template, st, batch))
-        opt = torch.optim.Adam([state[n] for n in train_names], lr=tc.lr, fused=True)
-        n_rows, bs = tr[0].shape[1], tc.batch_size
+        opt = torch.optim.Adam([state[n] for n in train_names], lr=opt_cfg.lr, fused=True)
+        n_rows, bs = tr[0].shape[1], opt_cfg.batch_size
         gen = torch.Generator().manual_seed(0)
         best[name] = [float("inf")] * k
         for epoch in range(args.epochs):
-            lr = max(tc.lr * tc.lr_decay**epoch, min(tc.lr_min, tc.lr))
+            lr = max(opt_cfg.lr * opt_cfg.lr_decay**epoch, min(opt_cfg.lr_min, opt_cfg.lr))
             for group in opt.param_groups:
                 group["lr"] = lr
             perm = torch.randperm(n_rows, generator=gen)
@@ -175,7 +176,7 @@ def run_stacked(args) -> dict:
 
     def run():
         stage("stage1", stage1_loss, stage1_tensors, {"g"})
-        stage("stage2", stage2_loss, lambda m, d: stage2_tensors(m, d, tc), {"p", "pi"})
+        stage("stage2", stage2_loss, lambda m, d: stage2_tensors(m, d, cfg), {"p", "pi"})
 
     out = _timed(run)
     out["seconds"] /= k

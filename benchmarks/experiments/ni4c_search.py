@@ -42,8 +42,8 @@ def trial(preset: str, *, env_id: str, env_kwargs: dict[str, Any], seed: int, n_
     res = estimate_roa(env, agent.policy, n=n_eval, seed=1234, horizon=20.0)
     return {
         "env_id": env_id, "env_kwargs": env_kwargs, "preset": preset, "seed": seed,
-        "model": dataclasses.asdict(agent.model_config),
-        "train": agent.last_fit.get("train"), "n_train": n_train, "n_val": n_val,
+        "options": agent.config.flat(), "fitted": dataclasses.asdict(agent.fitted_),
+        "n_train": n_train, "n_val": n_val,
         "plant_samples": agent.plant_samples, "fit_seconds": agent.fit_seconds,
         "roa": res.to_dict(),
     }

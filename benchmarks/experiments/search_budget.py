@@ -66,10 +66,11 @@ def main(argv: list[str] | None = None) -> dict:
     for seed in (int(s) for s in args.seeds.split(",")):
         path = Path(args.cells) / f"ni4c_seed{seed}_model" / "model"
         agent = NI4C.load(path, env)
-        mc, tc = agent.model_config, agent.train_config
+        cfg = agent.config
         saved = agent.design_choice or {}
-        agent.design = linear_design(env, region=mc.region, source=tc.data,
-                                     feedforward=mc.feedforward and mc.policy == "lqr")
+        agent.design = linear_design(env, region=cfg.data.region, source=cfg.data.data,
+                                     feedforward=cfg.design.feedforward
+                                     and cfg.design.policy == "lqr")
         starts, horizon = int(saved.get("starts", 300)), float(saved.get("horizon", 10.0))
         plant = LearnedPlant(agent.model, system)
         variants = PolicyFunction(agent.model.pi, system)

@@ -93,7 +93,7 @@ def run_plant_seed(name: str, seed: int, options: dict, n_eval: int) -> list[dic
                "ci95": list(res.ci95), "inside_train": res.fraction_inside_train,
                "plant_samples": int(m.plant_samples), "fit_seconds": fit}
         if method == "ni4c":
-            row["alpha_chosen"] = m.model_config.alpha
+            row["alpha_chosen"] = m.fitted_.alpha
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows

@@ -234,7 +234,7 @@ class DepthAblation(_OptionSweep):
 
         s = self.settings(ctx)
         env = make_env(spec["id"], spec["kwargs"])
-        default = get_method(s["method"])(env, seed=0).model_config.depth
+        default = get_method(s["method"])(env, seed=0).config.networks.depth
         env.close()
         return [(int(d), f"{d} hidden layers", int(d) == int(default)) for d in s["depths"]]
 

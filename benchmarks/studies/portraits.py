@@ -52,8 +52,9 @@ class RandomWeights(Study):
             agent = get_method("ni4c-paper")(env, seed=int(seed))  # random weights, no fit
             fs = agent.model.fs  # the Theorem-1 hypothesis f_s(x) on the error rows
             Q = np.asarray(agent.lyapunov_function().S, dtype=np.float64)  # V = eᵀQe
-            cfg = agent.model_config
-            alpha = float(cfg.alpha if cfg.alpha is not None else system.alpha)
+            cfg = agent.config.networks
+            given_alpha = agent.config.lyapunov.alpha
+            alpha = float(given_alpha if given_alpha is not None else system.alpha)
             torch.manual_seed(int(seed))
             layers: list[torch.nn.Module] = []
             width = 2
