@@ -8,17 +8,21 @@ by collaborators).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 __all__ = [
+    "atomic_folder",
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_write_json",
@@ -133,3 +137,37 @@ def to_jsonable(obj: Any) -> Any:
     if obj is None or isinstance(obj, (str, int)):
         return obj
     return repr(obj)
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
+    """Write a folder as one unit: yields a new temporary folder beside ``path``; when the block
+    ends without an error it replaces ``path`` (an existing folder is moved aside first and
+    removed after the rename), so a reader sees the old folder or the new one, never a mix.
+    On an error (or an interrupt) the temporary folder is removed and ``path`` is untouched.
+
+    Raises
+    ------
+    ValueError
+        If ``path`` exists and is not a folder (a file, or a link: nothing is written through
+        it).
+    """
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        raise ValueError(f"{path}: expected a folder to write into, found a file or a link")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    try:
+        yield tmp
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.rmdir(old)
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
