@@ -134,6 +134,7 @@ class FittedNI4C:
         corrupt or mismatched files raise ValueError."""
         _, system = control_env(env)
         meta, model_cfg, state = persist.load(path, system)
+        cfg_path = Path(path) / persist.CONFIG_FILE
         fitted = meta.get("fitted")
         if fitted is None:  # files that kept the fit's decisions in the model options
             fitted = {k: model_cfg.get(k, getattr(FitRecord(), k)) for k in DECIDED}
@@ -141,10 +142,16 @@ class FittedNI4C:
         # the saved options override the preset's (files that saved only the structural ones
         # take the preset's other options)
         try:
-            agent = cls(env, seed=int(meta.get("seed", 0)), preset=meta.get("preset"),
-                        **model_cfg)
+            seed = meta.get("seed", 0)
+            if not isinstance(seed, int) or isinstance(seed, bool):
+                raise TypeError(f"seed must be an integer, got {seed!r}")
+            agent = cls(env, seed=seed, preset=meta.get("preset"), **model_cfg)
             agent.fitted_ = FitRecord(**fitted)
-            agent.model = NI4CModel(agent.system, agent.structure)
+            structure = agent.structure
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{cfg_path}: invalid options ({exc})") from exc
+        try:
+            agent.model = NI4CModel(agent.system, structure)
             agent.model.load_state_dict(state, strict=True)
         except (RuntimeError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: weights do not match the config ({exc})") from exc

@@ -10,6 +10,7 @@ with a warning when only the plant's constants, dt, regions, Q or α differ.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -64,15 +65,21 @@ def system_signature(system) -> dict[str, Any]:
 
 
 def save(path: str | os.PathLike, state: dict[str, torch.Tensor], meta: dict[str, Any]) -> Path:
-    """Write ``path/model.pt`` (the state dict ``state``) and ``path/config.json`` (``meta``
-    with the format version); each file atomic."""
+    """Write ``path/model.pt`` (the state dict ``state``), then ``path/config.json`` (``meta``
+    with the format version and the weights' sha256): each file atomic, and the folder one unit
+    (`load` refuses weights whose hash is not the one their config names, as an overwrite
+    interrupted between the two files leaves them)."""
     path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        raise ValueError(f"{path}: expected a folder for the model files, found a file or link")
     path.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save({k: v.detach().clone() for k, v in state.items()}, buf)
-    atomic_write_bytes(path / MODEL_FILE, buf.getvalue())
-    atomic_write_json(path / CONFIG_FILE, {"format_version": FORMAT_VERSION, "method": "ni4c",
-                                           **to_jsonable(meta)})
+    weights = buf.getvalue()
+    atomic_write_bytes(path / MODEL_FILE, weights)
+    atomic_write_json(path / CONFIG_FILE, {
+        "format_version": FORMAT_VERSION, "method": "ni4c", **to_jsonable(meta),
+        "files": {MODEL_FILE: hashlib.sha256(weights).hexdigest()}})
     return path
 
 
@@ -109,12 +116,24 @@ def load(path: str | os.PathLike, system) -> tuple[dict[str, Any], dict[str, Any
             PlantMismatchWarning,
             stacklevel=3,
         )
+    weights = model_path.read_bytes()
+    files = meta.get("files")
+    if files is not None:
+        want_hash = files.get(MODEL_FILE) if isinstance(files, dict) else None
+        if want_hash != hashlib.sha256(weights).hexdigest():
+            raise ValueError(f"{model_path}: the weights are not the ones {cfg_path.name} was "
+                             "written with (an overwrite interrupted between the two files?)")
     try:
-        state = torch.load(model_path, map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
     except Exception as exc:
         raise ValueError(f"{model_path}: corrupt or unreadable weights ({exc})") from exc
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{model_path}: expected a state dict of tensors")
+    # every weight finite (π's reach may be +inf: no limit where no data set one)
+    bad = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(
+        (~torch.isnan(v) if k == "pi.reach" else torch.isfinite(v)).all()))
+    if bad:
+        raise ValueError(f"{model_path}: non-finite weights in {bad[:5]}")
     if "fs.Q" in state:  # files written before V became a module of its own
         state["fs.V.Q"] = state.pop("fs.Q")
     for name, off in _REMOVED_FIELDS.items():
@@ -124,4 +143,19 @@ def load(path: str | os.PathLike, system) -> tuple[dict[str, Any], dict[str, Any
                              "offered")
     # fields added since a file was written take the behaviour it was made with
     model_cfg = {**_BEFORE_FIELDS, "feedforward": "pi.ff_table" in state, **model_cfg}
+    _check_sizes(cfg_path, model_cfg, state)
     return meta, model_cfg, state
+
+
+def _check_sizes(cfg_path: Path, options: dict[str, Any], state: dict[str, torch.Tensor]) -> None:
+    """Refuse options whose network sizes are not the weights' own (before anything is built
+    from them: a crafted ``hidden`` would allocate gigabytes)."""
+    layers = sorted(int(k.split(".")[3]) for k in state
+                    if k.startswith("pi.m.hidden.") and k.endswith(".weight"))
+    if not layers:
+        raise ValueError(f"{cfg_path.parent / MODEL_FILE}: no policy network in the weights")
+    have = {"depth": len(layers), "hidden": int(state["pi.m.hidden.0.weight"].shape[0])}
+    for name, size in have.items():
+        given = options.get(name, size)
+        if not isinstance(given, int) or isinstance(given, bool) or given != size:
+            raise ValueError(f"{cfg_path}: {name}={given!r}, but the weights have {name} {size}")

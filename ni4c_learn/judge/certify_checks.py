@@ -14,6 +14,7 @@ import numpy as np
 from ni4c_envs.env import control_env
 from ni4c_envs.system import wrap_angles
 from ni4c_learn.judge.linearize import central_difference, central_points
+from ni4c_learn.judge.rollout import read_only
 
 __all__ = ["BIG", "VFun", "CountedPlant", "Checker", "fd_jacobian"]
 
@@ -92,7 +93,7 @@ class Checker:
         self.ubar = 0.5 * (s.u_high - s.u_low)
 
     def act(self, x):
-        u = self.policy(x)
+        u = self.policy(read_only(x))
         if hasattr(u, "detach"):
             u = u.detach().cpu().numpy()
         return np.asarray(u, dtype=np.float64).reshape(x.shape[0], self.sys.action_dim)

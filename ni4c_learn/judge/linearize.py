@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ni4c_envs.env import control_env
+from ni4c_learn.judge.rollout import read_only
 
 __all__ = ["linearize", "closed_loop_jacobian", "central_points", "central_difference", "lqr",
            "phase_coordinate", "feedforward_table", "phase_lookup"]
@@ -84,7 +85,8 @@ def closed_loop_jacobian(env: Any, policy: Callable, x: Any = None, h: float = 1
     err = list(system.error_indices)
     hs = np.full(len(err), float(h))
     pts = central_points(x[None, :], err, hs)[0]
-    u = system.clip_action(np.asarray(policy(pts), dtype=np.float64).reshape(len(pts), -1))
+    u = system.clip_action(np.asarray(policy(read_only(pts)), dtype=np.float64)
+                           .reshape(len(pts), -1))
     out = np.asarray(base.f(pts, u), dtype=np.float64)[:, err]
     return central_difference(out, hs)
 

@@ -121,7 +121,7 @@ def estimate_roa(
         The plant; a gym env is used only through ``env.unwrapped.system`` (the simulation calls
         the true vector field directly and does not count black-box queries).
     policy : callable
-        ``policy(x) -> u`` with ``x`` a float64 ``(B, nx)`` array (do not modify it) and ``u`` a
+        ``policy(x) -> u`` with ``x`` a read-only float64 ``(B, nx)`` copy of the states and ``u`` a
         ``(B, nu)`` array (or ``(B,)`` when ``nu == 1``; torch tensors are accepted) in physical
         units. Coordinates with ``|x_i| < 1e-30`` reach the policy as exact zeros: converged
         states decay to ~1e-40, float32 networks would compute on denormals (two orders of

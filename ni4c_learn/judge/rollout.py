@@ -30,7 +30,7 @@ import numpy as np
 
 from ni4c_envs.system import ControlSystem
 
-__all__ = ["Rollout", "rollout", "closed_loop", "FAIL_REASONS", "TINY"]
+__all__ = ["Rollout", "rollout", "closed_loop", "read_only", "FAIL_REASONS", "TINY"]
 
 TINY = 1e-30  # policy inputs below this magnitude are passed as exact zeros
 
@@ -75,6 +75,14 @@ class Rollout:
     @property
     def success(self) -> np.ndarray:
         return self.reason == 0
+
+
+def read_only(x: np.ndarray) -> np.ndarray:
+    """A read-only float64 copy of ``x``: what a policy is handed, so that no policy can change
+    the state the judge integrates (writing to it raises)."""
+    seen = np.array(x, dtype=np.float64)
+    seen.flags.writeable = False
+    return seen
 
 
 def _actions(policy: Callable, x: np.ndarray, rows: np.ndarray | None, nu: int) -> np.ndarray:
@@ -201,8 +209,7 @@ def rollout(
     def act(k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         idx = live["idx"]
         tiny = np.abs(x) < TINY  # float32 nets slow ~100x on denormals
-        seen = np.where(tiny, 0.0, x) if tiny.any() else x.copy()
-        seen.flags.writeable = False  # the policy sees a read-only copy, never the state
+        seen = read_only(np.where(tiny, 0.0, x)) if tiny.any() else read_only(x)
         u = _actions(policy, seen, idx if rows_arg else None, nu)
         if not np.isfinite(u @ ones_u).all():
             bad_u = ~np.isfinite(u).all(axis=1)
