@@ -87,7 +87,7 @@ class _ControlCore:
 
     def _counted_f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         self.query_count += x.shape[0]
-        return self.system.f(x, u)
+        return self.system.checked_f(x, u)
 
     def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """RK4 over one dt with ``u`` held; every stage counts as a query."""

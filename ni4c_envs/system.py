@@ -42,6 +42,17 @@ def _positive_number(value: Any, name: str, unit: str = "") -> float:
     return float(value)
 
 
+def _dimension(value: Any, name: str) -> int:
+    """``value`` as an integer >= 1 (an integral float such as 2.0 included); anything else, a
+    fraction such as 2.7, a bool or a string, raises a ValueError naming ``name``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
+        ok, value = True, value.item()
+    if not ok or not (np.isfinite(value) and float(value).is_integer() and value >= 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})")
+    return int(value)
+
+
 def _as_array(value: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     if arr.ndim == 0 and len(shape) == 1:
@@ -216,9 +227,8 @@ class ControlSystem:
     roa_exempt: Mapping[str, Sequence[int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        nx, nu = int(self.state_dim), int(self.action_dim)
-        if nx < 1 or nu < 1:
-            raise ValueError(f"state_dim and action_dim must be >= 1, got {nx} and {nu}")
+        nx = _dimension(self.state_dim, "state_dim")
+        nu = _dimension(self.action_dim, "action_dim")
         self.state_dim, self.action_dim = nx, nu
         if not callable(self.f):
             raise ValueError("f must be callable as f(x, u) -> dx/dt")
@@ -227,6 +237,9 @@ class ControlSystem:
         self.u_eq = _as_array(np.zeros(nu) if self.u_eq is None else self.u_eq, "u_eq", (nu,))
         self.u_low = _as_array(self.u_low, "u_low", (nu,))
         self.u_high = _as_array(self.u_high, "u_high", (nu,))
+        for name in ("x_eq", "u_eq"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"{name} must be finite, got {getattr(self, name).tolist()}")
         if not (np.isfinite(self.u_low).all() and np.isfinite(self.u_high).all()):
             raise ValueError("u_low and u_high must be finite (a bounded actuator)")
         if np.any(self.u_low >= self.u_high):
@@ -258,6 +271,7 @@ class ControlSystem:
                 raise ValueError(f"{name} must be finite (it is sampled from)")
         for name in ("train_region", "roa_region"):
             self._check_inside_X(name)
+        self._check_x_eq_inside_X()
 
         err = tuple(range(nx)) if self.error_indices is None else self.error_indices
         self.error_indices = tuple(int(i) for i in err)
@@ -289,6 +303,17 @@ class ControlSystem:
                 raise ValueError(
                     f"{name}[:, {i}] = [{box[0, i]}, {box[1, i]}] ({self._coord_name(i)})"
                     f" must lie inside X = state_bounds[:, {i}] = [{low[i]}, {high[i]}]"
+                )
+
+    def _check_x_eq_inside_X(self) -> None:
+        """``x_eq`` must lie in X (``state_bounds``); angle coordinates are exempt (wrapped)."""
+        low, high = self.state_bounds
+        for i in range(self.state_dim):
+            if i not in self.angle_indices and not low[i] <= self.x_eq[i] <= high[i]:
+                raise ValueError(
+                    f"x_eq[{i}] = {self.x_eq[i]} ({self._coord_name(i)}) must lie inside X = "
+                    f"state_bounds[:, {i}] = [{low[i]}, {high[i]}]: the state to stabilise "
+                    f"would be a failure"
                 )
 
     def _coord_name(self, i: int) -> str:
@@ -400,15 +425,31 @@ class ControlSystem:
                     f"(expected u of shape ({xb.shape[0]}, {self.action_dim}) "
                     f"or ({self.action_dim},))"
                 )
-        out = self.f(xb, ub)
+        out = self.checked_f(xb, ub)
         return out[0] if (single and single_u) else out
+
+    def checked_f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``f(x, u)`` for a (B, nx) batch, its output's shape checked: ``f`` that returns
+        anything but an array of ``x``'s shape (which numpy would broadcast into the state)
+        raises a ValueError naming f and both shapes. One shape comparison per call; no
+        validation of ``x`` and ``u``."""
+        out = self.f(x, u)
+        if getattr(out, "shape", None) != x.shape:
+            got = "shape" if hasattr(out, "shape") else f"a {type(out).__name__} of shape"
+            raise ValueError(
+                f"{self.name}: f(x, u) returned {got} {np.shape(out)} for x of shape {x.shape} "
+                f"and u of shape {np.shape(u)}; expected an array of shape {x.shape} (B, nx), "
+                f"as at construction"
+            )
+        return out
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float | None = None) -> np.ndarray:
         """One RK4 step over ``dt`` (default ``self.dt``) of a (B, nx) batch, angles wrapped.
 
-        ``u`` is held over the step. No validation: callers pass clean 2-D float64 arrays.
+        ``u`` is held over the step. No validation of ``x`` and ``u``: callers pass clean 2-D
+        float64 arrays; f's output shape is checked (`checked_f`).
         """
-        x_next = rk4_step(self.f, x, u, self.dt if dt is None else dt)
+        x_next = rk4_step(self.checked_f, x, u, self.dt if dt is None else dt)
         return wrap_angles(x_next, self.angle_indices)
 
     def error(self, x: np.ndarray) -> np.ndarray:

@@ -232,3 +232,76 @@ def test_shipped_plants_and_the_readme_plant_construct_without_warnings():
             state_names=("theta", "omega"),
             action_names=("torque",),
         )
+
+
+# ------------------------------------------ 3. numbers of the description and f after the probe
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        ({"x_eq": [6.0, 0.0]}, r"x_eq\[0\] = 6.0 \(x0\) must lie inside X.*\[-5.0, 5.0\]"),
+        ({"x_eq": [0.0, -5.5]}, r"x_eq\[1\] = -5.5 \(x1\) must lie inside X"),
+        ({"x_eq": [np.nan, 0.0]}, r"x_eq must be finite"),
+        ({"u_eq": [np.nan]}, r"u_eq must be finite"),
+        ({"state_dim": 2.7}, r"state_dim must be an integer >= 1, got 2.7 \(float\)"),
+        ({"action_dim": 0.5}, r"action_dim must be an integer >= 1, got 0.5"),
+        ({"action_dim": True}, r"action_dim must be an integer >= 1, got True \(bool\)"),
+        ({"state_dim": "2"}, r"state_dim must be an integer >= 1, got '2' \(str\)"),
+        ({"state_dim": 0}, r"state_dim must be an integer >= 1, got 0"),
+    ],
+)
+def test_bad_equilibrium_or_dimension_names_the_field(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        _system(_integrator, **overrides)
+
+
+def test_integral_dimensions_and_an_angle_x_eq_outside_the_wrapped_range_are_accepted():
+    sysm = _system(_integrator, state_dim=np.int64(2), action_dim=1.0)
+    assert (sysm.state_dim, sysm.action_dim) == (2, 1) and isinstance(sysm.action_dim, int)
+    _system(_integrator, x_eq=[5.0, 0.0])  # on the boundary of X: inside
+    _system(_pendulum, angle_indices=(0,), x_eq=[0.0, 0.0],
+            state_bounds=[[-np.pi, -8.0], [np.pi, 8.0]])
+
+
+def _changes_after(n_calls, bad):
+    """A double integrator whose output turns into ``bad(out)`` after ``n_calls`` calls."""
+    calls = []
+
+    def f(x, u):
+        calls.append(1)
+        out = _integrator(x, u)
+        return out if len(calls) <= n_calls else bad(out)
+
+    return f
+
+
+@pytest.mark.parametrize(
+    ("bad", "got"),
+    [
+        (lambda out: out[0], r"shape \(2,\)"),  # flat: numpy would broadcast it
+        (lambda out: np.vstack([out, out]), r"shape \(2, 2\)"),  # rows of another batch
+        (lambda out: out[:, :1], r"shape \(1, 1\)"),  # one column: broadcast over the state
+        (lambda out: out.tolist(), r"a list of shape \(1, 2\)"),  # not an array
+    ],
+    ids=["flat", "two-rows", "one-column", "list"],
+)
+def test_an_output_shape_that_changes_after_the_probe_is_caught_where_the_env_uses_f(bad, got):
+    env = ControlEnv(_system(_changes_after(1, bad)))  # the construction probe is call 1
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=rf"f\(x, u\) returned {got} for x of shape "
+                                         r"\(1, 2\).*expected an array of shape \(1, 2\)"):
+        env.step(np.zeros(1))
+
+
+def test_changed_output_shape_is_caught_by_the_vector_env_the_query_and_the_system_step():
+    from ni4c_envs.env import ControlVectorEnv
+
+    venv = ControlVectorEnv(_system(_changes_after(1, lambda out: out[:1])), num_envs=3)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"returned shape \(1, 2\) for x of shape \(3, 2\)"):
+        venv.step(np.zeros((3, 1)))
+    env = ControlEnv(_system(_changes_after(1, lambda out: out[:1])))
+    with pytest.raises(ValueError, match=r"returned shape \(1, 2\) for x of shape \(4, 2\)"):
+        env.unwrapped.f(np.zeros((4, 2)), np.zeros((4, 1)))
+    sysm = _system(_changes_after(1, lambda out: out.ravel()))
+    with pytest.raises(ValueError, match=r"returned shape \(10,\) for x of shape \(5, 2\)"):
+        sysm.step(np.zeros((5, 2)), np.zeros((5, 1)))
