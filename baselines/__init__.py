@@ -6,7 +6,9 @@ class the bench uses. Both baselines follow `ni4c_learn.judge.methods.Method`:
 ``Method(env, seed=0, **options)`` (``Method.option_names()`` lists the options),
 ``fit(*, log_dir=None, quiet=False, **budget)``, ``policy``, ``save`` / ``load`` (pickle-free
 files) and ``samples_used``, ``plant_samples``, ``fit_seconds``, ``learning_curves``.
-`baselines.callbacks` holds PPO's SB3 callbacks, `baselines.ppo_files` its file format.
+`baselines.callbacks` holds PPO's SB3 callbacks, `baselines.ppo_files` its file format,
+`baselines.lqr_files` LQR's, `baselines.model_files` what both folders share (the plant's
+signature, typed JSON fields, the files' sha256, the folder written as one unit).
 """
 
 from __future__ import annotations

@@ -34,9 +34,10 @@ Design
    ``tuning_steps`` (a tuning cost like a hyper-parameter search, not part of ``samples_used``;
    ``plant_samples`` is their sum).
 
-Files: ``lqr.json`` (settings, counts, curves) and ``lqr.npz`` (numeric arrays only, read with
-``allow_pickle=False``), see `baselines.lqr_files`; a missing, truncated or corrupt file raises
-ValueError.
+Files: ``lqr.json`` (settings, the plant's signature, counts, curves, the arrays' sha256) and
+``lqr.npz`` (numeric arrays only, read with ``allow_pickle=False``), written as one unit, see
+`baselines.lqr_files`; a missing, truncated, corrupt or ill-typed file, a half-replaced folder
+or a model made for another plant raises ValueError.
 """
 
 from __future__ import annotations
@@ -336,8 +337,18 @@ class LQR:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``path/lqr.json`` (settings, counts) and ``path/lqr.npz`` (A, B, K, R,
-        eigenvalues), each atomically (`baselines.lqr_files.write_lqr`)."""
+        """Write the folder ``path``: ``lqr.npz`` (A, B, K, R, eigenvalues, feed-forward table)
+        and ``lqr.json`` (settings, the plant's signature, counts, the arrays' sha256), as one
+        unit: an interrupted save leaves the old folder (`baselines.lqr_files.write_lqr`).
+
+        Raises
+        ------
+        RuntimeError
+            Not fitted.
+        ValueError
+            ``path`` is a file, or a folder holding files that are not an LQR model's (a save
+            replaces the whole folder).
+        """
         write_lqr(self, path)
 
     @classmethod
@@ -345,12 +356,18 @@ class LQR:
         """Rebuild a fitted LQR saved by `save` for ``env`` (`baselines.lqr_files.read_lqr`).
 
         Both files load without unpickling (``np.load(..., allow_pickle=False)``; object arrays
-        are refused).
+        are refused). The model must have been made for ``env``'s plant: a folder names it
+        (``system_signature``) and is refused for a plant with other dimensions, indices,
+        equilibrium or bounds, and loaded with a `~ni4c_learn.persist.PlantMismatchWarning` for
+        one whose constants, dt, regions, Q or alpha differ. Folders written before the
+        signature was stored load wherever their shapes fit.
 
         Raises
         ------
         ValueError
-            Missing, corrupt or truncated files, non-numeric arrays, or dimensions that do not
-            match ``env``.
+            Missing, corrupt or truncated files; a field of ``lqr.json`` of the wrong type or out
+            of range (named with its file); another plant; non-numeric or non-finite arrays, or
+            shapes that do not match ``env``; an ``lqr.npz`` not the one recorded in
+            ``lqr.json`` (a folder mixing two saves).
         """
         return read_lqr(cls, path, env)

@@ -27,7 +27,10 @@ Model files
 `PPO.save` writes a folder that loads without unpickling anything: ``ppo.json`` (options,
 hyper-parameters, observation/action spaces, counts, curves), ``ppo.pt`` (the policy's state dict,
 tensors only) and ``ppo_optimizer.pt`` (Adam's state, for continued training), the ``.pt`` files
-read with ``torch.load(..., weights_only=True)``. Folders of format 1 (SB3's zip, whose ``data``
+read with ``torch.load(..., weights_only=True)``. The folder is written as one unit, names the
+plant it was made for (``system_signature``; another plant is refused) and records the ``.pt``
+files' sha256; every field of the JSON and the weights' shapes are checked before the SB3 model
+is built (`baselines.ppo_files`). Folders of format 1 (SB3's zip, whose ``data``
 entry holds cloudpickled objects that run code when loaded) are refused unless
 ``PPO.load(path, env, trust_pickle=True)``.
 """
@@ -35,6 +38,7 @@ entry holds cloudpickled objects that run code when loaded) are refused unless
 from __future__ import annotations
 
 import os
+import sys
 import time
 from typing import Any
 
@@ -106,6 +110,19 @@ def _has_time_limit(env: gym.Env) -> bool:
             return True
         e = e.env
     return False
+
+
+def _logger(verbose: int, tensorboard_log: str | None, reset_num_timesteps: bool) -> Any:
+    """SB3's logger for one `PPO.fit`: SB3's own configuration with a TensorBoard folder
+    (``stable_baselines3.common.utils.configure_logger``, run ``ppo_<i>``); without one, the
+    standard output at ``verbose >= 1`` and no folder (SB3 would make an empty ``SB3-<time>``
+    folder in the temporary directory on every fit)."""
+    from stable_baselines3.common.logger import HumanOutputFormat, Logger
+    from stable_baselines3.common.utils import configure_logger
+
+    if tensorboard_log is not None:
+        return configure_logger(verbose, tensorboard_log, "ppo", reset_num_timesteps)
+    return Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose else [])
 
 
 class PPO:
@@ -267,7 +284,7 @@ class PPO:
         ----------
         log_dir : str, optional
             TensorBoard folder (SB3's ``tensorboard_log``); default the constructor's
-            ``tensorboard_log``.
+            ``tensorboard_log``. Without one nothing is written (no SB3 log folder either).
         quiet : bool
             No SB3 output and no progress bar.
         **budget
@@ -330,6 +347,7 @@ class PPO:
                     verbose=verbose,
                 )
                 callbacks.append(selector)
+            self.model.set_logger(_logger(verbose, self.tensorboard_log, steps0 == 0))
             self.model.learn(
                 total_timesteps=self.total_timesteps,
                 callback=CallbackList(callbacks),
@@ -373,9 +391,19 @@ class PPO:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``path/ppo.pt`` (policy state dict), ``path/ppo_optimizer.pt`` (optimizer state)
-        and ``path/ppo.json`` (settings, spaces, counts, curves), each atomically; nothing in them
-        needs unpickling to load (`baselines.ppo_files`)."""
+        """Write the folder ``path``: ``ppo.pt`` (policy state dict), ``ppo_optimizer.pt``
+        (optimizer state) and ``ppo.json`` (settings, the plant's signature, spaces, counts,
+        curves, the ``.pt`` files' sha256), as one unit: an interrupted save leaves the old
+        folder. Nothing in them needs unpickling to load (`baselines.ppo_files`).
+
+        Raises
+        ------
+        RuntimeError
+            No model yet.
+        ValueError
+            ``path`` is a file, or a folder holding files that are not a PPO model's (a save
+            replaces the whole folder).
+        """
         write_ppo(self, path)
 
     @classmethod
@@ -383,7 +411,13 @@ class PPO:
         """Rebuild a PPO saved by `save` for ``env`` (an env instance or id).
 
         The SB3 model is rebuilt from the JSON settings and the policy's weights are loaded
-        (strict) with ``torch.load(..., weights_only=True)``: no code in the files runs.
+        (strict) with ``torch.load(..., weights_only=True)``: no code in the files runs. The
+        settings are checked (types, ranges, ``net_arch`` against the weights' shapes) before
+        anything is built. The model must have been made for ``env``'s plant: refused for a
+        plant with other dimensions, indices, equilibrium or bounds, loaded with a
+        `~ni4c_learn.persist.PlantMismatchWarning` for one whose constants, dt, regions, Q or
+        alpha differ. Folders written before the plant's signature was stored load wherever
+        their spaces and shapes fit.
 
         Parameters
         ----------
@@ -398,7 +432,10 @@ class PPO:
         Raises
         ------
         ValueError
-            Missing, corrupt or truncated files, a format-1 folder without ``trust_pickle=True``,
-            or spaces/weights that do not match ``env``.
+            Missing, corrupt or truncated files; a field of ``ppo.json`` of the wrong type or out
+            of range (named with its file); another plant; spaces/weights that do not match
+            ``env`` or the settings, or non-finite weights; ``.pt`` files not those recorded in
+            ``ppo.json`` (a folder mixing two saves); a format-1 folder without
+            ``trust_pickle=True``.
         """
         return read_ppo(cls, path, env, trust_pickle=trust_pickle)

@@ -16,7 +16,8 @@ import inspect
 from typing import Any
 
 __all__ = ["PAPER_EPISODES", "PAPER_EPISODE_STEPS", "PAPER_TIMESTEPS", "PPO_COMMON", "PPO_BASE",
-           "PPO_DEFAULTS", "POLICY_KEYS", "ppo_settings", "hyperparameter_names", "sb3_arguments"]
+           "PPO_DEFAULTS", "POLICY_KEYS", "ACTIVATIONS", "ppo_settings", "hyperparameter_names",
+           "sb3_arguments"]
 
 PAPER_EPISODES = 3000
 PAPER_EPISODE_STEPS = 200
@@ -99,6 +100,10 @@ def hyperparameter_names() -> set[str]:
 
     sb3 = set(inspect.signature(SB3PPO.__init__).parameters) - _SB3_RESERVED
     return sb3 | set(PPO_COMMON) | set(PPO_BASE) | POLICY_KEYS | {"lr_schedule"}
+
+
+# The names ``activation_fn`` may take.
+ACTIVATIONS = ("elu", "relu", "tanh")
 
 
 def _activation(name: str) -> Any:
