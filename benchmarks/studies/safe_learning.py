@@ -52,7 +52,6 @@ class Algorithm2(Study):
         return [] if t is None else [t]
 
     def run(self, ctx: Any, folder: Path, records: list) -> dict:
-        from ni4c_learn.algorithm2 import fit_iterative
         from ni4c_learn.judge.methods import get_method
         from ni4c_learn.judge.roa import estimate_roa
 
@@ -73,11 +72,11 @@ class Algorithm2(Study):
             judged.append({"shared": shared, "map": grid})
             return res
 
-        hist = fit_iterative(agent, rounds=int(s["rounds"]), n_per_round=int(s["n_per_round"]),
-                             n_val=int(s["n_val"]), epochs=int(s["epochs"]),
-                             initial_scale=float(s["initial_scale"]), roa_fn=roa_fn,
-                             roa_n=int(s["roa_n"]), roa_horizon=float(s["roa_horizon"]),
-                             quiet=True)
+        hist = agent.fit_iterative(rounds=int(s["rounds"]), n_per_round=int(s["n_per_round"]),
+                                   n_val=int(s["n_val"]), epochs=int(s["epochs"]),
+                                   initial_scale=float(s["initial_scale"]), roa_fn=roa_fn,
+                                   roa_n=int(s["roa_n"]), roa_horizon=float(s["roa_horizon"]),
+                                   quiet=True)
         rows = []
         for h, j in zip(hist, judged, strict=True):
             sh = j["shared"]
