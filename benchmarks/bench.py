@@ -32,8 +32,13 @@ as it ends.
 
 Cells are keyed by their configuration (env and kwargs, method, seed, budget level and the
 resolved budget, evaluation settings, method options, and the ni4c / torch / numpy / gymnasium /
-stable-baselines3 versions). A re-run on the same ``--out`` skips finished cells of the same key;
-it refuses (exit 2) to overwrite a cell or a table of another key unless ``--rerun`` is given,
+stable-baselines3 versions), by every option of the method as its constructor resolves them
+(`benchmarks.cells.resolve_options`: NI4C's ``config.flat()``, defaults included) and by the code
+that made them (`benchmarks.cells.code_fingerprint`: the ni4c version and a hash of the
+ni4c_envs, ni4c_learn and baselines sources; the tables name each cell's code). A re-run on the
+same ``--out`` skips finished cells of the same key and recomputes those that differ only in
+code or resolved options (a changed default); it refuses (exit 2) to overwrite a cell or a table
+of another key unless ``--rerun`` is given,
 and a table is built only from cells of its own key (cells of earlier runs with the same
 configuration are included). One bench per ``--out``: ``OUT/.ni4c-bench.lock`` names the holder;
 a stale lock (its pid dead) is taken over. A cell that raises is recorded with its error and the
@@ -46,8 +51,13 @@ Pickles: a user's method or env entry point (objects passed in this run) is pick
 it, in memory, to this run's spawned workers (`benchmarks.cells.Task`); cells are JSON and npz
 files, and no pickle is ever read from a file.
 
-Exit status: 0 when the run completed (even if some cells failed), 2 on usage errors (a held
-lock and cells of another key included), 130 when interrupted.
+Nothing is written outside ``--out``: a symbolic link in it that leads outside (e.g. a planted
+``OUT/tb``) is refused before the run writes anything (`benchmarks.store.check_inside`).
+
+Exit status: 0 when the run completed (even if some cells failed), 1 when a file could not be
+written (a full disk: one line names the file and the error; every file is written atomically,
+so what was written stays whole and the same command resumes), 2 on usage errors (a held lock,
+cells of another key and a symbolic link out of ``--out`` included), 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -98,9 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.argv = list(sys.argv[1:] if argv is None else argv)
         try:
             run_bench(args)
-        except (store.LockHeld, Refused) as exc:
+        except (store.LockHeld, Refused, store.UnsafePath) as exc:
             print(f"ni4c-bench: error: {exc}", file=sys.stderr)
             return 2
+        except OSError as exc:  # a full disk, a folder that went away: one line, no traceback
+            where = f"{exc.filename}: " if exc.filename is not None else ""
+            print(f"ni4c-bench: error: {where}{exc.strerror or exc}", file=sys.stderr)
+            return 1
     except KeyboardInterrupt:
         print(f"\n{INTERRUPTED}", file=sys.stderr)
         return 130

@@ -14,7 +14,9 @@ run, see `Task.entry_point`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import importlib.util
 import json
 import os
 import pickle
@@ -42,7 +44,8 @@ from ni4c_learn.io import to_jsonable
 __all__ = [
     "Task", "EvalSettings", "CellOutput", "run_cell", "error_output", "simulate",
     "closed_loop_field", "env_tag", "paper_slice", "select_slice", "response_start", "make_env",
-    "key_versions", "SCHEMA",
+    "key_versions", "SCHEMA", "code_fingerprint", "resolve_options", "clear_resolutions",
+    "CODE_PACKAGES",
 ]
 
 SCHEMA = 2
@@ -63,6 +66,30 @@ def key_versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             out[dist] = None
     return out
+
+
+# Packages whose source files make a cell's code fingerprint (`code_fingerprint`).
+CODE_PACKAGES = ("ni4c_envs", "ni4c_learn", "baselines")
+_CODE: dict[str, str] = {}
+
+
+def code_fingerprint() -> str:
+    """``<ni4c version>+<12 hex digits>``: the ni4c version and a sha256 of every ``.py`` file
+    (relative path and bytes) of the installed `CODE_PACKAGES`, computed once per process.
+
+    Part of every cell's key (`Task.code`): a cell made by other code of the learner, the plants
+    or the baselines is recomputed, and the tables name the code of each cell."""
+    if "fp" not in _CODE:
+        h = hashlib.sha256()
+        for pkg in CODE_PACKAGES:
+            spec = importlib.util.find_spec(pkg)
+            for root in sorted((spec.submodule_search_locations or []) if spec else []):
+                for path in sorted(Path(root).rglob("*.py")):
+                    h.update(f"{pkg}/{path.relative_to(root).as_posix()}\0".encode())
+                    h.update(path.read_bytes())
+                    h.update(b"\0")
+        _CODE["fp"] = f"{key_versions().get('ni4c')}+{h.hexdigest()[:12]}"
+    return _CODE["fp"]
 
 
 def _digest(obj: Any) -> str:
@@ -107,9 +134,14 @@ class Task:
     """Everything one cell needs; ``cell_key`` hashes everything that changes its result.
 
     Fields in the key: ``env_id``, ``env_kwargs``, ``method``, ``seed``, ``budget_level``,
-    ``options`` (constructor options), ``budget`` (fit budget), ``eval`` and ``versions``. The
-    others say where (``out_dir``, driver-side only) and how (``quiet``, ``entry_point``,
-    ``factory_pickle``, ``in_process``) the cell runs. Mapping fields make a `Task` unhashable:
+    ``options`` (constructor options), ``budget`` (fit budget), ``eval``, ``versions`` and
+    ``code`` (`code_fingerprint`; empty: this process's), and ``resolved_options``: every option
+    of the method as its constructor resolves them (`resolve_options`), so that a changed default
+    changes the key. ``resolution`` carries those, computed once by the driver, to the worker
+    (it is used only while the task's method, env, seed and options are those it was computed
+    for; a `dataclasses.replace` that changes them resolves again). The others say where
+    (``out_dir``, driver-side only) and how (``quiet``, ``entry_point``, ``factory_pickle``,
+    ``in_process``) the cell runs. Mapping fields make a `Task` unhashable:
     use ``cell_key`` (or ``(env_tag, stem)``) as a dictionary key.
 
     ``entry_point`` re-registers a user's env in a spawned worker: an import string, or *bytes
@@ -135,6 +167,10 @@ class Task:
     max_episode_steps: int | None = None
     factory_pickle: bytes | None = field(default=None, repr=False)
     in_process: bool = False
+    code: str = ""
+    tmp_root: str = ""
+    resolution: tuple[str, Mapping[str, Any]] | None = field(default=None, repr=False,
+                                                             compare=False)
 
     @property
     def stem(self) -> str:
@@ -150,7 +186,31 @@ class Task:
     def key_payload(self) -> dict[str, Any]:
         """Everything that changes the cell's result (hashed into `cell_key`)."""
         return {**self.table_payload(), "method": self.method, "seed": int(self.seed),
-                "options": dict(self.options), "budget": dict(self.budget)}
+                "options": dict(self.options), "budget": dict(self.budget),
+                "resolved": self.resolved_options, "code": self.code or code_fingerprint()}
+
+    def _resolution_sig(self) -> str:
+        fp = self.factory_pickle
+        return _digest({"env_id": self.env_id, "env_kwargs": dict(self.env_kwargs),
+                        "method": self.method, "seed": int(self.seed),
+                        "options": dict(self.options),
+                        "factory": None if fp is None else hashlib.sha256(fp).hexdigest()})
+
+    @property
+    def resolved_options(self) -> dict[str, Any]:
+        """Every option of the cell's method as its constructor resolves them
+        (`resolve_options`; from ``resolution`` when it was computed for this task)."""
+        sig = self._resolution_sig()
+        if self.resolution is not None and self.resolution[0] == sig:
+            return dict(self.resolution[1])
+        if sig not in _RESOLVED:
+            _RESOLVED[sig] = resolve_options(self)
+        return dict(_RESOLVED[sig])
+
+    def resolved(self) -> Task:
+        """This task with its `resolved_options` attached (a worker need not resolve them)."""
+        return dataclasses.replace(self, resolution=(self._resolution_sig(),
+                                                     self.resolved_options))
 
     @property
     def cell_key(self) -> str:
@@ -256,6 +316,7 @@ def base_record(task: Task) -> dict[str, Any]:
         "options": dict(task.options),
         "budget": dict(task.budget),
         "eval": task.eval.to_dict(),
+        "code": task.code or code_fingerprint(),
     }
 
 
@@ -273,6 +334,83 @@ def _read_tree(root: Path) -> dict[str, bytes]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+_RESOLVED: dict[str, dict[str, Any]] = {}
+_ENVS: dict[str, Any] = {}
+
+
+def _plain(v: Any) -> Any:
+    """``v`` as JSON (`to_jsonable`) when it is data; ``<TypeName>`` for any other object (its
+    repr could name a memory address, which would change the key from run to run)."""
+    if v is None or isinstance(v, (bool, int, float, str, np.generic, np.ndarray)):
+        return to_jsonable(v)
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, type):
+        return f"<class {v.__module__}.{v.__qualname__}>"
+    return f"<{type(v).__qualname__}>"
+
+
+def clear_resolutions() -> None:
+    """Forget the resolved options (and envs) cached in this process: a run starts afresh, so
+    a default changed since the previous run in the same process is seen."""
+    _RESOLVED.clear()
+    for env in _ENVS.values():
+        try:
+            env.close()
+        except Exception:  # noqa: BLE001 - closing is a courtesy
+            pass
+    _ENVS.clear()
+
+
+def resolve_options(task: Task) -> dict[str, Any]:
+    """Every option of ``task``'s method as its constructor resolves them, without fitting.
+
+    The method is built as the cell builds it (``factory(env, seed=seed, **options)``) and asked,
+    in this order:
+
+    1. ``resolved_options()``, when the instance has it: its mapping;
+    2. ``config.flat()``, when its ``config`` has ``flat`` (`ni4c_learn.NI4C`: the
+       `ni4c_learn.config.NI4CConfig` by flat name, presets and defaults resolved), plus any given
+       option it does not hold (``preset``);
+    3. otherwise the given options plus, for every name of ``option_names()`` not given, the
+       instance's attribute of that name where it has one (LQR: ``horizon``, ``n_select``, ...),
+       and the items of a ``hyperparameters`` mapping (PPO's resolved settings).
+
+    Values that are not data (classes, functions, objects) are recorded by their type name. A
+    method whose construction raises gives ``{"unresolved": "<type>: <message>"}`` (its cell
+    fails at ``init`` and says why).
+    """
+    try:
+        _ensure_registered(task)
+        ekey = _digest({"id": task.env_id, "kwargs": dict(task.env_kwargs)})
+        if ekey not in _ENVS:
+            _ENVS[ekey] = make_env(task.env_id, task.env_kwargs)
+        factory = _resolve_factory(task)
+        inst = factory(_ENVS[ekey], seed=int(task.seed), **dict(task.options))
+    except Exception as exc:  # noqa: BLE001 - the cell itself reports the failure
+        return {"unresolved": f"{type(exc).__name__}: {exc}"}
+    given = dict(task.options)
+    fn = getattr(inst, "resolved_options", None)
+    flat = getattr(getattr(inst, "config", None), "flat", None)
+    if callable(fn):
+        out = dict(fn())
+    elif callable(flat):
+        out = {**given, **dict(flat())}
+    else:
+        out = dict(given)
+        names = factory.option_names() if callable(getattr(factory, "option_names", None)) else ()
+        for name in sorted(names):
+            if name not in out and hasattr(inst, name):
+                out[name] = getattr(inst, name)
+        hyper = getattr(inst, "hyperparameters", None)
+        if isinstance(hyper, Mapping):
+            for k, v in hyper.items():
+                out.setdefault(str(k), v)
+    return {str(k): _plain(out[k]) for k in sorted(out, key=str)}
+
+
 def run_cell(task: Task) -> CellOutput:
     """Train, save, reload and evaluate one cell; return everything, write nothing.
 
@@ -287,7 +425,8 @@ def run_cell(task: Task) -> CellOutput:
     model_files: dict[str, bytes] = {}
     tb_files: dict[str, bytes] = {}
     phase = "setup"
-    with tempfile.TemporaryDirectory(prefix="ni4c-cell-") as tmp:
+    tmp_root = task.tmp_root if task.tmp_root and os.path.isdir(task.tmp_root) else None
+    with tempfile.TemporaryDirectory(prefix="ni4c-cell-", dir=tmp_root) as tmp:
         tmp_path = Path(tmp)
         try:
             _ensure_registered(task)

@@ -1,8 +1,8 @@
 """The `ni4c-bench` command line: the parser and the resolution of its arguments.
 
 `parse_args` resolves budgets and evaluation settings, and checks envs, methods, budget options
-(against the method's ``option_names()``), seeds (>= 0) and ``--out``: every problem is a usage
-error (exit status 2).
+(against the method's ``option_names()``), seeds and ``--eval-seed`` (>= 0) and ``--out``: every
+problem is a usage error (exit status 2).
 
 `parse_kwargs` (``KEY=VALUE`` tokens to a dict of Python literals, `ni4c_learn.cli`'s) is handed
 on from here to every module of `benchmarks` that parses such options.
@@ -82,6 +82,16 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"the seed must be >= 0, got {text!r}")
+    return v
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -133,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ROA map points per axis (default 101; --quick 41)")
     p.add_argument("--horizon", type=_positive_float, default=None,
                    help="seconds simulated per ROA start (default 20)")
-    p.add_argument("--eval-seed", type=int, default=DEFAULT_EVAL_SEED,
+    p.add_argument("--eval-seed", type=_seed, default=DEFAULT_EVAL_SEED,
                    help="seed of the ROA starts, shared by every cell "
                    f"(default {DEFAULT_EVAL_SEED})")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

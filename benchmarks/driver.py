@@ -32,7 +32,6 @@ from benchmarks.cells import (
 )
 from benchmarks.cli_args import default_jobs
 from benchmarks.tables import write_env_report
-from ni4c_learn.io import atomic_write_json
 
 __all__ = ["make_tasks", "run_cells", "versions", "Refused"]
 
@@ -98,9 +97,12 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
     """The run's cells (env-major, then method, then seed)."""
     import gymnasium as gym
 
+    from benchmarks import cells
     from ni4c_learn.judge import methods as registry
 
+    cells.clear_resolutions()
     vers = key_versions()
+    code = cells.code_fingerprint()
     quiet = args.jobs > 1 or not sys.stderr.isatty()
     factories: dict[str, tuple[bytes | None, bool]] = {}
     for m in args.methods:
@@ -134,9 +136,9 @@ def make_tasks(args: argparse.Namespace, out: Path) -> list[Task]:
                     options=budget["init"], budget=budget["fit"], eval=ev, versions=vers,
                     out_dir=str(out), quiet=quiet, entry_point=entry,
                     max_episode_steps=gspec.max_episode_steps, factory_pickle=fpickle,
-                    in_process=m_in_proc or env_in_proc,
+                    in_process=m_in_proc or env_in_proc, code=code,
                 ))
-    return scale.expand_tasks(tasks, getattr(args, "sweep", None))
+    return [t.resolved() for t in scale.expand_tasks(tasks, getattr(args, "sweep", None))]
 
 
 def _expected_key(like: Task) -> Callable[[str, int], str | None]:
@@ -171,7 +173,8 @@ def run_cells(args: argparse.Namespace, out: Path, backend: Backend,
     figures. ``run_only``: cell keys of the head-to-head cells to run (None: all of them).
 
     The caller holds ``out``'s `store.RunLock`. Raises `Refused` when cells or tables of another
-    key would be overwritten (without ``--rerun``).
+    key would be overwritten (without ``--rerun``), and `store.UnsafePath` (before anything is
+    written) when a symbolic link would lead a path it writes out of ``out``.
 
     Returns
     -------
@@ -186,9 +189,17 @@ def run_cells(args: argparse.Namespace, out: Path, backend: Backend,
         conflicts = store.key_conflicts(tasks)
         if conflicts:
             raise Refused(_refusal(conflicts))
+    for path in [out / "config.json", out / "studies", out / store.TMP_NAME] + [
+            out / spec["tag"] / name for spec in args.envs
+            for name in ("config.json", "table.md", "table.csv", "summary.csv", "results.json",
+                         "cells")]:
+        store.check_inside(path, out)
+    for t in tasks:
+        for path in store.task_paths(t):
+            store.check_inside(path, out)
     config = _resolved_config(args)
     config["versions"] = versions()
-    atomic_write_json(out / "config.json", config, sort_keys=False)
+    store.write_json(out / "config.json", config, sort_keys=False)
     env_cfgs = {}
     for spec in args.envs:
         env_tasks = [t for t in head if t.env_tag == spec["tag"]]
@@ -196,16 +207,24 @@ def run_cells(args: argparse.Namespace, out: Path, backend: Backend,
             **config, "env": {"id": spec["id"], "kwargs": spec["kwargs"], "tag": spec["tag"]},
             "table_key": env_tasks[0].table_key, "table": env_tasks[0].table_payload(),
         }
-        atomic_write_json(out / spec["tag"] / "config.json", env_cfgs[spec["tag"]],
-                          sort_keys=False)
+        store.write_json(out / spec["tag"] / "config.json", env_cfgs[spec["tag"]],
+                         sort_keys=False)
     store.clean_stale_tmp({t.cell_json.parent for t in tasks})
-    todo = [t for t in tasks if args.rerun or not store.finished(t)]
+    stale = [] if args.rerun else store.stale_cells(tasks)
+    tmp_root = str(store.reset_tmp(out))
+    todo = [dataclasses.replace(t.resolved(), tmp_root=tmp_root)
+            for t in tasks if args.rerun or not store.finished(t)]
     todo.sort(key=lambda t: -_budgets.cost_hint(t.method))  # longest first (stable)
     skipped = len(tasks) - len(todo)
     with tqdm(total=len(tasks), initial=skipped, desc="ni4c-bench cells", unit="cell",
               disable=None, file=sys.stderr) as progress:
         if skipped:
             progress.write(f"resuming: {skipped} finished cell(s) skipped", file=sys.stderr)
+        if stale:
+            shown = "".join(f"\n  {s}" for s in stale[:5])
+            more = f"\n  ... and {len(stale) - 5} more" if len(stale) > 5 else ""
+            progress.write(f"recomputing {len(stale)} cell(s) made by other code or under other "
+                           f"option defaults:{shown}{more}", file=sys.stderr)
 
         def on_result(task: Task, output: CellOutput) -> None:
             rec = store.write_cell(task, output)
@@ -219,7 +238,10 @@ def run_cells(args: argparse.Namespace, out: Path, backend: Backend,
             progress.update(1)
             progress.write(msg, file=sys.stderr)
 
-        backend.run(todo, on_result)
+        try:
+            backend.run(todo, on_result)
+        finally:  # the workers are done or stopped: what a killed one left goes too
+            store.reset_tmp(out, keep=False)
 
     dirs = {}
     for spec in args.envs:

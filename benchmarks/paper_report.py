@@ -6,7 +6,9 @@ Usage::
         --results benchmarks/results/paper_budget] [--readme README.md] \\
         [--results-doc docs/results.md] [--root .] [--print]
 
-Every number written comes from a JSON table a bench or suite run committed: per plant, the
+A committed file that is not JSON, or does not hold what the report reads (wrong types), is an
+error naming the file (exit status 2), never a traceback. Every number written comes from a
+JSON table a bench or suite run committed: per plant, the
 first ``--results`` folder holding ``<plant>/results.json`` (the head-to-head) and, for the
 studies, ``<folder>/studies/<name>/table.json``; the record's time sums the cells' own JSON
 records. What no folder holds is reported as *not run*, never filled in. Three sections, each
@@ -21,11 +23,12 @@ so the output does not depend on where the files are written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,16 +66,105 @@ def _label(env_id: str, kw: dict[str, Any]) -> str:
                      if kw else "")
 
 
-def _load(path: Path) -> dict[str, Any] | None:
+class ReportError(ValueError):
+    """A committed file does not hold what the report reads (its message names the file)."""
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _results_problem(res: dict[str, Any]) -> str | None:
+    """What a plant's ``results.json`` lacks of what the report reads, or None."""
+    from benchmarks.store import record_problem
+
+    summary, cells, cfg = res.get("summary"), res.get("cells"), res.get("config")
+    if summary is not None and not isinstance(summary, dict):
+        return f"summary is {type(summary).__name__}, expected an object"
+    for m, entry in (summary or {}).items():
+        if not isinstance(entry, dict):
+            return f"summary.{m} is {entry!r}, expected an object"
+        for key, stat in entry.items():
+            if key in ("seeds", "seeds_ok"):
+                if stat is not None and not isinstance(stat, list):
+                    return f"summary.{m}.{key} is {stat!r}, expected a list"
+            elif stat is not None and not isinstance(stat, dict):
+                return f"summary.{m}.{key} is {stat!r}, expected an object"
+            elif stat and not all(stat.get(k) is None or _is_number(stat[k])
+                                  for k in ("mean", "std")):
+                return f"summary.{m}.{key} is {stat!r}, expected numbers for mean and std"
+    if cells is not None and not isinstance(cells, list):
+        return f"cells is {type(cells).__name__}, expected a list"
+    for i, c in enumerate(cells or []):
+        problem = record_problem(c)
+        if problem:
+            return f"cells[{i}]: {problem}"
+        roa = c.get("roa") or {}
+        if c["status"] == "ok" and roa and not (
+                isinstance(roa.get("ci95"), list) and all(_is_number(v) for v in roa["ci95"])):
+            return f"cells[{i}].roa.ci95 is {roa.get('ci95')!r}, expected two numbers"
+    if cfg is not None and not isinstance(cfg, dict):
+        return f"config is {type(cfg).__name__}, expected an object"
+    if isinstance(cfg, dict) and cfg.get("seeds") is not None and not isinstance(cfg["seeds"],
+                                                                                 list):
+        return f"config.seeds is {cfg['seeds']!r}, expected a list"
+    return None
+
+
+def _table_problem(tab: dict[str, Any]) -> str | None:
+    rows = tab.get("rows")
+    if rows is not None and not (isinstance(rows, list) and all(isinstance(r, dict)
+                                                                for r in rows)):
+        return "rows is not a list of objects"
+    return None
+
+
+def _cell_problem(rec: dict[str, Any]) -> str | None:
+    for key in ("cell_seconds", "study_seconds"):
+        if rec.get(key) is not None and not _is_number(rec[key]):
+            return f"{key} is {rec[key]!r}, expected a number"
+    return None
+
+
+_CHECKS = {"results": _results_problem, "table": _table_problem, "cell": _cell_problem}
+
+
+def _load(path: Path, kind: str = "cell") -> dict[str, Any] | None:
+    """The JSON object in ``path`` (None when there is no such file). `ReportError`, naming the
+    file, when it is not JSON, not an object, or lacks what the report reads from a file of its
+    ``kind`` (``"results"``, ``"table"`` or ``"cell"``)."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
+        text = path.read_text()
+    except OSError:
         return None
+    try:
+        obj = json.loads(text)
+    except ValueError as exc:
+        raise ReportError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise ReportError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    problem = _CHECKS[kind](obj)
+    if problem:
+        raise ReportError(f"{path}: {problem}")
+    return obj
+
+
+@contextlib.contextmanager
+def _reading(folders: Sequence[Path], study: str) -> Iterator[None]:
+    """Turn a study row the report cannot read into a `ReportError` naming its table."""
+    try:
+        yield
+    except ReportError:
+        raise
+    except (TypeError, KeyError, AttributeError, ValueError, IndexError) as exc:
+        where, _ = _study(folders, study)
+        raise ReportError(f"{where / 'table.json' if where else study}: a row lacks what the "
+                          f"report reads ({type(exc).__name__}: {exc})") from None
 
 
 def _plant_results(folders: Sequence[Path], tag: str) -> tuple[Path | None, dict | None]:
     for f in folders:
-        res = _load(f / tag / "results.json")
+        res = _load(f / tag / "results.json", "results")
         if res is not None:
             return f / tag, res
     return None, None
@@ -80,7 +172,7 @@ def _plant_results(folders: Sequence[Path], tag: str) -> tuple[Path | None, dict
 
 def _study(folders: Sequence[Path], name: str) -> tuple[Path | None, dict | None]:
     for f in folders:
-        tab = _load(f / "studies" / name / "table.json")
+        tab = _load(f / "studies" / name / "table.json", "table")
         if tab is not None:
             return f / "studies" / name, tab
     return None, None
@@ -212,8 +304,11 @@ def suite_time_note(folder: Path) -> str:
     """The committed record's time: every cell's own seconds and every study's, summed."""
     per_method: dict[str, float] = {}
     for rec_path in folder.glob("*/cells/*.json"):
-        rec = _load(rec_path) or {}
+        rec = _load(rec_path, "cell") or {}
         if rec.get("status") == "ok" and rec.get("cell_seconds"):
+            if not isinstance(rec.get("method"), str):
+                raise ReportError(f"{rec_path}: method is {rec.get('method')!r}, expected a "
+                                  "string")
             per_method[rec["method"]] = per_method.get(rec["method"], 0.0) + rec["cell_seconds"]
     study_recs = [_load(r) or {} for r in folder.glob("studies/*/*/cells/*.json")]
     study_cells = sum(r.get("cell_seconds") or 0.0 for r in study_recs if r.get("status") == "ok")
@@ -335,68 +430,74 @@ def _claims(folders: Sequence[Path]) -> list[tuple[str, str, str, str]]:
                     f"{COMPARABLE:.2f}) to the baselines'", _f(p), _f(o) + best, _verdict(ok)))
     out.append(_beyond_training_claim(folders))
     out.append(_cart_drift_claim(folders))
-    out.append(_sample_efficiency_claim(folders))
-    rw = _rows(folders, "random_weights")
-    if rw:
-        th = [r for r in rw if r["field"].startswith("Theorem")]
-        pl = [r for r in rw if r["field"].startswith("plain")]
-        ok = all(r["converged"] == 1.0 and r["max_vdot_plus_alpha_v"] <= 1e-4 for r in th)
-        out.append(("Random weights: Theorem-1 f_s is stable without training, a plain MLP is "
-                    "not (starts decayed at rate α)",
-                    _f(min(r["converged"] for r in th)),
-                    f"plain MLP {_f(max(r['converged'] for r in pl))}", _verdict(ok)))
-    else:
-        out.append(("Random weights: Theorem-1 f_s is stable without training", "–", "–",
-                    _verdict(None)))
-    al = _rows(folders, "alpha")
-    if al:
-        def spread(plant: str) -> float | None:
-            """Settling-time spread over α; None unless every α's response settled."""
-            ts = [r.get("settling_s") for r in al if r["plant"] == plant]
-            return None if len(ts) < 2 or None in ts else max(ts) - min(ts)
+    with _reading(folders, "sample_efficiency"):
+        out.append(_sample_efficiency_claim(folders))
+    with _reading(folders, "random_weights"):
+        rw = _rows(folders, "random_weights")
+        if rw:
+            th = [r for r in rw if r["field"].startswith("Theorem")]
+            pl = [r for r in rw if r["field"].startswith("plain")]
+            ok = all(r["converged"] == 1.0 and r["max_vdot_plus_alpha_v"] <= 1e-4 for r in th)
+            out.append(("Random weights: Theorem-1 f_s is stable without training, a plain MLP is "
+                        "not (starts decayed at rate α)",
+                        _f(min(r["converged"] for r in th)),
+                        f"plain MLP {_f(max(r['converged'] for r in pl))}", _verdict(ok)))
+        else:
+            out.append(("Random weights: Theorem-1 f_s is stable without training", "–", "–",
+                        _verdict(None)))
+    with _reading(folders, "alpha"):
+        al = _rows(folders, "alpha")
+        if al:
+            def spread(plant: str) -> float | None:
+                """Settling-time spread over α; None unless every α's response settled."""
+                ts = [r.get("settling_s") for r in al if r["plant"] == plant]
+                return None if len(ts) < 2 or None in ts else max(ts) - min(ts)
 
-        pend = [spread("NLinkPendulum-v0 (n=2)"), spread("CartPole-NI4C-v0")]
-        veh = spread("VehiclePath-v0")
-        ok = None if veh is None or None in pend else min(pend) > veh
-        out.append(("α changes the pendulums' responses much more than the vehicle's "
-                    "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)",
-                    " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–",
-                    _verdict(ok) if ok is not None else
-                    "no verdict: a response did not settle (or is missing) at some α"))
-    else:
-        out.append(("α changes the pendulums' responses more than the vehicle's", "–", "–",
-                    _verdict(None)))
-    dp = _rows(folders, "depth")
-    if dp:
-        def delta(plant: str) -> float | None:
-            r2 = next((r.get("roa") for r in dp if r["plant"] == plant and r["depth"] == 2), None)
-            r3 = next((r.get("roa") for r in dp if r["plant"] == plant and r["depth"] == 3), None)
-            return None if r2 is None or r3 is None else r2 - r3
+            pend = [spread("NLinkPendulum-v0 (n=2)"), spread("CartPole-NI4C-v0")]
+            veh = spread("VehiclePath-v0")
+            ok = None if veh is None or None in pend else min(pend) > veh
+            out.append(("α changes the pendulums' responses much more than the vehicle's "
+                        "(settling-time spread over α, 2-link / cart-pole vs vehicle, s)",
+                        " / ".join(_f(v, 2) for v in pend) + f" vs {_f(veh, 2)}", "–",
+                        _verdict(ok) if ok is not None else
+                        "no verdict: a response did not settle (or is missing) at some α"))
+        else:
+            out.append(("α changes the pendulums' responses more than the vehicle's", "–", "–",
+                        _verdict(None)))
+    with _reading(folders, "depth"):
+        dp = _rows(folders, "depth")
+        if dp:
+            def delta(plant: str) -> float | None:
+                r2, r3 = (next((r.get("roa") for r in dp
+                                if r["plant"] == plant and r["depth"] == d), None) for d in (2, 3))
+                return None if r2 is None or r3 is None else r2 - r3
 
-        d2, dv = delta("NLinkPendulum-v0 (n=2)"), delta("VehiclePath-v0")
-        ok = None if d2 is None or dv is None else (d2 < 0 and abs(dv) <= COMPARABLE)
-        out.append(("Depth: 2 layers reduce the 2-link's ROA slightly, the vehicle's barely "
-                    "(ROA(2) − ROA(3), 2-link / vehicle)", f"{_f(d2)} / {_f(dv)}", "–",
-                    _verdict(ok)))
-    else:
-        out.append(("Depth: 2 vs 3 hidden layers", "–", "–", _verdict(None)))
-    a2 = _rows(folders, "algorithm2")
-    if a2:
-        rounds = [r for r in a2 if isinstance(r.get("round"), int)]
-        ok = len(rounds) >= 2 and rounds[-1]["roa"] > rounds[0]["roa"]
-        out.append(("Algorithm 2: the ROA grows from round 1 to the last round (2-link)",
-                    " → ".join(_f(r["roa"]) for r in rounds), "–", _verdict(ok)))
-    else:
-        out.append(("Algorithm 2: the ROA grows round by round", "–", "–", _verdict(None)))
-    mc = _rows(folders, "mc_dropout")
-    if mc:
-        r = next((r for r in mc if r["region"] == "outside training box"), None)
-        v = None if r is None else r.get("never_fails")
-        ok = None if v is None else v >= 0.1
-        out.append(("MC dropout: never fails on a significant part (≥ 10%) of the slice outside "
-                    "the training box", _f(v), "–", _verdict(ok)))
-    else:
-        out.append(("MC dropout: robust outside the training domain", "–", "–", _verdict(None)))
+            d2, dv = delta("NLinkPendulum-v0 (n=2)"), delta("VehiclePath-v0")
+            ok = None if d2 is None or dv is None else (d2 < 0 and abs(dv) <= COMPARABLE)
+            out.append(("Depth: 2 layers reduce the 2-link's ROA slightly, the vehicle's barely "
+                        "(ROA(2) − ROA(3), 2-link / vehicle)", f"{_f(d2)} / {_f(dv)}", "–",
+                        _verdict(ok)))
+        else:
+            out.append(("Depth: 2 vs 3 hidden layers", "–", "–", _verdict(None)))
+    with _reading(folders, "algorithm2"):
+        a2 = _rows(folders, "algorithm2")
+        if a2:
+            rounds = [r for r in a2 if isinstance(r.get("round"), int)]
+            ok = len(rounds) >= 2 and rounds[-1]["roa"] > rounds[0]["roa"]
+            out.append(("Algorithm 2: the ROA grows from round 1 to the last round (2-link)",
+                        " → ".join(_f(r["roa"]) for r in rounds), "–", _verdict(ok)))
+        else:
+            out.append(("Algorithm 2: the ROA grows round by round", "–", "–", _verdict(None)))
+    with _reading(folders, "mc_dropout"):
+        mc = _rows(folders, "mc_dropout")
+        if mc:
+            r = next((r for r in mc if r["region"] == "outside training box"), None)
+            v = None if r is None else r.get("never_fails")
+            ok = None if v is None else v >= 0.1
+            out.append(("MC dropout: never fails on a significant part (≥ 10%) of the slice "
+                        "outside the training box", _f(v), "–", _verdict(ok)))
+        else:
+            out.append(("MC dropout: robust outside the training domain", "–", "–", _verdict(None)))
     return out
 
 

@@ -3,6 +3,7 @@
 Layout under ``OUT``::
 
     OUT/.ni4c-bench.lock                      the running bench's pid (one bench per OUT)
+    OUT/.ni4c-tmp/                            the cells' temporary folders (during a run only)
     OUT/<env-tag>/config.json                 the env's resolved config, with its table_key
     OUT/<env-tag>/cells/<method>_seed<k>.json the cell's record (its cell_key and table_key)
     OUT/<env-tag>/cells/<method>_seed<k>.npz  its arrays
@@ -27,6 +28,7 @@ import json
 import os
 import shutil
 import socket
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -36,11 +38,14 @@ from typing import Any
 import numpy as np
 
 from benchmarks.cells import CellOutput, Task
-from ni4c_learn.io import atomic_write_bytes, atomic_write_text, to_jsonable
+from ni4c_learn.io import atomic_write_bytes, to_jsonable
 
 __all__ = ["write_cell", "read_record", "finished", "key_conflicts", "table_records",
-           "portable", "portable_argv", "record_text", "write_record",
-           "RunLock", "LockHeld", "LOCK_NAME"]
+           "portable", "portable_argv", "record_text", "write_record", "write_bytes",
+           "write_text", "write_json",
+           "RunLock", "LockHeld", "LOCK_NAME", "UnsafePath", "check_inside", "stale_cells",
+           "read_cell", "record_problem",
+           "proc_start", "boot_id", "reset_tmp", "TMP_NAME"]
 
 LOCK_NAME = ".ni4c-bench.lock"
 
@@ -54,9 +59,32 @@ def record_text(obj: Any) -> str:
     return "{\n" + body + "\n}\n"
 
 
+def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (`ni4c_learn.io.atomic_write_bytes`: the old file
+    stays whole until the new one is complete). Every file the driver writes goes through here,
+    so an `OSError` (a full disk) always names the file: one without a file name is raised again
+    with ``path`` as its ``filename``."""
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write UTF-8 ``text`` atomically (`write_bytes`)."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path: str | os.PathLike[str], obj: Any, sort_keys: bool = True) -> None:
+    """JSON-dump ``to_jsonable(obj)`` (indented) atomically (`write_bytes`)."""
+    write_text(path, json.dumps(to_jsonable(obj), indent=2, sort_keys=sort_keys) + "\n")
+
+
 def write_record(path: str | os.PathLike[str], obj: dict[str, Any]) -> None:
     """Write a record (`record_text`) atomically."""
-    atomic_write_text(path, record_text(obj))
+    write_text(path, record_text(obj))
 
 
 def portable(path: str | os.PathLike[str], root: str | os.PathLike[str]) -> str:
@@ -78,21 +106,59 @@ def portable_argv(argv: Sequence[str], root: str | os.PathLike[str]) -> list[str
     return out
 
 
+class UnsafePath(Exception):
+    """A path the bench would write lies outside ``--out`` (through a symbolic link)."""
+
+
+def check_inside(path: str | os.PathLike[str], root: str | os.PathLike[str]) -> None:
+    """Raise `UnsafePath` unless writing ``path`` stays inside ``root`` (the ``--out`` folder).
+
+    ``path`` is checked before it is resolved: it must lie under ``root`` as written, and no
+    folder or file on the way from ``root`` to it may be a symbolic link that leads outside
+    ``root`` (a link that stays inside is fine; ``root`` itself may be a link).
+    """
+    root_abs = os.path.abspath(root)
+    rel = os.path.relpath(os.path.abspath(path), root_abs)
+    if rel == os.pardir or rel.startswith(os.pardir + os.sep) or os.path.isabs(rel):
+        raise UnsafePath(f"{path} lies outside --out {root}")
+    real_root = Path(root_abs).resolve()
+    cur = Path(root_abs)
+    for part in Path(rel).parts:
+        if part == os.curdir:
+            continue
+        cur = cur / part
+        if cur.is_symlink():
+            target = cur.resolve()
+            if target != real_root and real_root not in target.parents:
+                raise UnsafePath(f"{cur} is a symbolic link to {target}, outside --out {root}: "
+                                 "remove the link, or use another --out")
+        elif not cur.exists():
+            return
+
+
+def task_paths(task: Task) -> list[Path]:
+    """Every path `write_cell` writes for ``task``."""
+    return [task.cell_json, task.cell_npz, task.model_dir, task.tb_dir]
+
+
 def _write_tree(root: Path, files: dict[str, bytes]) -> None:
     root.mkdir(parents=True, exist_ok=True)
     for rel, data in files.items():
         target = (root / rel).resolve()
         if root.resolve() not in target.parents:
             raise ValueError(f"model/TensorBoard file {rel!r} escapes its folder")
-        atomic_write_bytes(target, data)
+        write_bytes(target, data)
 
 
 def write_cell(task: Task, output: CellOutput) -> dict[str, Any]:
     """Write a cell's model, arrays, TensorBoard files and (last) its JSON record, atomically.
 
     Returns the record as written (``model_path``, ``arrays`` and ``tensorboard`` added; their
-    paths relative to the task's ``out_dir``).
+    paths relative to the task's ``out_dir``). Raises `UnsafePath` (writing nothing) when a
+    symbolic link would lead one of its paths out of the task's ``out_dir``.
     """
+    for path in task_paths(task):
+        check_inside(path, task.out_dir)
     rec = dict(output.record)
     cell_json = task.cell_json
     cell_json.parent.mkdir(parents=True, exist_ok=True)
@@ -111,7 +177,7 @@ def write_cell(task: Task, output: CellOutput) -> dict[str, Any]:
         rec["model_path"] = portable(model_dir / "model", task.out_dir)
         buf = io.BytesIO()
         np.savez_compressed(buf, **output.arrays)
-        atomic_write_bytes(task.cell_npz, buf.getvalue())
+        write_bytes(task.cell_npz, buf.getvalue())
         rec["arrays"] = task.cell_npz.name
     shutil.rmtree(task.tb_dir, ignore_errors=True)
     if output.tb_files:
@@ -160,9 +226,100 @@ def read_record(path: Path) -> dict[str, Any] | None:
     return rec if isinstance(rec, dict) else None
 
 
+_NUMBER = (int, float)
+# The fields the tables and figures read from a cell record, and the types they must have
+# (a missing field, or null, is always fine except for the first three).
+_REQUIRED = {"method": str, "seed": int, "status": str}
+_FIELDS: dict[str, Any] = {
+    "samples_used": _NUMBER, "plant_samples": _NUMBER, "fit_seconds": _NUMBER,
+    "eval_seconds": _NUMBER, "certify_seconds": _NUMBER, "cell_seconds": _NUMBER,
+    "code": str, "cell_key": str, "table_key": str, "arrays": str, "model_path": str,
+    "error": dict, "load_error": dict, "options": dict, "budget": dict, "key": dict,
+    "learning_curves": {"*": [_NUMBER]},
+    "extras": {"tuning_steps": _NUMBER},
+    "roa": {"fraction": _NUMBER, "fraction_inside_train": _NUMBER,
+            "fraction_outside_train": _NUMBER, "n": _NUMBER, "n_inside_train": _NUMBER,
+            "n_outside_train": _NUMBER, "ci95": "pair", "ci95_inside_train": "pair",
+            "ci95_outside_train": "pair"},
+    "roa_loose": {"fraction": _NUMBER, "ci95": "pair", "v_threshold": _NUMBER},
+    "roa_exempt": {"pole_only": {"fraction": _NUMBER, "ci95": "pair"}},
+    "certified": {"error": dict, "classifier": {"contained_failed": _NUMBER},
+                  "fraction": _NUMBER, "fraction_ci95": "pair", "c": _NUMBER,
+                  "plant_queries": _NUMBER, "confidence": _NUMBER},
+}
+
+
+def _type_problem(name: str, value: Any, spec: Any) -> str | None:
+    if value is None:
+        return None
+    if spec == "pair":
+        if (isinstance(value, list) and len(value) == 2
+                and all(v is None or (isinstance(v, _NUMBER) and not isinstance(v, bool))
+                        for v in value)):
+            return None
+        return f"{name} is {value!r}, expected a list of two numbers"
+    if isinstance(spec, list):  # a list of values of spec[0]
+        if not isinstance(value, list):
+            return f"{name} is {value!r}, expected a list"
+        for i, v in enumerate(value):
+            problem = _type_problem(f"{name}[{i}]", v, spec[0])
+            if problem:
+                return problem
+        return None
+    if isinstance(spec, dict):
+        if not isinstance(value, dict):
+            return f"{name} is {value!r}, expected an object"
+        for key, v in value.items():
+            sub = spec.get(key, spec.get("*"))
+            problem = None if sub is None else _type_problem(f"{name}.{key}", v, sub)
+            if problem:
+                return problem
+        return None
+    if isinstance(value, bool) and spec is not bool or not isinstance(value, spec):
+        kind = {str: "a string", int: "an integer", dict: "an object"}.get(spec, "a number")
+        return f"{name} is {value!r}, expected {kind}"
+    return None
+
+
+def record_problem(rec: Any) -> str | None:
+    """What makes ``rec`` unusable as a cell record (a field the tables read has the wrong type,
+    or ``method``, ``seed`` or ``status`` is missing), or None when it is usable."""
+    if not isinstance(rec, dict):
+        return f"expected a JSON object, got {type(rec).__name__}"
+    for name, spec in _REQUIRED.items():
+        if rec.get(name) is None:
+            return f"{name} is missing"
+        problem = _type_problem(name, rec[name], spec)
+        if problem:
+            return problem
+    for name, spec in _FIELDS.items():
+        problem = _type_problem(name, rec.get(name), spec)
+        if problem:
+            return problem
+    return None
+
+
+_WARNED: set[tuple[str, str]] = set()
+
+
+def read_cell(path: Path) -> dict[str, Any] | None:
+    """A cell record (`read_record`) that the tables can use, or None: missing, unreadable, or
+    malformed (`record_problem`; then a warning naming the file goes to stderr, once)."""
+    rec = read_record(path)
+    if rec is None:
+        return None
+    problem = record_problem(rec)
+    if problem is None:
+        return rec
+    if (str(path), problem) not in _WARNED:
+        _WARNED.add((str(path), problem))
+        print(f"ni4c-bench: warning: skipping cell file {path}: {problem}", file=sys.stderr)
+    return None
+
+
 def finished(task: Task) -> bool:
-    """Whether the task's cell is on disk, finished, with the task's key."""
-    rec = read_record(task.cell_json)
+    """Whether the task's cell is on disk, finished, usable, with the task's key."""
+    rec = read_cell(task.cell_json)
     return rec is not None and rec.get("status") == "ok" and rec.get("cell_key") == task.cell_key
 
 
@@ -175,17 +332,49 @@ def _diff(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
 
 
+# Parts of a cell's key that the code, not the command, decides: a cell that differs from the
+# task only there is stale (made by other code, or under other option defaults) and is
+# recomputed without --rerun.
+STALE_PARTS = ("resolved", "code")
+
+
+def _stale_diff(rec: dict[str, Any], task: Task) -> list[str] | None:
+    """What differs between a record's key and ``task``'s when only `STALE_PARTS` differ
+    (None: the record is of another configuration, or has the task's key)."""
+    key = rec.get("key")
+    if rec.get("cell_key") == task.cell_key or not isinstance(key, dict):
+        return None
+    diff = _diff(key, task.key_payload())
+    stale = all(d.split(":", 1)[0].split(".", 1)[0] in STALE_PARTS for d in diff)
+    return diff if diff and stale else None
+
+
+def stale_cells(tasks: Sequence[Task]) -> list[str]:
+    """The cells on disk that this run recomputes because they were made by other code or under
+    other option defaults (their key differs from the task's only in `STALE_PARTS`), each with
+    what differs."""
+    out = []
+    for t in tasks:
+        rec = read_cell(t.cell_json)
+        diff = None if rec is None else _stale_diff(rec, t)
+        if diff:
+            out.append(f"{t.cell_json} ({'; '.join(diff[:4])})")
+    return out
+
+
 def key_conflicts(tasks: Sequence[Task]) -> list[str]:
     """Existing files this run would overwrite although they belong to another configuration.
 
-    A cell JSON with another ``cell_key``, and an env ``config.json`` with another
-    ``table_key`` (its table would be rewritten from other cells), each with what differs.
+    A cell JSON with another ``cell_key`` (unless it differs only in `STALE_PARTS`: a stale
+    cell, see `stale_cells`), and an env ``config.json`` with another ``table_key`` (its table
+    would be rewritten from other cells), each with what differs.
     """
     out: list[str] = []
     seen_env: set[Path] = set()
     for t in tasks:
-        rec = read_record(t.cell_json)
-        if rec is not None and rec.get("cell_key") != t.cell_key:
+        rec = read_cell(t.cell_json)
+        if (rec is not None and rec.get("cell_key") != t.cell_key
+                and _stale_diff(rec, t) is None):
             diff = _diff(rec.get("key") or {}, t.key_payload())[:4]
             out.append(f"{t.cell_json} ({'; '.join(diff) or 'older cell format'})")
         if t.env_dir in seen_env:
@@ -202,14 +391,19 @@ def table_records(tasks: Sequence[Task], env_dir: Path,
                   expected_key: Callable[[str, int], str | None] | None = None
                   ) -> list[dict[str, Any]]:
     """The records one env's table is built from: this run's cells (a cell on disk with another
-    key counts as ``missing``), then finished cells of earlier runs in ``env_dir/cells`` with the
+    key counts as ``missing``; a malformed one, `record_problem`, as an ``error`` naming its
+    file, with a warning), then finished cells of earlier runs in ``env_dir/cells`` with the
     same ``table_key`` (same env, budget level, evaluation and versions) whose ``cell_key`` is
     ``expected_key(method, seed)`` (the key this configuration gives that cell; None: skip it)."""
     recs: list[dict[str, Any]] = []
     mine = {(t.method, t.seed) for t in tasks}
     for t in tasks:
-        rec = read_record(t.cell_json)
-        if rec is None or rec.get("cell_key") != t.cell_key:
+        rec, raw = read_cell(t.cell_json), read_record(t.cell_json)
+        if rec is None and raw is not None:
+            rec = {"method": t.method, "seed": t.seed, "status": "error",
+                   "error": {"type": "malformed cell file",
+                             "message": f"{t.cell_json}: {record_problem(raw)}"}}
+        elif rec is None or rec.get("cell_key") != t.cell_key:
             rec = {"method": t.method, "seed": t.seed, "status": "missing",
                    "error": {"type": "missing", "message": "the cell did not finish"}}
         recs.append(rec)
@@ -217,7 +411,7 @@ def table_records(tasks: Sequence[Task], env_dir: Path,
         table_key = tasks[0].table_key
         extra = []
         for path in sorted((env_dir / "cells").glob("*.json")):
-            rec = read_record(path)
+            rec = read_cell(path)
             if rec is None or rec.get("table_key") != table_key or rec.get("status") != "ok":
                 continue
             method, seed = str(rec.get("method")), int(rec.get("seed") or 0)
@@ -240,16 +434,54 @@ def _alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
+    except (OverflowError, ValueError):
+        return False
     return True
+
+
+def proc_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (field 22 of ``/proc/PID/stat``, clock ticks since
+    boot), or None where it cannot be read (no such process, no ``/proc``)."""
+    try:
+        text = Path(f"/proc/{int(pid)}/stat").read_text()
+        return text[text.rindex(")") + 2:].split()[19]
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def boot_id() -> str | None:
+    """This boot's id (``/proc/sys/kernel/random/boot_id``), or None without it."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
+    except OSError:
+        return None
+
+
+def _holder_pid(holder: Any) -> int | None:
+    """The pid of a well-formed lock record (a JSON object with an integer ``pid`` > 0 and a
+    string ``host``), else None."""
+    if not isinstance(holder, dict):
+        return None
+    pid = holder.get("pid")
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return None
+    return pid if isinstance(holder.get("host"), str) else None
 
 
 class RunLock:
     """``OUT/.ni4c-bench.lock``: one bench per output folder.
 
-    The lock file holds the holder's pid, host and start time. It is created with ``O_EXCL``; a
-    lock whose pid is dead (on this host) is stale and taken over; a live holder raises
-    `LockHeld` with a message naming the lock file and the pid. Released on exit (also on
-    Ctrl-C); a SIGKILLed bench leaves a stale lock that the next run takes over.
+    The lock file holds the holder's pid, host, boot id (``/proc/sys/kernel/random/boot_id``),
+    the process's start time (field 22 of ``/proc/PID/stat``) and the wall-clock start. It is
+    created with ``O_EXCL``. A lock of this host is stale, and taken over, when its pid is dead,
+    when it was written in another boot, or when the live process of that pid started at
+    another time than the holder did (the pid was reused by an unrelated process); a lock
+    without those fields (an older bench's) is judged by its pid alone. A lock that is not a
+    JSON object with an integer ``pid`` and a string ``host`` (garbage, a half-written or
+    hand-edited file) is stale too. A live holder, or any holder on another host (a shared
+    folder: its process cannot be checked from here), raises `LockHeld` with a message naming
+    the lock file and the pid. Released on exit (also on Ctrl-C); a SIGKILLed bench leaves a
+    stale lock that the next run takes over.
     """
 
     def __init__(self, out: Path) -> None:
@@ -258,12 +490,25 @@ class RunLock:
         self._held = False
 
     def _payload(self) -> bytes:
-        return json.dumps({"pid": os.getpid(), "host": self.host,
+        return json.dumps({"pid": os.getpid(), "host": self.host, "boot_id": boot_id(),
+                           "proc_start": proc_start(os.getpid()),
                            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
                           ).encode()
 
     def _holder(self) -> dict[str, Any] | None:
         return read_record(self.path)
+
+    def _stale(self, holder: dict[str, Any], pid: int) -> bool:
+        """Whether a well-formed lock of ``pid`` on this host names no live holder."""
+        if pid == os.getpid():
+            return True
+        if not _alive(pid):
+            return True
+        mine, theirs = boot_id(), holder.get("boot_id")
+        if mine and isinstance(theirs, str) and theirs != mine:
+            return True  # written before this machine's last boot
+        recorded, now = holder.get("proc_start"), proc_start(pid)
+        return recorded is not None and now is not None and str(recorded) != now
 
     def acquire(self) -> RunLock:
         for _ in range(5):
@@ -271,15 +516,16 @@ class RunLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
-                if holder is None:  # being written, or garbage: look again, then take it
+                pid = _holder_pid(holder)
+                if pid is None:  # being written, or garbage: look again, then take it
                     time.sleep(0.1)
                     holder = self._holder()
-                    if holder is None:
-                        self._take_over(None)
-                        continue
-                pid = int(holder.get("pid", -1))
+                    pid = _holder_pid(holder)
+                if holder is None or pid is None:
+                    self._take_over(holder)
+                    continue
                 same_host = holder.get("host") == self.host
-                if pid == os.getpid() or (same_host and not _alive(pid)):
+                if same_host and self._stale(holder, pid):
                     self._take_over(holder)
                     continue
                 where = "" if same_host else f" on host {holder.get('host')}"
@@ -294,7 +540,7 @@ class RunLock:
             return self
         raise LockHeld(f"could not take the lock {self.path} (it keeps changing)")
 
-    def _take_over(self, holder: dict[str, Any] | None) -> None:
+    def _take_over(self, holder: Any) -> None:
         """Remove a stale lock, if it is still the one we saw."""
         if self._holder() == holder:
             try:
@@ -306,7 +552,7 @@ class RunLock:
         if not self._held:
             return
         holder = self._holder()
-        if holder is not None and int(holder.get("pid", -1)) == os.getpid():
+        if _holder_pid(holder) == os.getpid():
             try:
                 self.path.unlink()
             except FileNotFoundError:
@@ -318,6 +564,22 @@ class RunLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+TMP_NAME = ".ni4c-tmp"
+
+
+def reset_tmp(out: Path, keep: bool = True) -> Path:
+    """``OUT/.ni4c-tmp``, the cells' temporary folders (`benchmarks.cells.Task.tmp_root`),
+    emptied of what a killed worker left there (the caller holds the run lock, so no cell of
+    another run is using it); created again unless ``keep`` is False (the end of a run)."""
+    root = Path(out) / TMP_NAME
+    if root.is_symlink():
+        root.unlink()
+    shutil.rmtree(root, ignore_errors=True)
+    if keep:
+        root.mkdir(parents=True, exist_ok=True)
+    return root
 
 
 def clean_stale_tmp(dirs: Iterable[Path]) -> None:

@@ -37,7 +37,7 @@ from benchmarks import store
 from benchmarks.backends import Backend
 from benchmarks.cells import Task, key_versions
 from benchmarks.driver import make_tasks, run_cells, versions
-from ni4c_learn.io import atomic_write_json, to_jsonable
+from ni4c_learn.io import to_jsonable
 
 __all__ = ["run_suite", "study_dir", "StudyContext"]
 
@@ -148,14 +148,14 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
         except Exception as exc:  # noqa: BLE001 - one study must not lose the others
             tb = traceback.format_exc(limit=6)
             print(f"study {st.name}: ERROR {type(exc).__name__}: {exc}\n{tb}", file=sys.stderr)
-            atomic_write_json(sdir / "error.json", {"type": type(exc).__name__,
-                                                   "message": str(exc), "traceback": tb})
+            store.write_json(sdir / "error.json", {"type": type(exc).__name__,
+                                                  "message": str(exc), "traceback": tb})
             summary[st.name] = f"error: {type(exc).__name__}: {exc}"
             continue
         (sdir / "error.json").unlink(missing_ok=True)
         seconds = time.perf_counter() - t0
         argv = store.portable_argv(getattr(args, "argv", []) or [], out)
-        atomic_write_json(sdir / "config.json", {
+        store.write_json(sdir / "config.json", {
             "study": st.name, "key": key, "argv": argv,
             "command": " ".join(["ni4c-bench", *argv]), "versions": vers, "resolved": key_payload,
             "cell_files": [str(t.cell_json.relative_to(out)) for t in cells[st.name]],
@@ -163,7 +163,7 @@ def run_suite(args: argparse.Namespace, out: Path, backend: Backend) -> dict[str
         }, sort_keys=False)
         summary[st.name] = f"done in {seconds:.1f} s"
         dirs[f"studies/{st.name}"] = sdir
-    atomic_write_json(index, {"studies": summary, "versions": vers}, sort_keys=False)
+    store.write_json(index, {"studies": summary, "versions": vers}, sort_keys=False)
     for name, state in summary.items():
         if chosen is not None and name not in chosen:
             continue

@@ -26,10 +26,9 @@ from typing import Any
 import numpy as np
 
 from benchmarks.cells import SCHEMA
-from benchmarks.store import write_record
-from ni4c_learn.io import atomic_write_text
+from benchmarks.store import write_record, write_text
 
-__all__ = ["write_env_report", "format_table", "summarise", "row", "CSV_FIELDS",
+__all__ = ["write_env_report", "format_table", "summarise", "row", "code_notes", "CSV_FIELDS",
            "SUMMARY_FIELDS"]
 
 
@@ -41,7 +40,7 @@ CSV_FIELDS = [
     "roa_loose_ci_hi", "roa_pole_only", "pole_only_ci_lo", "pole_only_ci_hi", "certified",
     "certified_ci_lo", "certified_ci_hi", "certified_sound", "certified_contained_failed",
     "certified_c", "certified_plant_queries", "certified_confidence", "certified_seconds",
-    "certified_error", "error",
+    "certified_error", "error", "code",
 ]
 MISSING = "—"
 SUMMARY_FIELDS = ["env", "env_kwargs", "method", "seeds", "seeds_ok", "metric", "mean", "std"]
@@ -117,6 +116,7 @@ def row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
         "fit_seconds": rec.get("fit_seconds"),
         "eval_seconds": rec.get("eval_seconds"),
         "error": f"{err.get('type')}: {err.get('message')}" if rec.get("status") != "ok" else "",
+        "code": rec.get("code"),
         **_rule_columns(rec),
         **_certified_columns(rec),
     }
@@ -125,6 +125,20 @@ def row(env_id: str, kwargs: dict, rec: dict[str, Any]) -> dict[str, Any]:
         row["error"] = (f"saved model did not reload ({le.get('type')}: {le.get('message')}); "
                         "the in-memory policy was evaluated")
     return row
+
+
+def code_notes(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Which code made which cells (`benchmarks.cells.code_fingerprint`: the ni4c version and a
+    hash of the ni4c_envs, ni4c_learn and baselines sources), one note per code."""
+    by_code: dict[str, list[str]] = {}
+    for r in rows:
+        if r.get("status") in ("ok", "error"):
+            code = r.get("code") or "unknown"
+            by_code.setdefault(str(code), []).append(f"{r['method']} seed {r['seed']}")
+    if len(by_code) == 1:
+        return [f"code: every cell was made by `{next(iter(by_code))}` (ni4c version + hash of "
+                "the ni4c_envs, ni4c_learn and baselines sources)."]
+    return [f"code `{c}` made: {', '.join(cells)}." for c, cells in by_code.items()]
 
 
 def summarise(rows: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
@@ -289,9 +303,10 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
             notes.append(f"{r['method']} seed {r['seed']}: the certificate failed "
                          f"({r['certified_error'][:200]}); its cell is kept, certified is "
                          f"{MISSING}.")
+    notes += code_notes(rows)
     table = format_table(spec, rows, summary, cfg, notes)
-    atomic_write_text(env_dir / "table.md", table)
-    atomic_write_text(env_dir / "table.csv",
+    write_text(env_dir / "table.md", table)
+    write_text(env_dir / "table.csv",
                       _csv_text(CSV_FIELDS[:3] + list(swept.values()) + CSV_FIELDS[3:], rows))
     srows = []
     for m, s in summary.items():
@@ -301,7 +316,7 @@ def write_env_report(env_dir: Path, spec: dict[str, Any], recs: list[dict[str, A
                           "method": m, "seeds": " ".join(map(str, s["seeds"])),
                           "seeds_ok": " ".join(map(str, s["seeds_ok"])), "metric": key,
                           "mean": s[key]["mean"], "std": s[key]["std"]})
-    atomic_write_text(env_dir / "summary.csv", _csv_text(SUMMARY_FIELDS, srows))
+    write_text(env_dir / "summary.csv", _csv_text(SUMMARY_FIELDS, srows))
     results = {
         "schema": SCHEMA,
         "env": {"id": spec["id"], "kwargs": spec["kwargs"], "tag": spec["tag"]},
