@@ -38,6 +38,7 @@ sets (and the grid mode's cells).
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -212,9 +213,24 @@ def certify_roa(
         raise ValueError(f"condition must be 'discrete' or 'continuous', got {condition!r}")
     if mode == "grid" and (lipschitz is None or grid_spacing is None):
         raise ValueError("mode='grid' needs lipschitz (of the decrease) and grid_spacing")
-    if not 0 < beta < 1:
-        raise ValueError(f"beta must lie in (0, 1), got {beta}")
+    for name, value in (("n", n), ("n_search", n_search), ("restarts", restarts),
+                        ("search_steps", search_steps), ("n_local", n_local),
+                        ("n_volume", n_volume), ("max_cells", max_cells)):
+        if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if not (isinstance(beta, numbers.Real) and 0 < beta < 1):
+        raise ValueError(f"beta must lie in (0, 1), got {beta!r}")
     s = control_env(env, need_f=False)[1]
+    if not (isinstance(gamma, numbers.Real) and 0 <= gamma and gamma * s.dt < 1):
+        raise ValueError(f"gamma must be a finite decrease margin per second with 0 <= gamma < "
+                         f"1/dt = {1.0 / s.dt:.6g}, got {gamma!r}")
+    for name, value in (("lipschitz", lipschitz), ("grid_spacing", grid_spacing),
+                        ("c_max", c_max)):
+        if value is not None and not (isinstance(value, numbers.Real)
+                                      and 0 < value < math.inf):
+            raise ValueError(f"{name} must be a positive finite number, got {value!r}")
     rng = np.random.default_rng(seed)
     notes: list[str] = []
     ck = Checker(env, policy_of(method_or_policy), condition, gamma, avoid_saturation)
