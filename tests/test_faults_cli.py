@@ -1,17 +1,24 @@
-"""Faults of the console scripts: nonsense arguments, missing or foreign folders; each ends in one
-line naming the argument or file and a non-zero exit, never a traceback or a silent result."""
+"""Faults of the console scripts: nonsense arguments, missing or foreign folders, and run folders
+that were damaged, replaced or crafted before ``ni4c-train --resume``; each ends in one line
+naming the argument or file and a non-zero exit, never a traceback or a silent result."""
 
 from __future__ import annotations
+
+import json
+import shutil
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import ni4c_envs  # noqa: F401  (registers the plants)
 from baselines.lqr import LQR
 from ni4c_envs import ControlEnv, ControlSystem
+from ni4c_learn.data import Dataset, collect, env_meta
 from ni4c_learn.judge.certify import certify_roa
 
+torch.set_num_threads(1)
 ENV = "NLinkPendulum-v0"
 
 
@@ -131,3 +138,148 @@ def test_certify_refuses_a_model_of_another_env(lqr_folder, tmp_path, capsys, en
     assert _certify(argv) == 2 and not out.exists()
     _one_line(capsys.readouterr().err, f"--model {lqr_folder}: lqr.json records a model of "
               "'1-link pendulum'", plant)
+
+
+# ---------------------------------------------------------------------- ni4c-train --resume
+def _train_argv(out, *extra) -> list[str]:
+    return ["--env", ENV, "--env-kwargs", "n=1", "--n-train", "200", "--n-val", "50",
+            "--epochs", "1", "--seed", "0", "--out", str(out), *extra]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from ni4c_learn.cli import main
+
+    out = tmp_path_factory.mktemp("train") / "run"
+    assert main(_train_argv(out, "--no-progress")) == 0
+    return out
+
+
+def _write_json(path, obj) -> None:
+    path.write_text(json.dumps(obj))
+
+
+def _edit_json(path, **changes) -> None:
+    _write_json(path, {**json.loads(path.read_text()), **changes})
+
+
+def _replace_weights(out, state) -> None:
+    """The stage-1 checkpoint swapped for ``state`` (a state dict, or raw bytes), its recorded
+    sha256 made to match (a crafted folder)."""
+    import hashlib
+
+    marker = out / "checkpoints" / "stage1_done.pt"
+    if isinstance(state, bytes):
+        marker.write_bytes(state)
+    else:
+        torch.save(state, marker)
+    _edit_json(marker.with_suffix(".json"),
+               weights_sha256=hashlib.sha256(marker.read_bytes()).hexdigest())
+
+
+def _foreign_dataset(out, env_id, kwargs, keep_meta):
+    """train.npz replaced by a dataset of ``env_id``; with ``keep_meta`` its .json stays."""
+    train = out / "dataset" / "train.npz"
+    meta = json.loads(train.with_suffix(".json").read_text())
+    env = gym.make(env_id, **kwargs)
+    ds = collect(env, 200, seed=0, meta=env_meta(env, env.unwrapped.system))
+    ds.save(train)
+    if keep_meta:
+        _write_json(train.with_suffix(".json"), meta)
+
+
+def _scaled(out, factor=1000.0):
+    train = out / "dataset" / "train.npz"
+    ds = Dataset.load(train)
+    Dataset(ds.x, ds.u, ds.fu * factor, ds.f0 * factor, ds.meta).save(train)
+
+
+TAMPER = {
+    "config-not-json": (lambda o: (o / "config.json").write_text("{not json"),
+                        ["config.json: the run's configuration is not readable JSON"]),
+    "config-a-list": (lambda o: _write_json(o / "config.json", [1, 2]),
+                      ["config.json: expected a JSON object with a 'resolved' object"]),
+    "config-resolved-a-string": (lambda o: _edit_json(o / "config.json", resolved="x"),
+                                 ["expected a JSON object with a 'resolved' object"]),
+    "config-without-dataset-record": (lambda o: _edit_json(o / "config.json", dataset=None),
+                                      ["config.json: holds no record of the dataset"]),
+    "config-record-wrong-type": (lambda o: _edit_json(o / "config.json", dataset={"train": 5}),
+                                 ["train.npz: the run's config.json holds no record"]),
+    "npz-not-a-zip": (lambda o: (o / "dataset" / "train.npz").write_bytes(b"junk"),
+                      ["train.npz: not a readable dataset"]),
+    "meta-not-json": (lambda o: (o / "dataset" / "val.json").write_text("{"),
+                      ["val.npz: not a readable dataset", "corrupt dataset metadata"]),
+    "dataset-of-another-env": (lambda o: _foreign_dataset(o, "VehiclePath-v0", {}, False),
+                               ["train.json: a dataset of the plant", "VehiclePath-v0",
+                                "expected this run's", "NLinkPendulum-v0"]),
+    "dataset-of-other-dims": (lambda o: _foreign_dataset(o, ENV, {"n": 2}, True),
+                              ["train.npz: x of shape (200, 4) and u of shape (200, 2), "
+                               "expected (N, 2) and (N, 1) for 1-link pendulum"]),
+    "dataset-scaled-x1000": (_scaled, ["train.npz: differs from the dataset this run wrote",
+                                       "changed or replaced"]),
+    "dataset-meta-edited": (lambda o: _edit_json(o / "dataset" / "val.json", queries="many"),
+                            ["val.json: differs from the dataset metadata this run wrote"]),
+    "weights-of-another-shape": (lambda o: _replace_weights(o, {"w": torch.zeros(3, 3)}),
+                                 ["stage1_done.pt: the stage-1 weights do not fit this run's "
+                                  "model (RuntimeError"]),
+    "weights-not-a-checkpoint": (lambda o: _replace_weights(o, b"junk"),
+                                 ["stage1_done.pt: not a readable stage-1 checkpoint"]),
+    "weights-replaced": (lambda o: torch.save({"w": torch.zeros(1)},
+                                              o / "checkpoints" / "stage1_done.pt"),
+                         ["stage1_done.pt: differs from the stage-1 weights this run saved"]),
+    "record-not-json": (lambda o: (o / "checkpoints" / "stage1_done.json").write_text("]"),
+                        ["stage1_done.json: the stage-1 record is not readable JSON"]),
+    "record-gain-a-string": (lambda o: _edit_json(o / "checkpoints" / "stage1_done.json",
+                                                  gain_r="big"),
+                             ["stage1_done.json: gain_r must be a number, got 'big'"]),
+    "record-curves-a-list": (lambda o: _edit_json(o / "checkpoints" / "stage1_done.json",
+                                                  learning_curves=[1]),
+                             ["stage1_done.json: learning_curves must be an object"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TAMPER))
+def test_resume_refuses_a_damaged_foreign_or_crafted_run_folder(run, tmp_path, capsys, case):
+    from ni4c_learn.cli import main
+
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
+    tamper, parts = TAMPER[case]
+    tamper(out)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main(_train_argv(out, "--resume", "--no-progress")) == 2
+    _one_line(capsys.readouterr().err, f"ni4c-train: cannot resume {out}: ", *parts,
+              "use another --out or drop --resume")
+    after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    assert after == before  # a refused resume writes nothing
+
+
+def test_the_run_records_its_dataset_and_stage1_weights(run):
+    import hashlib
+
+    cfg = json.loads((run / "config.json").read_text())
+    for name, n in (("train", 200), ("val", 50)):
+        rec = cfg["dataset"][name]
+        path = run / "dataset" / f"{name}.npz"
+        assert rec["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        assert rec["n"] == n and (rec["state_dim"], rec["action_dim"]) == (2, 1)
+        assert rec["plant"] == {"env_id": ENV, "env_kwargs": {"n": 1},
+                                "system": "1-link pendulum"}
+    rec = json.loads((run / "checkpoints" / "stage1_done.json").read_text())
+    weights = (run / "checkpoints" / "stage1_done.pt").read_bytes()
+    assert rec["weights_sha256"] == hashlib.sha256(weights).hexdigest()
+
+
+def test_train_refuses_an_out_that_is_a_file(tmp_path, capsys):
+    from ni4c_learn.cli import main
+
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    for extra in ([], ["--resume"]):
+        assert main(_train_argv(f, *extra)) == 2
+        _one_line(capsys.readouterr().err, f"--out {f}: is a file, expected a folder")
+    assert f.read_text() == "mine"
+    inside = f / "run"  # a folder below a file
+    assert main(_train_argv(inside)) == 2
+    _one_line(capsys.readouterr().err, f"--out {inside}: cannot make the run's folders")

@@ -115,7 +115,9 @@ def _plant_of_folder(model_dir: Path, method: str) -> tuple[Path, str] | None:
 
 
 def _fail(text: str) -> int:
-    print(f"ni4c-certify: {text}", file=sys.stderr)
+    """Print ``text`` as one line (a multi-line exception message joined) and return 2."""
+    print("ni4c-certify: " + " ".join(s.strip() for s in str(text).splitlines()),
+          file=sys.stderr)
     return 2
 
 
