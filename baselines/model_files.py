@@ -22,13 +22,13 @@ import hashlib
 import json
 import math
 import re
-import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from ni4c_learn.io import atomic_folder, atomic_write_bytes, atomic_write_json
-from ni4c_learn.persist import _STRUCTURAL, PlantMismatchWarning, system_signature
+from ni4c_learn.persist import PlantMismatchWarning, system_signature
+from ni4c_learn.persist import check_plant as persist_check_plant
 
 __all__ = ["Fields", "FileDigests", "check_plant", "plant_signature", "write_model_folder",
            "read_json", "PlantMismatchWarning"]
@@ -211,25 +211,7 @@ def check_plant(meta: dict[str, Any], system: Any, folder: Path, file: Path) -> 
     got = meta["plant"]
     if not isinstance(got, dict):
         raise Fields(meta, file).bad("plant", "a JSON object (the plant's signature)", got)
-    want = plant_signature(system)
-    hard = [k for k in _STRUCTURAL if want.get(k) != got.get(k)]
-    if hard:
-        detail = "; ".join(
-            f"{k}: model {_short(got.get(k), 60)}, env {_short(want.get(k), 60)}" for k in hard
-        )
-        raise ValueError(
-            f"{folder}: the model was made for another plant ({_short(got.get('name'))}, "
-            f"state/action dims {got.get('state_dim')}/{got.get('action_dim')}), not this env's "
-            f"({want['name']!r}, dims {want['state_dim']}/{want['action_dim']}): differs in "
-            f"{hard} ({detail})"
-        )
-    soft = sorted(k for k in want if k not in _STRUCTURAL and want[k] != got.get(k))
-    if soft:
-        warnings.warn(
-            f"{folder}: the plant differs from the one the model was made for in {soft}",
-            PlantMismatchWarning,
-            stacklevel=4,
-        )
+    persist_check_plant(got, system, folder, stacklevel=5)
 
 
 def sha256(data: bytes) -> str:

@@ -23,7 +23,7 @@ import torch
 
 from ni4c_learn.io import atomic_write_bytes, atomic_write_json, to_jsonable
 
-__all__ = ["save", "load", "system_signature", "PlantMismatchWarning"]
+__all__ = ["save", "load", "system_signature", "check_plant", "PlantMismatchWarning"]
 
 MODEL_FILE = "model.pt"
 CONFIG_FILE = "config.json"
@@ -62,6 +62,32 @@ def system_signature(system) -> dict[str, Any]:
         "alpha": None if system.alpha is None else float(system.alpha),
         "params": {str(k): to_jsonable(v) for k, v in sorted(system.params.items())},
     })
+
+
+def check_plant(got: dict[str, Any], system, folder, stacklevel: int = 3) -> None:
+    """Refuse a model whose saved plant signature ``got`` differs from ``system``'s in a
+    structural entry (ValueError naming ``folder``, both plants and each difference: a model
+    made for a different system); warn (`PlantMismatchWarning`) where only the plant's
+    constants, dt, regions, Q or α differ. Used by every method's model files."""
+    want = json.loads(json.dumps(system_signature(system)))  # as read back from a file
+    hard = [k for k in _STRUCTURAL if want.get(k) != got.get(k)]
+    if hard:
+        detail = "; ".join(f"{k}: model {_short(got.get(k))}, env {_short(want.get(k))}"
+                           for k in hard)
+        raise ValueError(
+            f"{folder}: the model was made for another plant, a different system "
+            f"({_short(got.get('name'))}, state/action dims {got.get('state_dim')}/"
+            f"{got.get('action_dim')}), not this env's ({want['name']!r}, dims "
+            f"{want['state_dim']}/{want['action_dim']}): differs in {hard} ({detail})")
+    soft = sorted(k for k in want if k not in _STRUCTURAL and want[k] != got.get(k))
+    if soft:
+        warnings.warn(f"{folder}: the plant differs from the one the model was made for in "
+                      f"{soft}", PlantMismatchWarning, stacklevel=stacklevel)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def save(path: str | os.PathLike, state: dict[str, torch.Tensor], meta: dict[str, Any]) -> Path:
@@ -105,17 +131,10 @@ def load(path: str | os.PathLike, system) -> tuple[dict[str, Any], dict[str, Any
         raise ValueError(f"{cfg_path}: corrupt NI4C config ({exc})") from exc
     if meta.get("method") != "ni4c" or meta.get("format_version") not in (2, FORMAT_VERSION):
         raise ValueError(f"{cfg_path}: not an NI4C model of format {FORMAT_VERSION}")
-    want, got = system_signature(system), meta.get("system") or {}
-    hard = sorted(k for k in _STRUCTURAL if want.get(k) != got.get(k))
-    if hard:
-        raise ValueError(f"{path}: model was trained for a different system (differs in {hard})")
-    soft = sorted(k for k in want if k not in _STRUCTURAL and want[k] != got.get(k))
-    if soft:
-        warnings.warn(
-            f"{path}: the plant differs from the one the model was trained on in {soft}",
-            PlantMismatchWarning,
-            stacklevel=3,
-        )
+    got = meta.get("system") or {}
+    if not isinstance(got, dict):
+        raise ValueError(f"{cfg_path}: 'system' must be a JSON object (the plant's signature)")
+    check_plant(got, system, path, stacklevel=4)
     weights = model_path.read_bytes()
     files = meta.get("files")
     if files is not None:

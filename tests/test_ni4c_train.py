@@ -79,17 +79,23 @@ def test_load_rejects_corrupt_and_mismatched_files(di_agent, tmp_path):
     with pytest.raises(ValueError, match="different system"):
         NI4C.load(tmp_path / "m", inverted_pendulum())
     (tmp_path / "m" / "model.pt").write_bytes(b"not a zip file")
-    with pytest.raises(ValueError, match="corrupt"):
-        NI4C.load(tmp_path / "m", di_agent.env)
+    with pytest.raises(ValueError, match="not the ones config.json was written with"):
+        NI4C.load(tmp_path / "m", di_agent.env)  # the config names the weights' sha256
     di_agent.save(tmp_path / "m")
     (tmp_path / "m" / "config.json").write_text("{broken")
-    with pytest.raises(ValueError, match="corrupt"):
+    with pytest.raises(ValueError, match="corrupt NI4C config"):
         NI4C.load(tmp_path / "m", di_agent.env)
-    # weights of a different architecture
+    # weights of a different architecture, in a file that names no hash (an older format)
     di_agent.save(tmp_path / "m")
+    meta = json.loads((tmp_path / "m" / "config.json").read_text())
+    del meta["files"]
+    (tmp_path / "m" / "config.json").write_text(json.dumps(meta))
     NI4C(di_agent.env, seed=0, hidden=8).save(tmp_path / "small")
     (tmp_path / "m" / "model.pt").write_bytes((tmp_path / "small" / "model.pt").read_bytes())
-    with pytest.raises(ValueError, match="do not match"):
+    with pytest.raises(ValueError, match="hidden=64, but the weights have hidden 8"):
+        NI4C.load(tmp_path / "m", di_agent.env)
+    (tmp_path / "m" / "model.pt").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="corrupt or unreadable weights"):
         NI4C.load(tmp_path / "m", di_agent.env)
     # a pickled non-tensor object is refused by weights_only loading
     import pickle
