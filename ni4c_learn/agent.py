@@ -12,7 +12,6 @@ changed. Only ``env.unwrapped.system`` facts and black-box queries (``env.unwrap
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -42,6 +41,7 @@ from ni4c_learn.training import (
     TrainingLog,
     checkpointer,
     run_stage,
+    stderr_is_terminal,
     training_context,
     write_hparams,
 )
@@ -201,7 +201,7 @@ class NI4C(FittedNI4C):
             raise ValueError("pass val_dataset together with dataset")
         self.dataset, self.val_dataset = dataset, val_dataset
         self.prepare_design()
-        show = False if quiet else (_stderr_is_terminal() if progress is None else bool(progress))
+        show = False if quiet else (stderr_is_terminal() if progress is None else bool(progress))
         with training_context(threads, log_dir) as writer:
             log = TrainingLog(self.learning_curves, writer, self._lr_steps)
             ckpt = checkpointer(lambda: self.model, checkpoint_dir)
@@ -374,7 +374,7 @@ class NI4C(FittedNI4C):
             return self.samples_used
 
         learner = algorithm2.Learner(
-            fit=lambda d, v: self.fit(dataset=d, val_dataset=v, **_non_structural(cfg), **run),
+            fit=lambda d, v: self.fit(dataset=d, val_dataset=v, **cfg.non_structural(), **run),
             collect=lambda x, u, seed: self.collect_data(len(x), seed, cfg, x=x, u=u),
             policy=self.policy,
             check=algorithm2.roa_check(roa_fn, self.env, self.policy, roa_horizon, roa_kwargs,
@@ -385,14 +385,6 @@ class NI4C(FittedNI4C):
             n_val, initial_scale, explore, roa_n, roa_horizon)
         self.fit_seconds = time.perf_counter() - t0
         return self.history
-
-def _non_structural(cfg: NI4CConfig) -> dict[str, Any]:
-    return {k: v for k, v in cfg.flat().items() if k not in STRUCTURAL}
-
-
-def _stderr_is_terminal() -> bool:
-    return bool(getattr(sys.stderr, "isatty", lambda: False)())
-
 
 class PaperNI4C(NI4C):
     """`NI4C` with ``preset="paper"``: the paper's Algorithm 1 as published (the bench's

@@ -339,8 +339,7 @@ def _resume(agent, out: Path, resolved: dict[str, Any], plant: dict[str, Any],
     system = agent.system
     data = check_dataset(train_p, records.get("train"), plant, system)
     val = check_dataset(val_p, records.get("val"), plant, system)
-    agent.samples_used = sum(int(d.meta.get("queries", 0)) + int(d.meta.get("env_steps", 0))
-                             for d in (data, val))
+    agent.count_samples(data, val)
     print(f"resumed dataset from {train_p.parent}")
     info = marker.with_suffix(".json")
     if not (marker.exists() and info.exists()):  # stage 1 did not finish: it runs again

@@ -295,6 +295,10 @@ class NI4CConfig:
         """The options that fix a saved model's networks (`STRUCTURAL`)."""
         return {k: v for k, v in self.flat().items() if k in STRUCTURAL}
 
+    def non_structural(self) -> dict[str, Any]:
+        """The other options: those a fit may be given for itself."""
+        return {k: v for k, v in self.flat().items() if k not in STRUCTURAL}
+
     # the values "auto" stands for, at a data budget of n_data training samples
     def starts_for(self, n_data: int) -> int:
         s = self.design.select_starts

@@ -42,6 +42,12 @@ class FittedNI4C:
         """``fitted_.design_choice``: the fit's comparisons on the learned plant."""
         return self.fitted_.design_choice
 
+    def count_samples(self, *datasets) -> None:
+        """Count the black-box samples of datasets collected before (a resumed run's) as this
+        agent's ``samples_used``."""
+        self.samples_used = sum(int(d.meta.get("queries", 0)) + int(d.meta.get("env_steps", 0))
+                                for d in datasets)
+
     @property
     def plant_samples(self) -> int:
         return int(self.samples_used)

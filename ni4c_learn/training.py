@@ -23,7 +23,7 @@ from torch import nn
 from ni4c_learn.io import atomic_write_bytes
 
 __all__ = ["Stage", "TrainingLog", "TrainingDivergedError", "run_stage", "denormals_flushed",
-           "training_context", "checkpointer", "write_hparams"]
+           "training_context", "checkpointer", "write_hparams", "stderr_is_terminal"]
 
 
 class TrainingDivergedError(RuntimeError):
@@ -232,3 +232,10 @@ def write_hparams(writer, cfg, curves: dict[str, list[float]]) -> None:
           for k, v in cfg.flat().items()}
     final = {f"hparam/{k}": min(c) for k, c in curves.items() if k.endswith("val_loss") and c}
     writer.add_hparams(hp, final, run_name="hparams")
+
+
+def stderr_is_terminal() -> bool:
+    """Whether progress bars have a terminal to draw on."""
+    import sys
+
+    return bool(getattr(sys.stderr, "isatty", lambda: False)())
