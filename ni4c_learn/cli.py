@@ -92,10 +92,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None, help="NI4C preset (default: NI4C's default)")
     p.add_argument("--n-train", type=_positive_int, default=10_000)
     p.add_argument("--n-val", type=_positive_int, default=5_000)
-    p.add_argument("--epochs", type=_positive_int, default=300)
-    p.add_argument("--batch-size", type=_positive_int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--lr-decay", type=float, default=0.99)
+    p.add_argument("--epochs", type=_positive_int, default=None,
+                   help="epochs per stage (default: the preset's)")
+    p.add_argument("--batch-size", type=_positive_int, default=None,
+                   help="mini-batch size (default: the preset's)")
+    p.add_argument("--lr", type=float, default=None, help="Adam's rate (default: the preset's)")
+    p.add_argument("--lr-decay", type=float, default=None,
+                   help="per-epoch factor of the rate (default: the preset's)")
     p.add_argument("--data", choices=["derivatives", "transitions"], default="derivatives")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="other NI4C options, e.g. dropout=0.2 weighting='none'")
@@ -236,8 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         options = parse_kwargs(args.set, "--set")
     except ValueError as exc:
         return _fail(str(exc))
-    options.update(data=args.data, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                   lr_decay=args.lr_decay)
+    flags = dict(data=args.data, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                 lr_decay=args.lr_decay)
+    options.update({k: v for k, v in flags.items() if v is not None})  # else the preset's
     import gymnasium as gym
 
     import ni4c_envs  # noqa: F401  (registers the ids)
