@@ -278,7 +278,7 @@ class PPO:
         )
 
     def fit(self, *, log_dir: str | None = None, quiet: bool = False, **budget: Any) -> PPO:
-        """Train from scratch (or continue a loaded model) for the budget.
+        """Train new weights (or continue a loaded model) for the budget.
 
         Parameters
         ----------

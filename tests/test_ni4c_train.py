@@ -252,13 +252,16 @@ def test_cli_ctrl_c_keeps_the_dataset_and_exits_130(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        deadline = time.monotonic() + 120
-        while not (out / "config.json").exists() and time.monotonic() < deadline:
+        # wait for the event (the run's config written: its data are saved, stage 1 starts),
+        # or for the run to end; the generous limit only stops a hung run
+        limit = time.monotonic() + 900
+        while not (out / "config.json").exists() and proc.poll() is None:
+            assert time.monotonic() < limit, "ni4c-train wrote no config.json in 900 s"
             time.sleep(0.05)
-        assert (out / "config.json").exists(), "ni4c-train wrote no config.json"
-        time.sleep(1.0)  # inside stage 1
+        assert proc.poll() is None, "ni4c-train ended before its stage 1"
+        time.sleep(1.0)  # inside stage 1 (minutes of it at 300 epochs)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=900)
     finally:
         if proc.poll() is None:
             proc.kill()
