@@ -30,7 +30,7 @@ from ni4c_learn.nets import (
     StableHypothesis,
 )
 from ni4c_learn.policy import BoundedPolicy
-from ni4c_learn.training import Stage
+from ni4c_learn.training import Stage, frozen
 
 __all__ = [
     "NI4CModel",
@@ -281,8 +281,5 @@ def stage2(m: NI4CModel, data: Dataset, val: Dataset, cfg: NI4CConfig,
 def frozen_input_effect(m: NI4CModel) -> Iterator[None]:
     """ĝ in evaluation mode (no dropout) and without gradients within the block (stage 2)."""
     m.g.eval()
-    m.g.requires_grad_(False)
-    try:
+    with frozen(m.g):
         yield
-    finally:
-        m.g.requires_grad_(True)

@@ -35,11 +35,9 @@ the stage's policies, good on the model, fail on the plant.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -50,6 +48,7 @@ from ni4c_learn.data import full_state_box
 from ni4c_learn.judge.rollout import closed_loop
 from ni4c_learn.learned_plant import SETTLE
 from ni4c_learn.policy import PolicyFunction
+from ni4c_learn.training import frozen
 
 __all__ = ["SwingStage", "frozen", "widen_reach", "HORIZON", "SUBSTEPS", "TRUNCATE", "BATCH",
            "LR", "C", "CURRICULUM", "EVAL_EVERY", "EVAL_STARTS"]
@@ -95,20 +94,6 @@ class SwingStage:
             record = _train(plant, pi, self.steps, seed, log)
         return {"pi": {k: v.detach().clone() for k, v in pi.state_dict().items()},
                 "record": record}
-
-
-@contextlib.contextmanager
-def frozen(module: torch.nn.Module) -> Iterator[None]:
-    """Within the block no parameter of ``module`` takes gradients (restored after)."""
-    params = list(module.parameters())
-    was = [p.requires_grad for p in params]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p, r in zip(params, was, strict=True):
-            p.requires_grad_(r)
 
 
 def widen_reach(pi, box: Any) -> None:

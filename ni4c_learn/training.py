@@ -23,7 +23,8 @@ from torch import nn
 from ni4c_learn.io import atomic_write_bytes
 
 __all__ = ["Stage", "TrainingLog", "TrainingDivergedError", "run_stage", "denormals_flushed",
-           "training_context", "checkpointer", "write_hparams", "stderr_is_terminal"]
+           "training_context", "checkpointer", "write_hparams", "stderr_is_terminal",
+           "frozen"]
 
 
 class TrainingDivergedError(RuntimeError):
@@ -239,3 +240,17 @@ def stderr_is_terminal() -> bool:
     import sys
 
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module) -> Iterator[None]:
+    """Within the block no parameter of ``module`` takes gradients (restored after)."""
+    params = list(module.parameters())
+    was = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, r in zip(params, was, strict=True):
+            p.requires_grad_(r)

@@ -16,7 +16,8 @@ from ni4c_learn import NI4C
 from ni4c_learn.data import full_state_box, sample_states
 from ni4c_learn.learned_plant import SETTLE, LearnedPlant
 from ni4c_learn.policy import PolicyFunction
-from ni4c_learn.swing import EVAL_HORIZON, EVAL_STARTS, SwingStage, frozen, widen_reach
+from ni4c_learn.swing import EVAL_HORIZON, EVAL_STARTS, SwingStage, widen_reach
+from ni4c_learn.training import frozen
 
 
 def _env():
